@@ -1,0 +1,361 @@
+"""Uniform cubical grids of a state box, with periodic dimensions.
+
+A :class:`Grid` splits ``X = prod [lower_i, upper_i]`` into ``shape`` cells. Cells are
+addressed by a flat index in C order. Grid *vertices* are shared between neighbouring cells
+(along a periodic dimension the last vertex is the first one again), which is what lets a box
+map evaluate a function once per vertex instead of ``2**M`` times per cell.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["Grid", "GridTooLargeError", "DEFAULT_MEMORY_LIMIT"]
+
+#: Bytes a grid may need before :meth:`Grid.check_memory` refuses it. ``RL_ROA_MEMORY_LIMIT``
+#: (bytes) overrides it.
+DEFAULT_MEMORY_LIMIT = int(os.environ.get("RL_ROA_MEMORY_LIMIT", 8 * 2**30))
+
+
+class GridTooLargeError(MemoryError, ValueError):
+    """A grid whose estimated working memory exceeds the configured limit."""
+
+
+def _as_vector(name: str, value, ndim: int | None = None) -> np.ndarray:
+    arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    if ndim is not None and arr.shape != (ndim,):
+        raise ValueError(f"{name} must have {ndim} entries, got shape {np.shape(value)}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {arr}")
+    return arr
+
+
+@dataclass(frozen=True)
+class Grid:
+    """A uniform cubical grid of the box ``[lower, upper]``.
+
+    Parameters
+    ----------
+    lower, upper : array_like, shape (M,)
+        Bounds of the state box X; ``lower < upper`` in every dimension.
+    shape : int or sequence of int, shape (M,)
+        Cells per dimension, each a power of two (CMGDB's ``subdiv`` convention).
+    periodic : sequence of bool, shape (M,), optional
+        Dimensions that wrap around (angles). Default: none.
+
+    Examples
+    --------
+    >>> g = Grid([-1, -1], [1, 1], (4, 4))
+    >>> int(g.point_to_cell([[0.1, 0.1]])[0])
+    10
+    >>> g.n_cells
+    16
+    """
+
+    lower: np.ndarray
+    upper: np.ndarray
+    shape: tuple[int, ...]
+    periodic: np.ndarray = field(default=None)  # type: ignore[assignment]
+
+    def __init__(self, lower, upper, shape, periodic=None) -> None:
+        lower = _as_vector("lower", lower)
+        upper = _as_vector("upper", upper, lower.size)
+        if np.ndim(shape) == 0:
+            shape = (int(shape),) * lower.size
+        shape_arr = np.asarray(shape)
+        if shape_arr.shape != (lower.size,) or not np.issubdtype(shape_arr.dtype, np.integer):
+            raise ValueError(f"shape must be {lower.size} integers, got {shape!r}")
+        if np.any(shape_arr < 1) or np.any(shape_arr & (shape_arr - 1)):
+            raise ValueError(f"shape entries must be powers of two, got {tuple(shape_arr)}")
+        if np.any(lower >= upper):
+            raise ValueError(f"need lower < upper in every dimension, got {lower} and {upper}")
+        if periodic is None:
+            periodic = np.zeros(lower.size, dtype=bool)
+        periodic = np.asarray(periodic, dtype=bool).reshape(-1)
+        if periodic.shape != (lower.size,):
+            raise ValueError(f"periodic must have {lower.size} entries, got {periodic.shape}")
+        for name, value in (("lower", lower), ("upper", upper), ("periodic", periodic)):
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+        object.__setattr__(self, "shape", tuple(int(n) for n in shape_arr))
+
+    # ------------------------------------------------------------------ constructors
+    @classmethod
+    def from_subdiv(cls, lower, upper, subdiv: int, periodic=None) -> Grid:
+        """Grid of ``2**subdiv`` cells, bisecting the dimensions round-robin like CMGDB."""
+        ndim = np.asarray(lower).size
+        if subdiv < 0:
+            raise ValueError(f"subdiv must be >= 0, got {subdiv}")
+        shape = [2 ** (subdiv // ndim + (1 if d < subdiv % ndim else 0)) for d in range(ndim)]
+        return cls(lower, upper, shape, periodic)
+
+    # ------------------------------------------------------------------ basic geometry
+    @property
+    def ndim(self) -> int:
+        """Dimension M of the state space."""
+        return len(self.shape)
+
+    @property
+    def n_cells(self) -> int:
+        """Number of cells."""
+        return int(np.prod(self.shape))
+
+    @property
+    def width(self) -> np.ndarray:
+        """Cell side lengths, shape (M,)."""
+        return (self.upper - self.lower) / np.asarray(self.shape)
+
+    @property
+    def period(self) -> np.ndarray:
+        """Length of each dimension (the period of a periodic one), shape (M,)."""
+        return self.upper - self.lower
+
+    @property
+    def volume(self) -> float:
+        """Volume of X."""
+        return float(np.prod(self.period))
+
+    @property
+    def cell_volume(self) -> float:
+        """Volume of one cell."""
+        return float(np.prod(self.width))
+
+    @property
+    def strides(self) -> np.ndarray:
+        """C-order strides of the flat cell index, shape (M,)."""
+        return np.cumprod((self.shape[1:] + (1,))[::-1])[::-1].astype(np.int64)
+
+    @property
+    def vertex_shape(self) -> tuple[int, ...]:
+        """Vertices per dimension: ``n + 1``, or ``n`` along a periodic dimension."""
+        return tuple(n if p else n + 1 for n, p in zip(self.shape, self.periodic, strict=True))
+
+    @property
+    def n_vertices(self) -> int:
+        """Number of distinct grid vertices."""
+        return int(np.prod(self.vertex_shape))
+
+    def _check_points(self, points) -> np.ndarray:
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != self.ndim:
+            raise ValueError(f"points must have shape (N, {self.ndim}), got {pts.shape}")
+        return pts
+
+    def wrap(self, points) -> np.ndarray:
+        """Map periodic coordinates into ``[lower, upper)``; others unchanged."""
+        pts = np.array(self._check_points(points), copy=True)
+        p = self.periodic
+        pts[:, p] = self.lower[p] + np.mod(pts[:, p] - self.lower[p], self.period[p])
+        return pts
+
+    def wrap_difference(self, delta) -> np.ndarray:
+        """Shortest signed difference along periodic dimensions, in ``[-period/2, period/2)``."""
+        d = np.array(delta, dtype=np.float64, copy=True)
+        p = self.periodic
+        half = self.period[p] / 2
+        d[..., p] = np.mod(d[..., p] + half, self.period[p]) - half
+        return d
+
+    def contains(self, points) -> np.ndarray:
+        """Whether each point lies in X (periodic dimensions always do), shape (N,)."""
+        pts = self._check_points(points)
+        inside = (pts >= self.lower) & (pts <= self.upper)
+        inside[:, self.periodic] = True
+        return np.all(inside, axis=1) & np.all(np.isfinite(pts), axis=1)
+
+    # ------------------------------------------------------------------ indexing
+    def multi_to_flat(self, multi) -> np.ndarray:
+        """Flat indices of multi-indices, shape (N, M) -> (N,)."""
+        return np.asarray(multi, dtype=np.int64) @ self.strides
+
+    def flat_to_multi(self, cells) -> np.ndarray:
+        """Multi-indices of flat indices, shape (N,) -> (N, M)."""
+        cells = np.asarray(cells, dtype=np.int64).reshape(-1)
+        return np.stack(np.unravel_index(cells, self.shape), axis=1).astype(np.int64)
+
+    def point_to_cell(self, points) -> np.ndarray:
+        """Flat index of the cell holding each point; -1 for points outside X.
+
+        A point on the shared face of two cells goes to the upper one, except on the upper
+        face of X, which belongs to the last cell.
+        """
+        pts = self._check_points(points)
+        t = np.floor((pts - self.lower) / self.width)
+        n = np.asarray(self.shape)
+        t = np.where(self.periodic, np.mod(t, n), t)
+        on_top = ~self.periodic & (pts == self.upper)
+        t = np.where(on_top, n - 1, t)
+        ok = np.all((t >= 0) & (t < n), axis=1) & np.all(np.isfinite(pts), axis=1)
+        flat = np.full(len(pts), -1, dtype=np.int64)
+        flat[ok] = t[ok].astype(np.int64) @ self.strides
+        return flat
+
+    def cell_box(self, cells) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper corners of cells, each shape (N, M)."""
+        lo = self.lower + self.flat_to_multi(cells) * self.width
+        return lo, lo + self.width
+
+    def cell_centers(self, cells=None) -> np.ndarray:
+        """Centres of the given cells (default: all, in flat order), shape (N, M)."""
+        if cells is None:
+            cells = np.arange(self.n_cells)
+        return self.lower + (self.flat_to_multi(cells) + 0.5) * self.width
+
+    def vertices(self) -> np.ndarray:
+        """Coordinates of all distinct grid vertices in C order, shape (n_vertices, M)."""
+        axes = [self.lower[d] + np.arange(k) * self.width[d] for d, k in enumerate(self.vertex_shape)]
+        mesh = np.meshgrid(*axes, indexing="ij")
+        return np.stack([m.reshape(-1) for m in mesh], axis=1)
+
+    def cell_vertices(self, cells) -> np.ndarray:
+        """Flat vertex indices of each cell's ``2**M`` corners, shape (N, 2**M).
+
+        Corner ``k`` has offset bit ``d`` of ``k`` along dimension ``M-1-d`` (C order).
+        """
+        multi = self.flat_to_multi(cells)
+        vshape = np.asarray(self.vertex_shape)
+        vstrides = np.cumprod(np.r_[vshape[1:], 1][::-1])[::-1].astype(np.int64)
+        corners = ((np.arange(2**self.ndim)[:, None] >> np.arange(self.ndim)[::-1]) & 1).astype(
+            np.int64
+        )
+        idx = multi[:, None, :] + corners[None, :, :]
+        idx = np.where(self.periodic, np.mod(idx, vshape), idx)
+        return idx @ vstrides
+
+    # ------------------------------------------------------------------ boxes -> cells
+    def box_index_ranges(self, lo, hi) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per box and dimension, the first covered cell index, the count, and escape flags.
+
+        A closed box covers every cell it meets, touching included (CMGDB's rule). Along a
+        periodic dimension the index range is lifted (not yet wrapped) and capped at one full
+        turn. Along the others the box is clipped to X; ``escapes`` marks boxes that reach
+        outside X (or are not finite).
+
+        Returns
+        -------
+        first : ndarray of int64, shape (N, M)
+        count : ndarray of int64, shape (N, M)
+            Zero where the clipped box is empty.
+        escapes : ndarray of bool, shape (N,)
+        """
+        lo = np.asarray(lo, dtype=np.float64)
+        hi = np.asarray(hi, dtype=np.float64)
+        finite = np.all(np.isfinite(lo) & np.isfinite(hi), axis=1)
+        lo = np.where(finite[:, None], lo, self.lower)
+        hi = np.where(finite[:, None], hi, self.lower)
+        n = np.asarray(self.shape, dtype=np.int64)
+        t_lo = (lo - self.lower) / self.width
+        t_hi = (hi - self.lower) / self.width
+        first = (np.ceil(t_lo) - 1).astype(np.int64)
+        # A box that starts strictly inside a cell starts in that cell.
+        first = np.where(np.ceil(t_lo) == t_lo, first, np.floor(t_lo).astype(np.int64))
+        last = np.floor(t_hi).astype(np.int64)
+        per = self.periodic
+        out = (~per) & ((lo < self.lower) | (hi > self.upper))
+        escapes = np.any(out, axis=1) | ~finite
+        first_c = np.where(per, first, np.clip(first, 0, n - 1))
+        last_c = np.where(per, last, np.clip(last, 0, n - 1))
+        count = last_c - first_c + 1
+        empty = (~per) & ((hi < self.lower) | (lo > self.upper))
+        count = np.where(empty | (count < 0), 0, count)
+        count = np.where(per, np.minimum(count, n), count)
+        first_c = np.where(per & (count == n), 0, first_c)
+        count[~finite] = 0
+        return first_c, count, escapes
+
+    def boxes_to_cells(self, lo, hi, *, max_pairs: int = 2**24):
+        """All (box, cell) pairs with the cell meeting the box; the escape flags of the boxes.
+
+        Parameters
+        ----------
+        lo, hi : ndarray, shape (N, M)
+            Box corners in lifted coordinates (periodic dimensions need not be wrapped).
+        max_pairs : int
+            Refuse (``GridTooLargeError``) to produce more pairs than this in one call.
+
+        Returns
+        -------
+        rows : ndarray of int64, shape (P,)
+            Index of the box of each pair.
+        cells : ndarray of int64, shape (P,)
+            Flat index of the covered cell.
+        escapes : ndarray of bool, shape (N,)
+        """
+        first, count, escapes = self.box_index_ranges(lo, hi)
+        per_box = np.prod(count, axis=1)
+        total = int(per_box.sum())
+        if total > max_pairs:
+            raise GridTooLargeError(
+                f"{total:,} box-cell pairs (~{total * 16 / 2**30:.1f} GiB) exceed max_pairs="
+                f"{max_pairs:,}: process fewer boxes at a time"
+            )
+        rows = np.repeat(np.arange(len(per_box), dtype=np.int64), per_box)
+        start = np.cumsum(per_box) - per_box
+        local = np.arange(total, dtype=np.int64) - start[rows]
+        n = np.asarray(self.shape, dtype=np.int64)
+        cells = np.zeros(total, dtype=np.int64)
+        c = count[rows]
+        # Mixed-radix decomposition of the running offset, last dimension fastest.
+        for d in range(self.ndim - 1, -1, -1):
+            off = local % c[:, d]
+            local //= c[:, d]
+            idx = first[rows, d] + off
+            if self.periodic[d]:
+                idx %= n[d]
+            cells += idx * self.strides[d]
+        return rows, cells, escapes
+
+    # ------------------------------------------------------------------ memory
+    def memory_estimate(self, edges_per_cell: float | None = None) -> int:
+        """Bytes the analysis of this grid needs at its peak, roughly.
+
+        Counts the images at vertices and centres, the per-cell image boxes, the edge list
+        (``edges_per_cell`` int64 pairs plus the CSR copy; default ``3**M``, an image box of
+        about a cell's size) and the per-cell labels.
+        """
+        m = self.ndim
+        if edges_per_cell is None:
+            edges_per_cell = 3.0**m
+        per_cell = 2 * m * 8 + 2 * m * 8 + edges_per_cell * (16 + 12) + 6 * 8
+        return int(self.n_vertices * m * 8 + self.n_cells * per_cell)
+
+    def check_memory(self, limit: int | None = None, edges_per_cell: float | None = None) -> None:
+        """Raise :class:`GridTooLargeError`, stating the estimate, if the grid will not fit."""
+        limit = DEFAULT_MEMORY_LIMIT if limit is None else int(limit)
+        need = self.memory_estimate(edges_per_cell)
+        if need > limit:
+            raise GridTooLargeError(
+                f"grid {self.shape} ({self.n_cells:,} cells) needs about {need / 2**30:.2f} GiB, "
+                f"over the limit of {limit / 2**30:.2f} GiB (memory_limit / RL_ROA_MEMORY_LIMIT)"
+            )
+
+    def to_dict(self) -> dict:
+        """JSON-ready description."""
+        return {
+            "lower": self.lower.tolist(),
+            "upper": self.upper.tolist(),
+            "shape": list(self.shape),
+            "periodic": self.periodic.tolist(),
+        }
+
+    def __repr__(self) -> str:
+        return (
+            f"Grid(lower={self.lower.tolist()}, upper={self.upper.tolist()}, "
+            f"shape={self.shape}, periodic={self.periodic.tolist()})"
+        )
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Grid):
+            return NotImplemented
+        return (
+            self.shape == other.shape
+            and np.array_equal(self.lower, other.lower)
+            and np.array_equal(self.upper, other.upper)
+            and np.array_equal(self.periodic, other.periodic)
+        )
+
+    def __hash__(self) -> int:
+        return hash((self.shape, self.lower.tobytes(), self.upper.tobytes(), self.periodic.tobytes()))
