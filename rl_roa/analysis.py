@@ -1,0 +1,262 @@
+"""``analyze``: from a closed-loop map and a grid to the Morse graph and regions of attraction."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import networkx as nx
+import numpy as np
+
+from rl_roa.grid import Grid
+from rl_roa.maps import BoxImages, BoxMap, GPMap, TrueMap
+from rl_roa.morse import CellGraph, MorseDecomposition, cell_graph, morse_decomposition
+from rl_roa.roa import false_positive, roa_labels, roa_ratio
+
+__all__ = ["analyze", "AnalysisResult"]
+
+
+@dataclass
+class AnalysisResult:
+    """Morse graph and regions of attraction of one map on one grid.
+
+    Attributes
+    ----------
+    grid : Grid
+    morse_graph : networkx.DiGraph
+        Nodes are Morse sets (ids 0..G-1, topologically ordered) with attributes ``cells``,
+        ``size``, ``attractor``, ``reaches_sink``, ``lower``, ``upper``.
+    labels : ndarray of int64, shape (n_cells,)
+        Morse node of the attractor whose RoA holds each cell; −1 undecided.
+    rule, escape : str
+        The labelling options used.
+    seconds : dict
+        Wall time per stage.
+    evaluations : int
+        Points at which the map's function was evaluated.
+    n_edges : int
+        Edges of the cell graph.
+    """
+
+    grid: Grid
+    morse_graph: nx.DiGraph
+    labels: np.ndarray
+    rule: str
+    escape: str
+    seconds: dict[str, float]
+    evaluations: int
+    n_edges: int
+    images: BoxImages | None = field(default=None, repr=False)
+    cells: CellGraph | None = field(default=None, repr=False)
+    decomposition: MorseDecomposition | None = field(default=None, repr=False)
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def attractors(self) -> list[int]:
+        """Morse nodes that are attractors."""
+        return [n for n, a in self.morse_graph.nodes(data="attractor") if a]
+
+    @property
+    def n_morse(self) -> int:
+        """Number of Morse sets."""
+        return self.morse_graph.number_of_nodes()
+
+    def coverage(self, node: int) -> float:
+        """vol(RoA(node)) / vol(X)."""
+        if node not in self.morse_graph:
+            raise ValueError(f"no Morse node {node}; nodes are {list(self.morse_graph)}")
+        return float(np.count_nonzero(self.labels == node) / self.grid.n_cells)
+
+    def undecided(self) -> float:
+        """Share of X in no region of attraction."""
+        return float(np.count_nonzero(self.labels < 0) / self.grid.n_cells)
+
+    def node_containing(self, point) -> int | None:
+        """The Morse node whose cells hold ``point``, or None."""
+        cell = int(self.grid.point_to_cell(np.atleast_2d(point))[0])
+        for n, cells in self.morse_graph.nodes(data="cells"):
+            i = np.searchsorted(cells, cell)
+            if i < len(cells) and cells[i] == cell:
+                return int(n)
+        return None
+
+    def attractor_of(self, point) -> int | None:
+        """The attractor whose RoA (or set) holds ``point``, or None if undecided there."""
+        cell = int(self.grid.point_to_cell(np.atleast_2d(point))[0])
+        if cell < 0:
+            return None
+        label = int(self.labels[cell])
+        return label if label >= 0 else None
+
+    def morse_set_cells(self, node: int) -> np.ndarray:
+        """Flat cell indices of a Morse set."""
+        return self.morse_graph.nodes[node]["cells"]
+
+    def compare(self, node: int, true_fraction: np.ndarray) -> dict[str, float]:
+        """``roa_ratio`` and ``false_positive`` of RoA(node) against a ground truth."""
+        est = self.labels == node
+        return {
+            "roa_ratio": roa_ratio(est, true_fraction),
+            "false_positive": false_positive(est, true_fraction),
+        }
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready summary (no per-cell arrays)."""
+        nodes = [
+            {
+                "id": int(n),
+                "size": int(d["size"]),
+                "attractor": bool(d["attractor"]),
+                "reaches_sink": bool(d["reaches_sink"]),
+                "lower": d["lower"],
+                "upper": d["upper"],
+                "coverage": self.coverage(n) if d["attractor"] else 0.0,
+            }
+            for n, d in self.morse_graph.nodes(data=True)
+        ]
+        return {
+            "grid": self.grid.to_dict(),
+            "rule": self.rule,
+            "escape": self.escape,
+            "morse_nodes": nodes,
+            "morse_edges": [[int(a), int(b)] for a, b in self.morse_graph.edges],
+            "attractors": self.attractors,
+            "undecided": self.undecided(),
+            "evaluations": int(self.evaluations),
+            "cell_edges": int(self.n_edges),
+            "seconds": {k: round(v, 6) for k, v in self.seconds.items()},
+            "metadata": self.metadata,
+        }
+
+    def to_json(self, path=None, *, labels: bool = True) -> str:
+        """The summary (and the labels, run-length free as a list) as JSON; written if ``path``."""
+        data = self.summary()
+        if labels:
+            data["labels"] = self.labels.tolist()
+            data["morse_cells"] = {
+                str(n): c.tolist() for n, c in self.morse_graph.nodes(data="cells")
+            }
+        text = json.dumps(data, default=_json_default)
+        if path is not None:
+            with open(path, "w", encoding="utf-8") as fh:
+                fh.write(text)
+        return text
+
+    def plot(self, path=None, **kwargs):
+        """Draw the RoA map (see :func:`rl_roa.report.plot_roa`); saved if ``path``."""
+        from rl_roa.report import plot_roa
+
+        return plot_roa(self, path, **kwargs)
+
+
+def _json_default(obj):
+    if isinstance(obj, np.integer | np.floating | np.bool_):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def as_box_map(step, padding: float = 0.0, confidence: float = 0.95) -> BoxMap:
+    """A box map from a box map, a fitted surrogate (→ :class:`GPMap`) or a callable."""
+    if isinstance(step, BoxMap):
+        return step
+    if hasattr(step, "predict"):
+        return GPMap(step, confidence=confidence, padding=padding)
+    if callable(step):
+        return TrueMap(step, padding=padding)
+    raise TypeError(
+        "step must be a closed-loop map (N, M) -> (N, M), a fitted surrogate with predict(), "
+        f"or a box map with cell_images(); got {type(step).__name__}"
+    )
+
+
+def analyze(
+    step,
+    grid: Grid,
+    *,
+    padding: float = 0.0,
+    confidence: float = 0.95,
+    rule: str = "downset",
+    escape: str = "conservative",
+    memory_limit: int | None = None,
+    show_progress: bool = False,
+    keep: bool = True,
+) -> AnalysisResult:
+    """Morse graph and regions of attraction of a closed-loop map on a grid.
+
+    Parameters
+    ----------
+    step : callable, surrogate or box map
+        A batched time-τ map ``(N, M) -> (N, M)`` (wrapped in :class:`TrueMap`), a fitted
+        surrogate with ``predict`` (wrapped in :class:`GPMap`), or any object with
+        ``cell_images(grid)``.
+    grid : Grid
+    padding : float, default 0.0
+        Image padding in cell widths (ignored when ``step`` is already a box map).
+    confidence : float, default 0.95
+        Confidence of the GP map when ``step`` is a surrogate.
+    rule : {"downset", "strict"}
+        RoA labelling rule (DESIGN §1.6).
+    escape : {"conservative", "ignore"}
+        ``"conservative"``: images reaching outside X go to the sink and exclude their cell
+        from every RoA. ``"ignore"``: the outside part is dropped (CMGDB's behaviour).
+    memory_limit : int, optional
+        Bytes; refuse grids whose estimate exceeds it (default
+        :data:`rl_roa.grid.DEFAULT_MEMORY_LIMIT`).
+    show_progress : bool
+        tqdm bars on the long stages.
+    keep : bool, default True
+        Keep the image boxes, cell graph and decomposition on the result (for plots and
+        refinement); False frees them.
+
+    Returns
+    -------
+    AnalysisResult
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> grid = Grid([-2, -2], [2, 2], (32, 32))
+    >>> res = analyze(lambda x: 0.5 * x, grid)
+    >>> len(res.attractors), res.coverage(res.attractors[0])
+    (1, 1.0)
+    """
+    if not isinstance(grid, Grid):
+        raise TypeError(f"grid must be an rl_roa.Grid, got {type(grid).__name__}")
+    grid.check_memory(memory_limit)
+    box_map = as_box_map(step, padding=padding, confidence=confidence)
+    seconds: dict[str, float] = {}
+
+    t = time.perf_counter()
+    images = box_map.cell_images(grid, show_progress=show_progress)
+    seconds["map"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    cells = cell_graph(grid, images, escape=escape)
+    seconds["graph"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    dec = morse_decomposition(cells, grid)
+    seconds["morse"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    labels = roa_labels(dec, rule=rule, escape=escape)
+    seconds["roa"] = time.perf_counter() - t
+
+    return AnalysisResult(
+        grid=grid,
+        morse_graph=dec.graph,
+        labels=labels,
+        rule=rule,
+        escape=escape,
+        seconds=seconds,
+        evaluations=images.evaluations,
+        n_edges=cells.n_edges,
+        images=images if keep else None,
+        cells=cells if keep else None,
+        decomposition=dec if keep else None,
+        metadata={"map": type(box_map).__name__},
+    )
