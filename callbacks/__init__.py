@@ -1,0 +1,31 @@
+"""SB3 integration of rl-roa: a transition recorder and the RoA training callback.
+
+Classes
+-------
+TransitionRecorder
+    ``gymnasium.Wrapper`` recording true state transitions into a bounded ring buffer.
+RoACallback
+    ``stable_baselines3`` callback logging the regions of attraction of the current policy.
+ClosedLoopMap, PolicyFunction
+    The current policy closed with an env's batched dynamics, as a time-``tau`` map.
+"""
+
+from rl_roa.callbacks.closed_loop import (
+    ClosedLoopMap,
+    PolicyFunction,
+    resolve_system,
+    system_grid,
+)
+from rl_roa.callbacks.recorder import TransitionRecorder, transitions_to_trajectories
+from rl_roa.callbacks.roa_callback import RoAAnalysisWarning, RoACallback
+
+__all__ = [
+    "ClosedLoopMap",
+    "PolicyFunction",
+    "RoAAnalysisWarning",
+    "RoACallback",
+    "TransitionRecorder",
+    "resolve_system",
+    "system_grid",
+    "transitions_to_trajectories",
+]

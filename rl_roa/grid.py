@@ -206,7 +206,9 @@ class Grid:
 
     def vertices(self) -> np.ndarray:
         """Coordinates of all distinct grid vertices in C order, shape (n_vertices, M)."""
-        axes = [self.lower[d] + np.arange(k) * self.width[d] for d, k in enumerate(self.vertex_shape)]
+        axes = [
+            self.lower[d] + np.arange(k) * self.width[d] for d, k in enumerate(self.vertex_shape)
+        ]
         mesh = np.meshgrid(*axes, indexing="ij")
         return np.stack([m.reshape(-1) for m in mesh], axis=1)
 
@@ -358,4 +360,6 @@ class Grid:
         )
 
     def __hash__(self) -> int:
-        return hash((self.shape, self.lower.tobytes(), self.upper.tobytes(), self.periodic.tobytes()))
+        return hash(
+            (self.shape, self.lower.tobytes(), self.upper.tobytes(), self.periodic.tobytes())
+        )

@@ -121,8 +121,12 @@ class TrueMap:
 
     def cell_images(self, grid: Grid, *, show_progress: bool = False) -> BoxImages:
         """Bounding box of φτ at the corners and centre of every cell, padded."""
-        vert = _evaluate(self.step, grid.vertices(), self.chunk_size, "map: vertices", show_progress)
-        cent = _evaluate(self.step, grid.cell_centers(), self.chunk_size, "map: centres", show_progress)
+        vert = _evaluate(
+            self.step, grid.vertices(), self.chunk_size, "map: vertices", show_progress
+        )
+        cent = _evaluate(
+            self.step, grid.cell_centers(), self.chunk_size, "map: centres", show_progress
+        )
         n_eval = len(vert) + len(cent)
         self.evaluations += n_eval
         lo, hi, invalid = _corner_boxes(grid, vert, cent, np.arange(grid.n_cells))
@@ -134,7 +138,7 @@ class TrueMap:
 
 
 def confidence_z(confidence: float, ndim: int) -> float:
-    """z such that an M-dimensional box of ±z σ holds the truth with ``confidence``.
+    """Z such that an M-dimensional box of ±z σ holds the truth with ``confidence``.
 
     With independent outputs, α = 1 − (1 − δ)^{1/M} per dimension and z = Φ⁻¹(1 − α/2)
     (DESIGN §1.4), where ``confidence`` = 1 − δ.
@@ -182,12 +186,15 @@ class GPMap:
 
     def cell_images(self, grid: Grid, *, show_progress: bool = False) -> BoxImages:
         """R(ξ) and B(ξ) for every cell: two boxes per cell."""
-        vert = _evaluate(self._mean, grid.vertices(), self.chunk_size, "GP: vertices", show_progress)
+        vert = _evaluate(
+            self._mean, grid.vertices(), self.chunk_size, "GP: vertices", show_progress
+        )
         centers = grid.cell_centers()
         mu = np.empty_like(centers)
         sigma = np.empty_like(centers)
-        for s in progress(range(0, len(centers), self.chunk_size), desc="GP: centres",
-                          disable=not show_progress):
+        for s in progress(
+            range(0, len(centers), self.chunk_size), desc="GP: centres", disable=not show_progress
+        ):
             m, sd = self.surrogate.predict(centers[s : s + self.chunk_size])
             mu[s : s + self.chunk_size] = m
             sigma[s : s + self.chunk_size] = sd

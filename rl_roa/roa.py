@@ -101,6 +101,6 @@ def roa_ratio(estimated: np.ndarray, true_fraction: np.ndarray) -> float:
 
 
 def false_positive(estimated: np.ndarray, true_fraction: np.ndarray) -> float:
-    """vol(estimated RoA \\ true RoA) / vol(X)."""
+    """vol(estimated RoA minus true RoA) / vol(X)."""
     est, frac = _check_pair(estimated, true_fraction)
     return float((1.0 - frac[est]).sum() / len(frac))

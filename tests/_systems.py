@@ -97,7 +97,7 @@ def pendulum_grid(subdiv: int) -> Grid:
 # ---------------------------------------------------------------------- cmgdb adapter
 
 
-def corner_centre_rects(step, grid: Grid, padding: float):
+def corner_centre_rects(step, grid: Grid, padding: float, *, snap: bool = False):
     """A cmgdb batch rect function computing our ``TrueMap`` box from the rectangles.
 
     For each rectangle ``[lo…, hi…]`` it evaluates ``step`` at the ``2**M`` corners and the
@@ -105,27 +105,40 @@ def corner_centre_rects(step, grid: Grid, padding: float):
     centre image, takes the bounding box and pads it by ``padding`` cell widths: the same box
     as :class:`rl_roa.TrueMap`, but paid for cmgdb's way (``2**M + 1`` evaluations a cell,
     no sharing of vertices between cells).
+
+    cmgdb's rectangle coordinates can differ from our grid's vertices in the last bits (the
+    pendulum's bounds are multiples of π). ``snap=True`` replaces each rectangle by the grid
+    cell holding its centre and evaluates ``step`` at that cell's vertices and centre as
+    :class:`rl_roa.Grid` computes them (``Grid.vertices``, ``Grid.cell_vertices``,
+    ``Grid.cell_centers``), so that the boxes are bit-identical to ``TrueMap``'s.
     """
     m = grid.ndim
     pad = padding * grid.width
     per = grid.periodic
     period = grid.period
     corner_bits = (np.arange(2**m)[:, None] >> np.arange(m)) & 1  # (2^M, M)
+    vertices = grid.vertices() if snap else None
 
     def rect_map(rects) -> np.ndarray:
         rects = np.asarray(rects, dtype=np.float64)
         lo, hi = rects[:, :m], rects[:, m:]
         n = len(rects)
-        corners = np.where(corner_bits[:, None, :] == 1, hi[None], lo[None])  # (2^M, n, M)
-        pts = np.concatenate([corners.reshape(-1, m), 0.5 * (lo + hi)])
-        img = step(pts)
-        centre = img[-n:]
-        cimg = img[:-n].reshape(2**m, n, m)
-        diff = cimg - centre[None]
+        if snap:
+            cells = grid.point_to_cell(0.5 * (lo + hi))
+            corners = vertices[grid.cell_vertices(cells)].transpose(1, 0, 2)
+            centre = grid.cell_centers(cells)
+        else:
+            corners = np.where(corner_bits[:, None, :] == 1, hi[None], lo[None])  # (2^M, n, M)
+            centre = 0.5 * (lo + hi)
+        pts = np.concatenate([corners.reshape(-1, m), centre])
+        img = np.asarray(step(pts), dtype=np.float64)
+        c_img = img[-n:]
+        v_img = img[:-n].reshape(2**m, n, m)
+        diff = v_img - c_img[None]
         diff[..., per] = np.mod(diff[..., per] + period[per] / 2, period[per]) - period[per] / 2
-        cimg = centre[None] + diff
-        blo = np.minimum(cimg.min(axis=0), centre) - pad
-        bhi = np.maximum(cimg.max(axis=0), centre) + pad
+        v_img = c_img[None] + diff
+        blo = np.minimum(v_img.min(axis=0), c_img) - pad
+        bhi = np.maximum(v_img.max(axis=0), c_img) + pad
         return np.hstack([blo, bhi])
 
     return rect_map

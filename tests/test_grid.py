@@ -22,8 +22,11 @@ def grids(draw, max_dim=3):
 
 @given(grids(), st.data())
 def test_point_cell_round_trip(grid, data):
-    u = np.array(data.draw(st.lists(st.floats(0, 1, exclude_max=True), min_size=grid.ndim,
-                                    max_size=grid.ndim)))
+    u = np.array(
+        data.draw(
+            st.lists(st.floats(0, 1, exclude_max=True), min_size=grid.ndim, max_size=grid.ndim)
+        )
+    )
     point = grid.lower + u * (grid.upper - grid.lower)
     cell = grid.point_to_cell(point[None])[0]
     assert 0 <= cell < grid.n_cells
@@ -71,10 +74,10 @@ def _brute_force_cover(grid, lo, hi, eps=0.0):
 @settings(max_examples=60, deadline=None)
 @given(grids(max_dim=2), st.data())
 def test_box_to_cells_is_exactly_the_cells_the_box_meets(grid, data):
-    lo_u = np.array(data.draw(st.lists(st.floats(-0.5, 1.5), min_size=grid.ndim,
-                                       max_size=grid.ndim)))
-    ext = np.array(data.draw(st.lists(st.floats(0, 0.7), min_size=grid.ndim,
-                                      max_size=grid.ndim)))
+    lo_u = np.array(
+        data.draw(st.lists(st.floats(-0.5, 1.5), min_size=grid.ndim, max_size=grid.ndim))
+    )
+    ext = np.array(data.draw(st.lists(st.floats(0, 0.7), min_size=grid.ndim, max_size=grid.ndim)))
     # Snap some corners onto grid faces to exercise the touching rule.
     if data.draw(st.booleans()):
         lo_u = np.round(lo_u * np.asarray(grid.shape)) / np.asarray(grid.shape)
@@ -109,8 +112,12 @@ def test_cell_vertices_are_the_corners():
     for cell in [0, 7, 13, 31]:
         lo, hi = grid.cell_box([cell])
         corners = verts[grid.cell_vertices([cell])[0]]
-        expected = np.array([[lo[0, 0] + i * 0.25, lo[0, 1] + j * 0.25]
-                             for i, j in itertools.product((0, 1), (0, 1))])
+        expected = np.array(
+            [
+                [lo[0, 0] + i * 0.25, lo[0, 1] + j * 0.25]
+                for i, j in itertools.product((0, 1), (0, 1))
+            ]
+        )
         expected[:, 1] = np.mod(expected[:, 1], 2.0)  # periodic vertex wraps
         assert np.allclose(corners, expected)
 

@@ -1,0 +1,677 @@
+"""``RoACallback``: the regions of attraction of the current SB3 policy, while it trains.
+
+Classes
+-------
+RoACallback
+    Every ``eval_freq`` calls, fits the GPMG surrogate of the current deterministic policy's
+    closed loop, computes its Morse graph and regions of attraction, and logs ``roa/*``
+    metrics, a RoA figure, a history file and, at the end of training, a report.
+RoAAnalysisWarning
+    Issued when an analysis fails and training goes on.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import Figure, HParam
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from rl_roa.analysis import AnalysisResult, analyze
+from rl_roa.data import Pairs, rollout_pairs, sample_states, segment_trajectories
+from rl_roa.grid import Grid
+from rl_roa.maps import GPMap
+from rl_roa.callbacks.closed_loop import (
+    ClosedLoopMap,
+    PolicyFunction,
+    resolve_system,
+    system_grid,
+)
+from rl_roa.callbacks.recorder import TransitionRecorder, transitions_to_trajectories
+
+__all__ = ["RoACallback", "RoAAnalysisWarning", "SOURCES", "HISTORY_KEYS"]
+
+SOURCES = ("probe", "recorded", "both")
+#: Scalars kept per evaluation (in ``evaluations.npz`` and the report), NaN when unknown.
+HISTORY_KEYS = (
+    "timesteps",
+    "coverage",
+    "morse_nodes",
+    "attractors",
+    "confidence",
+    "propagations",
+    "gp_rmse",
+    "seconds",
+    "roa_ratio",
+    "false_positive",
+    "failures",
+    "pairs",
+    "recorded_pairs",
+    "recorded_envs",
+)
+_FIG_EXCLUDE = ("stdout", "log", "json", "csv")
+
+
+class RoAAnalysisWarning(UserWarning):
+    """An RoA analysis failed during training; it was logged and counted in ``roa/failures``."""
+
+
+def _as_true_fraction(value) -> np.ndarray:
+    frac = getattr(value, "true_fraction", value)
+    return np.asarray(frac, dtype=np.float64).reshape(-1)
+
+
+class RoACallback(BaseCallback):
+    """Certified regions of attraction of the current policy, logged during training.
+
+    At every evaluation the current policy is taken *deterministically* and closed with the
+    env's batched dynamics into the time-``tau`` map ``phi_tau`` (DESIGN §1). GPMG then fits a
+    GP surrogate to pairs ``(x, phi_tau(x))``, builds the pointwise-confidence map on
+    ``grid``, and computes the Morse graph and the regions of attraction. Logged through the
+    SB3 logger (TensorBoard, CSV, stdout, ...), at ``num_timesteps``:
+
+    ``roa/coverage``
+        vol(RoA of the goal attractor) / vol(X); 0 when no attractor holds the goal
+        (:func:`rl_roa.refine.goal_attractor`).
+    ``roa/morse_nodes``, ``roa/attractors``
+        Sizes of the Morse graph.
+    ``roa/confidence``
+        The stated pointwise confidence ``1 - delta`` of the map.
+    ``roa/propagations``
+        Integrator steps of one state spent by this evaluation (probes, hold-out, rounds).
+    ``roa/gp_rmse``
+        RMSE of the GP on held-out probe pairs (wrapped difference).
+    ``roa/seconds``
+        Wall time of the evaluation.
+    ``roa/roa_ratio``, ``roa/false_positive``
+        Against ``ground_truth``, when given (DESIGN §2).
+    ``roa/failures``
+        Analyses that raised so far.
+    ``roa/map``
+        The RoA figure, every ``figure_every`` evaluations (TensorBoard only).
+
+    Parameters
+    ----------
+    eval_freq : int, default 5000
+        Evaluate every ``eval_freq`` calls of the callback, like ``EvalCallback``. **A call is
+        one step of the vectorised env, i.e. ``n_envs`` timesteps**: with 4 envs,
+        ``eval_freq=5000`` evaluates every 20,000 timesteps (a warning says so when
+        ``n_envs > 1``). ``eval_freq <= 0`` disables the periodic evaluations.
+    eval_every_timesteps : int, optional
+        Evaluate whenever ``num_timesteps`` has advanced this much since the last
+        evaluation, whatever ``n_envs`` is; overrides ``eval_freq``.
+    system : object, optional
+        Batched dynamics (``step_batch``, ``obs_from_state``, ``state_space``, ...; see
+        :func:`rl_roa.callbacks.resolve_system`). Default: found from ``env``.
+    env : gymnasium.Env or str, optional
+        The env whose dynamics are used. Default: a fresh instance made from the training
+        env's spec (or the first sub-env of a ``DummyVecEnv`` without a spec).
+    grid : Grid, optional
+        Default: the env's declared state box with ``2**min(6 M, 16)`` cells (64 x 64 for a
+        2-D state).
+    tau : float, optional
+        Horizon of the time-``tau`` map in seconds. Default: the env's ``DEFAULT_TAU``, else 1.
+    confidence : float, default 0.95
+        Pointwise confidence of the GP map.
+    source : {"probe", "recorded", "both"}, default "probe"
+        Data of the fit. ``"probe"``: rollouts of the current deterministic policy from one
+        fixed, seeded scrambled-Sobol set of initial states (reused at every evaluation, so
+        coverage curves compare point to point). ``"recorded"``: the ``TransitionRecorder``
+        buffers of all sub-envs cut into ``tau``-segments; those are transitions of the
+        *stochastic* behaviour policies of the past, not of the policy being certified, so
+        they are biased. ``"both"``: their union. The default is ``"probe"`` (see
+        ``benchmarks/results_callback.md`` for the measured hold-out errors).
+    probe_budget : int, default 40_000
+        Propagations per evaluation for the probe pairs (``probe_budget // (tau / sim_dt)``
+        initial states; 400 on the pendulum with ``tau = 1``).
+    n_holdout : int, default 32
+        Held-out probe pairs for ``roa/gp_rmse`` (their propagations count too).
+    max_recorded_pairs : int, default 1000
+        Most recent recorded pairs used (shared over the sub-envs).
+    refine_rounds : int, default 0
+        Refinement rounds (paper, Step 4) per evaluation, each adding ``refine_points``
+        states inside and around the goal's RoA.
+    refine_points : int, default 32
+    goal : array_like, shape (M,), optional
+        A state in the attractor of interest. Default: the env's ``goal.center``.
+    ground_truth : array_like, object or callable, optional
+        The share of each grid cell in the true RoA of the goal (an array ``(n_cells,)`` or an
+        object with ``true_fraction``), or a callable ``ground_truth(phi, grid)`` returning
+        one for the current closed-loop map ``phi`` (the truth changes with the policy).
+    figure_every : int, default 1
+        Log the RoA figure every this many evaluations (0: never).
+    rule : {"downset", "strict"}, default "downset"
+    memory_limit : int, optional
+        Bytes; grids estimated above it raise :class:`rl_roa.GridTooLargeError`.
+    gp_kwargs : dict, optional
+        Passed to :meth:`rl_roa.GPSurrogate.fit`.
+    seed : int, default 0
+        Seed of the probe and hold-out states, the GP fit and the refinement.
+    final_analysis : bool, default True
+        Evaluate once more at the end of training if the last evaluation is older.
+    log_path : str or Path, optional
+        Folder of ``evaluations.npz`` (rewritten after each evaluation) and of the report.
+    report_dir : str or Path, optional
+        Where the final report goes (default ``log_path / "report"``, else the logger's
+        folder ``/ "roa_report"``, else no report).
+    strict : bool, default False
+        Re-raise analysis errors instead of logging and counting them.
+    verbose : int, default 0
+        1: one line per evaluation.
+
+    Attributes
+    ----------
+    history : list of dict
+        One entry per evaluation (keys :data:`HISTORY_KEYS`, plus ``error`` on failure).
+    last_result : AnalysisResult or None
+    failures : int
+    report_path : Path or None
+        ``index.html`` of the report once written.
+
+    Examples
+    --------
+    >>> import gymnasium as gym
+    >>> from stable_baselines3 import SAC
+    >>> from rl_roa.callbacks import RoACallback, TransitionRecorder
+    >>> env = TransitionRecorder(gym.make("Pendulum-v1"))
+    >>> model = SAC("MlpPolicy", env, tensorboard_log="runs")         # doctest: +SKIP
+    >>> model.learn(50_000, callback=RoACallback(eval_freq=5_000))    # doctest: +SKIP
+    """
+
+    def __init__(
+        self,
+        eval_freq: int = 5_000,
+        eval_every_timesteps: int | None = None,
+        *,
+        system: Any = None,
+        env: gym.Env | str | None = None,
+        grid: Grid | None = None,
+        tau: float | None = None,
+        confidence: float = 0.95,
+        source: str = "probe",
+        probe_budget: int = 40_000,
+        n_holdout: int = 32,
+        max_recorded_pairs: int = 1000,
+        refine_rounds: int = 0,
+        refine_points: int = 32,
+        goal=None,
+        ground_truth=None,
+        figure_every: int = 1,
+        rule: str = "downset",
+        memory_limit: int | None = None,
+        gp_kwargs: dict | None = None,
+        seed: int = 0,
+        final_analysis: bool = True,
+        log_path: str | Path | None = None,
+        report_dir: str | Path | None = None,
+        strict: bool = False,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose=verbose)
+        for name, value in (
+            ("eval_freq", eval_freq),
+            ("probe_budget", probe_budget),
+            ("n_holdout", n_holdout),
+            ("max_recorded_pairs", max_recorded_pairs),
+            ("refine_rounds", refine_rounds),
+            ("refine_points", refine_points),
+            ("figure_every", figure_every),
+            ("seed", seed),
+        ):
+            if isinstance(value, bool) or not isinstance(value, int | np.integer):
+                raise TypeError(f"{name} must be an int, got {value!r}")
+        for name, value in (
+            ("probe_budget", probe_budget),
+            ("n_holdout", n_holdout),
+            ("max_recorded_pairs", max_recorded_pairs),
+            ("refine_rounds", refine_rounds),
+            ("refine_points", refine_points),
+            ("figure_every", figure_every),
+        ):
+            if value < 0:
+                raise ValueError(f"{name} must be >= 0, got {value}")
+        if eval_every_timesteps is not None and (
+            isinstance(eval_every_timesteps, bool)
+            or not isinstance(eval_every_timesteps, int | np.integer)
+            or eval_every_timesteps < 1
+        ):
+            raise ValueError(
+                f"eval_every_timesteps must be a positive int or None, got {eval_every_timesteps!r}"
+            )
+        if source not in SOURCES:
+            raise ValueError(f"source must be one of {SOURCES}, got {source!r}")
+        if not 0.0 < float(confidence) < 1.0:
+            raise ValueError(f"confidence must lie in (0, 1), got {confidence!r}")
+        if tau is not None and not (np.isfinite(tau) and tau > 0):
+            raise ValueError(f"tau must be a positive number of seconds, got {tau!r}")
+        if grid is not None and not isinstance(grid, Grid):
+            raise TypeError(f"grid must be an rl_roa.Grid, got {type(grid).__name__}")
+        if rule not in ("downset", "strict"):
+            raise ValueError(f"rule must be 'downset' or 'strict', got {rule!r}")
+        self.eval_freq = int(eval_freq)
+        self.eval_every_timesteps = eval_every_timesteps
+        self.system = system
+        self.env = env
+        self.grid = grid
+        self.tau = tau
+        self.confidence = float(confidence)
+        self.source = source
+        self.probe_budget = int(probe_budget)
+        self.n_holdout = int(n_holdout)
+        self.max_recorded_pairs = int(max_recorded_pairs)
+        self.refine_rounds = int(refine_rounds)
+        self.refine_points = int(refine_points)
+        self.goal = None if goal is None else np.asarray(goal, dtype=np.float64).reshape(-1)
+        self.ground_truth = ground_truth
+        self.figure_every = int(figure_every)
+        self.rule = rule
+        self.memory_limit = memory_limit
+        self.gp_kwargs = dict(gp_kwargs or {})
+        self.seed = int(seed)
+        self.final_analysis = bool(final_analysis)
+        self.log_path = None if log_path is None else Path(log_path)
+        self.report_dir = None if report_dir is None else Path(report_dir)
+        self.strict = bool(strict)
+
+        self.history: list[dict[str, Any]] = []
+        self.last_result: AnalysisResult | None = None
+        self.last_sigma: np.ndarray | None = None
+        self.failures = 0
+        self.total_propagations = 0
+        self.report_path: Path | None = None
+        self._n_evals = 0
+        self._last_eval_timestep = -1
+        self._next_eval_timestep = 0
+        self._probe_x: np.ndarray | None = None
+        self._holdout_x: np.ndarray | None = None
+        self._has_recorder = False
+
+    # ------------------------------------------------------------------ setup
+    def _find_system(self) -> Any:
+        if self.system is not None:
+            return resolve_system(self.system)
+        if self.env is not None:
+            return resolve_system(self.env)
+        spec = self.training_env.get_attr("spec", indices=[0])[0]
+        if spec is not None:
+            if spec.id.startswith("rl_roa/"):
+                import rl_roa.envs  # noqa: F401  (registers the ids)
+            # Only the bare env: SB3's Monitor (in the wrapper stack) cannot be recreated.
+            return resolve_system(gym.make(spec.id, **(spec.kwargs or {})))
+        venv = self.training_env.unwrapped
+        if isinstance(venv, DummyVecEnv):
+            return resolve_system(venv.envs[0])
+        raise ValueError(
+            "RoACallback cannot rebuild the training env (it has no spec); pass env=... or "
+            "system=..."
+        )
+
+    def _init_callback(self) -> None:
+        self.system = self._find_system()
+        if self.grid is None:
+            self.grid = system_grid(self.system)
+        if self.tau is None:
+            self.tau = float(getattr(self.system, "DEFAULT_TAU", 1.0))
+        if self.goal is None:
+            goal = getattr(self.system, "goal", None)
+            centre = getattr(goal, "center", None)
+            if centre is not None:
+                self.goal = np.asarray(centre, dtype=np.float64).reshape(-1)
+            else:
+                warnings.warn(
+                    "RoACallback found no goal (env.goal.center); roa/coverage will be the "
+                    "largest attractor's coverage. Pass goal=... to choose one.",
+                    UserWarning,
+                    stacklevel=2,
+                )
+        if self.goal is not None and self.goal.shape != (self.grid.ndim,):
+            raise ValueError(f"goal must have {self.grid.ndim} entries, got {self.goal.tolist()}")
+        # Validates tau against the env's control period.
+        probe_map = ClosedLoopMap(self.system, lambda x: x, self.tau)
+        per_pair = probe_map.n_control * probe_map.n_substeps
+        n_probe = self.probe_budget // per_pair
+        if self.source in ("probe", "both") and n_probe < self.grid.ndim + 1:
+            raise ValueError(
+                f"probe_budget={self.probe_budget} buys {n_probe} probe rollouts of "
+                f"{per_pair} propagations; need at least {self.grid.ndim + 1}"
+            )
+        self._n_probe = n_probe
+        self._probe_x = sample_states(self.grid, max(n_probe, 1), "sobol", seed=self.seed)
+        self._holdout_x = (
+            sample_states(self.grid, self.n_holdout, "sobol", seed=self.seed + 1)
+            if self.n_holdout
+            else None
+        )
+        self._has_recorder = bool(all(self.training_env.env_is_wrapped(TransitionRecorder)))
+        if self.source in ("recorded", "both") and not self._has_recorder:
+            raise ValueError(
+                f"source={self.source!r} needs the training envs wrapped in TransitionRecorder"
+            )
+        n_envs = self.training_env.num_envs
+        if n_envs > 1 and self.eval_every_timesteps is None and self.eval_freq > 0:
+            warnings.warn(
+                f"RoACallback: eval_freq={self.eval_freq} counts calls, and one call is "
+                f"{n_envs} timesteps with {n_envs} envs: evaluating every "
+                f"{self.eval_freq * n_envs} timesteps. Use eval_every_timesteps to count "
+                "timesteps.",
+                UserWarning,
+                stacklevel=2,
+            )
+        if self.log_path is not None:
+            self.log_path.mkdir(parents=True, exist_ok=True)
+        if self.eval_every_timesteps is not None:
+            self._next_eval_timestep = self.num_timesteps + int(self.eval_every_timesteps)
+
+    def _on_training_start(self) -> None:
+        hparams = {
+            "algorithm": type(self.model).__name__,
+            "roa/tau": float(self.tau),
+            "roa/confidence": self.confidence,
+            "roa/source": self.source,
+            "roa/grid_cells": float(self.grid.n_cells),
+            "roa/probe_budget": float(self.probe_budget),
+            "roa/refine_rounds": float(self.refine_rounds),
+            "roa/eval_freq": float(self.eval_freq),
+            "roa/seed": float(self.seed),
+        }
+        for key in ("learning_rate", "gamma", "batch_size", "buffer_size", "tau"):
+            value = getattr(self.model, key, None)
+            if isinstance(value, int | float) and not isinstance(value, bool):
+                hparams[f"algo/{key}"] = float(value)
+        self.logger.record(
+            "hparams", HParam(hparams, {"roa/coverage": 0.0}), exclude=_FIG_EXCLUDE
+        )
+
+    # ------------------------------------------------------------------ data
+    def _recorded_pairs(self) -> tuple[Pairs, int]:
+        buffers = self.training_env.env_method("get_transitions")
+        per_env = max(1, self.max_recorded_pairs // max(1, len(buffers)))
+        parts: list[Pairs] = []
+        envs_seen = 0
+        for tr in buffers:
+            if len(tr["states"]) == 0:
+                continue
+            dt = float(tr["dt"][0]) if np.isfinite(tr["dt"][0]) else float(self.system.dt)
+            states, dones = transitions_to_trajectories(tr)
+            # Recorded states may keep angles unwrapped (Pendulum-v1): wrap onto the grid.
+            states = np.where(np.isfinite(states), states, np.nan)
+            finite = np.all(np.isfinite(states), axis=1)
+            states[finite] = self.grid.wrap(states[finite])
+            pairs = segment_trajectories(states, dones, dt, self.tau, grid=self.grid)
+            if pairs.n_pairs == 0:
+                continue
+            envs_seen += 1
+            keep = slice(max(0, pairs.n_pairs - per_env), None)
+            parts.append(Pairs(pairs.X[keep], pairs.Y[keep], 0, 0, 0))
+        if not parts:
+            empty = np.empty((0, self.grid.ndim))
+            return Pairs(empty, empty.copy()), 0
+        total = parts[0]
+        for p in parts[1:]:
+            total = total + p
+        return total, envs_seen
+
+    def _truth(self, phi) -> np.ndarray | None:
+        if self.ground_truth is None:
+            return None
+        value = self.ground_truth(phi, self.grid) if callable(self.ground_truth) else self.ground_truth
+        frac = _as_true_fraction(value)
+        if frac.shape != (self.grid.n_cells,):
+            raise ValueError(
+                f"ground truth has {frac.size} cells, the grid {self.grid.n_cells}"
+            )
+        return frac
+
+    # ------------------------------------------------------------------ analysis
+    def _goal_node(self, result: AnalysisResult) -> int | None:
+        from rl_roa.refine import goal_attractor
+
+        if self.goal is not None:
+            return goal_attractor(result, self.goal)
+        if not result.attractors:
+            return None
+        return max(result.attractors, key=result.coverage)
+
+    def analyze_policy(self) -> dict[str, Any]:
+        """Run one analysis of the current policy and return its history entry.
+
+        Raises whatever the analysis raises; :meth:`_on_step` catches it unless ``strict``.
+        """
+        from rl_roa.refine import propose_states
+        from rl_roa.surrogate import GPSurrogate
+
+        t0 = time.perf_counter()
+        grid = self.grid
+        grid.check_memory(self.memory_limit)
+        controller = PolicyFunction(self.model.policy, self.system)
+        phi = ClosedLoopMap(self.system, controller, self.tau)
+        entry: dict[str, Any] = {"timesteps": int(self.num_timesteps)}
+        pairs = Pairs(np.empty((0, grid.ndim)), np.empty((0, grid.ndim)))
+        if self.source in ("probe", "both"):
+            pairs = pairs + rollout_pairs(phi, self._probe_x, grid)
+        n_rec, envs_seen = 0, 0
+        if self._has_recorder and self.source in ("recorded", "both"):
+            rec, envs_seen = self._recorded_pairs()
+            n_rec = rec.n_pairs
+            pairs = pairs + rec
+        entry["recorded_pairs"] = n_rec
+        entry["recorded_envs"] = envs_seen
+        if pairs.n_pairs < grid.ndim + 1:
+            raise ValueError(
+                f"only {pairs.n_pairs} usable pairs for the GP fit (source={self.source!r}); "
+                f"need at least {grid.ndim + 1}"
+            )
+        holdout = rollout_pairs(phi, self._holdout_x, grid) if self._holdout_x is not None else None
+        fit_kwargs = {"seed": self.seed, **self.gp_kwargs}
+        rng = np.random.default_rng([self.seed, self._n_evals])
+        gp = GPSurrogate.fit(pairs.X, pairs.Y, grid, **fit_kwargs)
+        gmap = GPMap(gp, confidence=self.confidence)
+        result = analyze(gmap, grid, rule=self.rule, memory_limit=self.memory_limit)
+        node = self._goal_node(result)
+        for _ in range(self.refine_rounds):
+            new_x = propose_states(
+                result, self.refine_points, strategy="roa", goal=node,
+                sigma=gmap.center_sigma, rng=rng,
+            )
+            pairs = pairs + rollout_pairs(phi, new_x, grid)
+            gp = GPSurrogate.fit(pairs.X, pairs.Y, grid, **fit_kwargs)
+            gmap = GPMap(gp, confidence=self.confidence)
+            result = analyze(gmap, grid, rule=self.rule, memory_limit=self.memory_limit)
+            node = self._goal_node(result)
+        entry["coverage"] = 0.0 if node is None else float(result.coverage(node))
+        entry["goal_node"] = node
+        entry["morse_nodes"] = int(result.n_morse)
+        entry["attractors"] = len(result.attractors)
+        entry["confidence"] = self.confidence
+        entry["pairs"] = int(pairs.n_pairs)
+        if holdout is not None and holdout.n_pairs > 0:
+            entry["gp_rmse"] = float(gp.rmse(holdout.X, holdout.Y))
+        propagations = phi.propagations
+        truth = self._truth(phi)
+        if truth is not None:
+            if node is None:
+                entry["roa_ratio"] = 0.0
+                entry["false_positive"] = 0.0
+            else:
+                entry.update(result.compare(node, truth))
+        entry["propagations"] = int(propagations)
+        result.metadata.update(
+            method="gpmg", confidence=self.confidence, source=self.source, tau=self.tau,
+            timesteps=int(self.num_timesteps), goal_node=node, gp=gp.info,
+        )
+        self.last_result = result
+        self.last_sigma = gmap.center_sigma
+        entry["seconds"] = time.perf_counter() - t0
+        return entry
+
+    def _log_entry(self, entry: dict[str, Any]) -> None:
+        rec = self.logger.record
+        for key in (
+            "coverage", "morse_nodes", "attractors", "confidence", "propagations", "gp_rmse",
+            "seconds", "roa_ratio", "false_positive",
+        ):
+            value = entry.get(key)
+            if value is not None and np.isfinite(value):
+                rec(f"roa/{key}", float(value))
+        if self._has_recorder:
+            rec("roa/recorded_pairs", float(entry.get("recorded_pairs", 0)))
+            rec("roa/recorded_envs", float(entry.get("recorded_envs", 0)))
+        rec("roa/failures", float(self.failures))
+
+    def _log_figure(self, key: str, fig) -> None:
+        self.logger.record(key, Figure(fig, close=True), exclude=_FIG_EXCLUDE)
+
+    def _evaluate(self) -> None:
+        self._n_evals += 1
+        self._last_eval_timestep = self.num_timesteps
+        try:
+            entry = self.analyze_policy()
+        except Exception as exc:  # noqa: BLE001 - training must go on (unless strict)
+            if self.strict:
+                raise
+            self.failures += 1
+            entry = {
+                "timesteps": int(self.num_timesteps),
+                "error": f"{type(exc).__name__}: {exc}",
+            }
+            warnings.warn(
+                f"RoACallback: analysis at timestep {self.num_timesteps} failed "
+                f"({entry['error']}); training goes on (failure {self.failures}).",
+                RoAAnalysisWarning,
+                stacklevel=2,
+            )
+        entry["failures"] = self.failures
+        self.total_propagations += int(entry.get("propagations", 0))
+        self.history.append(entry)
+        self._log_entry(entry)
+        if (
+            "error" not in entry
+            and self.figure_every
+            and (self._n_evals - 1) % self.figure_every == 0
+        ):
+            self._log_roa_figure("roa/map")
+        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
+        self.logger.dump(self.num_timesteps)
+        self._save_history()
+        if self.verbose >= 1:
+            if "error" in entry:
+                print(f"RoA num_timesteps={self.num_timesteps}: failed ({entry['error']})")
+            else:
+                print(
+                    f"RoA num_timesteps={self.num_timesteps}: coverage={entry['coverage']:.3f}, "
+                    f"{entry['morse_nodes']} Morse sets, {entry['attractors']} attractors, "
+                    f"{entry['propagations']} propagations, {entry['seconds']:.1f} s"
+                )
+
+    def _log_roa_figure(self, key: str) -> None:
+        try:
+            from rl_roa.report import plot_roa
+        except ImportError as exc:  # the report module is optional for the callback
+            warnings.warn(f"no RoA figure: {exc}", UserWarning, stacklevel=2)
+            return
+        self._log_figure(key, plot_roa(self.last_result, title=self._figure_title()))
+
+    def _figure_title(self) -> str:
+        return f"RoA of the policy at {self.num_timesteps:,} timesteps"
+
+    def _save_history(self) -> None:
+        if self.log_path is None:
+            return
+        arrays = {
+            key: np.array(
+                [np.nan if h.get(key) is None else float(h[key]) for h in self.history]
+            )
+            for key in HISTORY_KEYS
+        }
+        arrays["timesteps"] = arrays["timesteps"].astype(np.int64)
+        arrays["errors"] = np.array([h.get("error", "") for h in self.history], dtype=str)
+        np.savez(self.log_path / "evaluations.npz", **arrays)
+
+    # ------------------------------------------------------------------ hooks
+    def _on_step(self) -> bool:
+        if self.eval_every_timesteps is not None:
+            if self.num_timesteps >= self._next_eval_timestep:
+                steps = int(self.eval_every_timesteps)
+                behind = (self.num_timesteps - self._next_eval_timestep) // steps
+                self._next_eval_timestep += steps * (behind + 1)
+                self._evaluate()
+        elif self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
+            self._evaluate()
+        return True
+
+    def _report_folder(self) -> Path | None:
+        if self.report_dir is not None:
+            return self.report_dir
+        if self.log_path is not None:
+            return self.log_path / "report"
+        folder = self.logger.get_dir() if self.logger is not None else None
+        return Path(folder) / "roa_report" if folder else None
+
+    def _on_training_end(self) -> None:
+        if self.final_analysis and self._last_eval_timestep != self.num_timesteps:
+            self._evaluate()
+        if self.last_result is None:
+            return
+        folder = self._report_folder()
+        if folder is None:
+            return
+        try:
+            self.report_path = self.write_report(folder)
+        except Exception as exc:  # noqa: BLE001 - a report failure must not lose the model
+            if self.strict:
+                raise
+            warnings.warn(f"RoACallback: report failed ({exc})", RoAAnalysisWarning, stacklevel=2)
+            return
+        if self.verbose >= 1:
+            print(f"RoA report: {self.report_path}")
+
+    def write_report(self, folder: str | Path) -> Path:
+        """Write the report (``index.html``, PNGs, ``report.json``) and log its figures.
+
+        Parameters
+        ----------
+        folder : str or Path
+
+        Returns
+        -------
+        Path
+            The ``index.html``.
+        """
+        from rl_roa.report import plot_history, plot_morse_graph, plot_roa, write_report
+
+        ok = [h for h in self.history if "error" not in h]
+        history = [
+            {k: (v.item() if isinstance(v, np.generic) else v) for k, v in h.items()}
+            for h in self.history
+        ]
+        extra = {
+            "timesteps": int(self.num_timesteps),
+            "algorithm": type(self.model).__name__,
+            "env": getattr(getattr(self.system, "spec", None), "id", type(self.system).__name__),
+            "tau": float(self.tau),
+            "confidence": self.confidence,
+            "source": self.source,
+            "probe_budget": self.probe_budget,
+            "evaluations": len(self.history),
+            "failures": self.failures,
+            "final_coverage": ok[-1]["coverage"] if ok else None,
+            "total_propagations": int(self.total_propagations),
+            "seed": self.seed,
+        }
+        index = write_report(
+            folder, self.last_result, history=[h for h in history if "error" not in h],
+            sigma=self.last_sigma, extra=extra, title="rl-roa: regions of attraction of the policy",
+        )
+        # Coverage over training against timesteps (the engine plots against propagations).
+        fig_hist = plot_history(ok, Path(folder) / "coverage_over_training.png", x="timesteps")
+        self._log_figure("roa/report/roa", plot_roa(self.last_result, title=self._figure_title()))
+        self._log_figure("roa/report/morse_graph", plot_morse_graph(self.last_result))
+        self._log_figure("roa/report/coverage", fig_hist)
+        self.logger.dump(self.num_timesteps)
+        return index

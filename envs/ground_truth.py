@@ -1,0 +1,280 @@
+"""Ground-truth regions of attraction by brute-force simulation (DESIGN §2), cached on disk.
+
+A sample state is in the true RoA of the goal iff its closed-loop trajectory reaches the goal
+region and then stays in it for ``hold`` seconds in a row, within ``horizon`` seconds.
+Trajectories that leave X (along a non-periodic dimension) or become non-finite fail. Samples
+are the centres of the ``s**M`` sub-cells of every grid cell (``samples_per_cell = s**M``,
+default ``2**M``), in cell-major order, so ``inside.reshape(n_cells, samples_per_cell)``
+groups them by cell and ``true_fraction`` is the per-cell mean — the form
+``rl_roa.roa.roa_ratio`` / ``false_positive`` expect.
+
+Cache: ``<cache_dir>/<sha256>.npz`` with the key hashing every parameter (system and its
+physical parameters, controller configuration and its outputs on fixed probe states, grid,
+sampling, horizon, hold, control period, format version). ``cache_dir`` defaults to
+``$RL_ROA_CACHE/ground_truth`` when ``RL_ROA_CACHE`` is set, else
+``~/.cache/rl_roa/ground_truth``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rl_roa.envs.closed_loop import as_system
+
+__all__ = ["GroundTruth", "ground_truth_roa", "sample_points", "default_cache_dir"]
+
+_FORMAT = 1
+
+
+def default_cache_dir() -> Path:
+    """``$RL_ROA_CACHE/ground_truth`` if set, else ``~/.cache/rl_roa/ground_truth``."""
+    root = os.environ.get("RL_ROA_CACHE")
+    base = Path(root) if root else Path.home() / ".cache" / "rl_roa"
+    return base / "ground_truth"
+
+
+def sample_points(grid, samples_per_cell: int, cells=None) -> np.ndarray:
+    """Centres of the ``s**M`` sub-cells of each cell, cell-major, shape (n * s**M, M).
+
+    Parameters
+    ----------
+    grid : rl_roa.Grid
+    samples_per_cell : int
+        Must be ``s**M`` for an integer ``s >= 1``.
+    cells : array_like of int, optional
+        Flat cell indices (default all, in order).
+    """
+    m = grid.ndim
+    s = int(round(samples_per_cell ** (1.0 / m)))
+    if s < 1 or s**m != samples_per_cell:
+        raise ValueError(
+            f"samples_per_cell must be s**{m} for an integer s >= 1, got {samples_per_cell}"
+        )
+    if cells is None:
+        cells = np.arange(grid.n_cells)
+    lo, _ = grid.cell_box(cells)
+    sub = np.stack(np.meshgrid(*[np.arange(s)] * m, indexing="ij"), axis=-1).reshape(-1, m)
+    offsets = (sub + 0.5) / s * grid.width
+    return (lo[:, None, :] + offsets[None, :, :]).reshape(-1, m)
+
+
+@dataclass
+class GroundTruth:
+    """Result of :func:`ground_truth_roa`.
+
+    Attributes
+    ----------
+    grid : rl_roa.Grid
+    samples_per_cell : int
+    inside : ndarray of bool, shape (n_cells * samples_per_cell,)
+        Per sample (cell-major, see :func:`sample_points`): in the true RoA of the goal.
+    true_fraction : ndarray of float, shape (n_cells,)
+        Share of each cell's samples in the true RoA.
+    params : dict
+        Everything the cache key was made of.
+    seconds : float
+        Simulation time (of the run that filled the cache).
+    propagations : int
+        Integrator steps x states simulated (of that run).
+    from_cache : bool
+    """
+
+    grid: Any
+    samples_per_cell: int
+    inside: np.ndarray
+    true_fraction: np.ndarray
+    params: dict = field(default_factory=dict)
+    seconds: float = 0.0
+    propagations: int = 0
+    from_cache: bool = False
+
+    @property
+    def volume_fraction(self) -> float:
+        """Estimated vol(true RoA) / vol(X)."""
+        return float(self.true_fraction.mean())
+
+    def samples(self) -> np.ndarray:
+        """The sample states, shape (n_cells * samples_per_cell, M)."""
+        return sample_points(self.grid, self.samples_per_cell)
+
+
+def _fingerprint(controller, system) -> str:
+    """Hash of the controller's outputs on fixed probe states of X (plus its config)."""
+    rng = np.random.default_rng(12345)
+    low, high = system.state_space.low, system.state_space.high
+    probes = rng.uniform(low, high, size=(256, low.size))
+    with np.errstate(all="ignore"):
+        out = np.asarray(controller(probes), dtype=np.float64)
+    h = hashlib.sha256(np.ascontiguousarray(out).tobytes())
+    cfg = getattr(controller, "config", None)
+    if callable(cfg):
+        h.update(json.dumps(cfg(), sort_keys=True, default=str).encode())
+    return h.hexdigest()
+
+
+def _simulate(system, controller, x, n_periods, substeps, hold_periods):
+    """Return per-sample success flags for one chunk of start states."""
+    n = len(x)
+    success = np.zeros(n, dtype=bool)
+    idx = np.arange(n)
+    streak = np.zeros(n, dtype=np.int64)
+    cur = x.copy()
+    steps = 0
+    in_goal = system.goal.contains(cur)
+    streak[in_goal] = 1
+    for _ in range(n_periods):
+        if len(idx) == 0:
+            break
+        with np.errstate(all="ignore"):
+            u = controller(cur)
+        cur = system.step_batch(cur, u, n_substeps=substeps)
+        steps += len(idx) * substeps
+        in_goal = system.goal.contains(cur)
+        streak = np.where(in_goal, streak + 1, 0)
+        done = streak > hold_periods
+        alive = system.in_state_space(cur)
+        success[idx[done]] = True
+        keep = alive & ~done
+        if not np.all(keep):
+            idx, cur, streak = idx[keep], cur[keep], streak[keep]
+    return success, steps
+
+
+def ground_truth_roa(
+    system,
+    controller,
+    grid,
+    samples_per_cell: int | None = None,
+    horizon: float | None = None,
+    hold: float | None = None,
+    *,
+    control_period: float | None = None,
+    cache_dir: str | os.PathLike | None = None,
+    use_cache: bool = True,
+    chunk_size: int = 2**16,
+    progress: bool = True,
+) -> GroundTruth:
+    """Ground-truth RoA of the goal region by simulating the closed loop from sub-cell samples.
+
+    Parameters
+    ----------
+    system : str or env or StateAdapter
+        E.g. ``"rl_roa/Pendulum-v0"`` (see :func:`rl_roa.envs.closed_loop.as_system`).
+    controller : callable or str
+        Batched controller or a registered name (:func:`rl_roa.envs.get_controller`).
+    grid : rl_roa.Grid
+        Grid of X whose cells get a ``true_fraction``.
+    samples_per_cell : int, optional
+        ``s**M`` sub-cell samples per cell; default ``2**M``.
+    horizon, hold : float, optional
+        Simulated seconds and the time a trajectory must stay in the goal (defaults: the
+        system's ``DEFAULT_HORIZON`` / ``DEFAULT_HOLD``, else 20 s / 1 s).
+    control_period : float, optional
+        Zero-order-hold period of the controller (default the system's ``dt``).
+    cache_dir : path, optional
+        See the module docstring. ``use_cache=False`` neither reads nor writes it.
+    chunk_size : int
+        States simulated together.
+    progress : bool
+        Show a tqdm progress bar over chunks.
+
+    Returns
+    -------
+    GroundTruth
+    """
+    sysobj = as_system(system)
+    if isinstance(controller, str):
+        from rl_roa.envs.controllers import get_controller
+
+        controller = get_controller(sysobj, controller)
+    m = grid.ndim
+    if m != sysobj.state_space.shape[0]:
+        raise ValueError(f"grid has {m} dimensions, the system {sysobj.state_space.shape[0]}")
+    spc = 2**m if samples_per_cell is None else int(samples_per_cell)
+    horizon = float(getattr(sysobj, "DEFAULT_HORIZON", 20.0) if horizon is None else horizon)
+    hold = float(getattr(sysobj, "DEFAULT_HOLD", 1.0) if hold is None else hold)
+    period = float(sysobj.dt if control_period is None else control_period)
+    substeps = int(round(period / sysobj.sim_dt))
+    if substeps < 1 or abs(period / sysobj.sim_dt - substeps) > 1e-9:
+        raise ValueError(f"control_period={period} is not a multiple of sim_dt={sysobj.sim_dt}")
+    if horizon <= 0 or hold < 0 or hold > horizon:
+        raise ValueError(f"need 0 <= hold <= horizon and horizon > 0, got {hold}, {horizon}")
+    n_periods = int(np.ceil(horizon / period - 1e-9))
+    hold_periods = int(np.ceil(hold / period - 1e-9))
+
+    params = {
+        "format": _FORMAT,
+        "system": type(sysobj).__name__,
+        "env_id": getattr(sysobj, "ENV_ID", ""),
+        "system_params": sysobj.params(),
+        "controller": _fingerprint(controller, sysobj),
+        "grid": grid.to_dict(),
+        "samples_per_cell": spc,
+        "horizon": horizon,
+        "hold": hold,
+        "control_period": period,
+        "sim_dt": sysobj.sim_dt,
+        "goal": [sysobj.goal.center.tolist(), sysobj.goal.halfwidth.tolist()],
+    }
+    key = hashlib.sha256(json.dumps(params, sort_keys=True, default=str).encode()).hexdigest()
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    path = cache / f"{key}.npz"
+    n_samples = grid.n_cells * spc
+    if use_cache and path.exists():
+        with np.load(path, allow_pickle=False) as z:
+            inside = np.unpackbits(z["inside"], count=n_samples).astype(bool)
+            return GroundTruth(
+                grid,
+                spc,
+                inside,
+                inside.reshape(grid.n_cells, spc).mean(axis=1),
+                params,
+                float(z["seconds"]),
+                int(z["propagations"]),
+                from_cache=True,
+            )
+
+    t0 = time.perf_counter()
+    inside = np.zeros(n_samples, dtype=bool)
+    cells_per_chunk = max(1, chunk_size // spc)
+    starts = range(0, grid.n_cells, cells_per_chunk)
+    if progress:
+        from tqdm.auto import tqdm
+
+        starts = tqdm(starts, desc="ground truth", unit="chunk", leave=False)
+    total_steps = 0
+    for c0 in starts:
+        cells = np.arange(c0, min(c0 + cells_per_chunk, grid.n_cells))
+        x = sample_points(grid, spc, cells)
+        ok, steps = _simulate(sysobj, controller, x, n_periods, substeps, hold_periods)
+        inside[c0 * spc : c0 * spc + len(x)] = ok
+        total_steps += steps
+    seconds = time.perf_counter() - t0
+    if use_cache:
+        cache.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
+        np.savez_compressed(
+            tmp,
+            inside=np.packbits(inside),
+            seconds=seconds,
+            propagations=total_steps,
+            params=json.dumps(params, sort_keys=True, default=str),
+        )
+        os.replace(tmp, path)
+    return GroundTruth(
+        grid,
+        spc,
+        inside,
+        inside.reshape(grid.n_cells, spc).mean(axis=1),
+        params,
+        seconds,
+        total_steps,
+    )

@@ -1,0 +1,90 @@
+"""Vertical lunar lander ``rl_roa/LunarLander1D-v0`` (paper Table I, "Land"; Meditch 1964)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rl_roa.envs.base import BenchmarkEnv
+
+__all__ = ["LunarLander1DEnv"]
+
+
+class LunarLander1DEnv(BenchmarkEnv):
+    r"""Soft-landing problem of Meditch (1964): :math:`\ddot h = -g + u/m`, :math:`\dot m = -k u`.
+
+    g = 1.62 (the Moon), k = 0.1, initial mass 1 of which 0.5 is fuel (dry mass 0.5).
+    The thrust ``u`` lies in [0, max_thrust] (max_thrust = 4, an assumption: DESIGN gives
+    none; it gives a thrust-to-weight ratio of 2.5 at full mass) and is cut when the fuel is
+    spent.
+
+    * State ``(h, h_dot, m)`` in X = [0, 10] x [-6, 6] x [0.5, 1].
+    * Action: ``Box(-1, 1, (1,))``, thrust ``u = max_thrust (a + 1) / 2``.
+    * Touchdown is final: a state with ``h <= 0`` and ``h_dot <= 0`` does not move any more
+      (it keeps its impact velocity, so a crash stays a crash); an integrator step that
+      crosses ``h = 0`` stops at ``h = 0`` with the velocity reached.
+    * Goal (success): ``|h| <= 0.1`` and ``|h_dot| <= 0.5``, any mass. With touchdown final,
+      a soft landing stays in the goal for ever.
+    * Time: RK4, ``sim_dt`` = 0.01 s, ``dt`` = 0.05 s. The integrator step is 0.01 s (as for
+      the other mechanical systems) because the bang-bang thrust and the touchdown event
+      need it: at 0.1 s a late switch alone costs about 0.25 m/s of landing speed.
+    * Episode: 200 steps (10 s); terminates when the state leaves X (e.g. flying away).
+
+    Version history: v0 — first version.
+    """
+
+    ENV_ID = "rl_roa/LunarLander1D-v0"
+    state_names = ("h", "h_dot", "m")
+    STATE_LOW = (0.0, -6.0, 0.5)
+    STATE_HIGH = (10.0, 6.0, 1.0)
+    PERIODIC = (False, False, False)
+    GOAL_CENTER = (0.0, 0.0, 0.75)
+    GOAL_HALFWIDTH = (0.1, 0.5, 0.25)
+    SIM_DT = 0.01
+    DT = 0.05
+    DEFAULT_HORIZON = 20.0
+    DEFAULT_HOLD = 0.5
+    DEFAULT_TAU = 1.0
+
+    def __init__(
+        self,
+        *,
+        g: float = 1.62,
+        k: float = 0.1,
+        dry_mass: float = 0.5,
+        max_thrust: float = 4.0,
+        **kwargs,
+    ) -> None:
+        if not (g > 0 and k > 0 and dry_mass > 0 and max_thrust > 0):
+            raise ValueError(
+                f"need g, k, dry_mass, max_thrust > 0, got {g}, {k}, {dry_mass}, {max_thrust}"
+            )
+        self.g, self.k = float(g), float(k)
+        self.dry_mass, self.max_thrust = float(dry_mass), float(max_thrust)
+        super().__init__(**kwargs)
+
+    def action_bounds(self):
+        """Thrust bounds ``[0, max_thrust]``."""
+        return np.array([0.0]), np.array([self.max_thrust])
+
+    def params(self):
+        """Physical parameters."""
+        return {"g": self.g, "k": self.k, "dry_mass": self.dry_mass, "max_thrust": self.max_thrust}
+
+    def derivatives(self, states, actions):
+        """Vector field, batched (N, 3); no thrust once the fuel is spent."""
+        m = states[:, 2]
+        u = np.where(m > self.dry_mass, actions[:, 0], 0.0)
+        out = np.empty_like(states)
+        out[:, 0] = states[:, 1]
+        out[:, 1] = u / m - self.g
+        out[:, 2] = -self.k * u
+        return out
+
+    def substep(self, states, actions):
+        """RK4 step with the touchdown event and the dry-mass floor."""
+        nxt = super().substep(states, actions)
+        landed = (states[:, 0] <= 0.0) & (states[:, 1] <= 0.0)
+        nxt[landed] = states[landed]
+        nxt[:, 0] = np.maximum(nxt[:, 0], 0.0)
+        nxt[:, 2] = np.maximum(nxt[:, 2], self.dry_mass)
+        return nxt

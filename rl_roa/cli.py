@@ -1,0 +1,225 @@
+"""The ``rl-roa`` command line: ``rl-roa analyze`` and ``rl-roa benchmark``.
+
+This module sits on top of the engine and may import the benchmark envs (and, for a saved
+policy, Stable-Baselines3); the engine itself never does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main", "parse_grid", "load_controller"]
+
+
+def parse_grid(text: str, ndim: int) -> dict:
+    """``"2^14"`` → ``{"subdiv": 14}``; ``"64x64"`` → ``{"shape": (64, 64)}``; ``"64"`` → all."""
+    text = text.strip().lower()
+    try:
+        if text.startswith("2^"):
+            return {"subdiv": int(text[2:])}
+        if "x" in text:
+            shape = tuple(int(t) for t in text.split("x"))
+            if len(shape) != ndim:
+                raise ValueError
+            return {"shape": shape}
+        return {"shape": (int(text),) * ndim}
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--grid {text!r}: use 2^K (K bisections), N (N per dimension) or AxB… with {ndim} "
+            "factors"
+        ) from None
+
+
+def load_controller(spec: str, env_id: str):
+    """A batched controller from a built-in name, ``module:callable`` or a saved SB3 policy.
+
+    ``module:callable`` may name a controller (``(N, M) -> (N, U)``) or a factory taking no
+    arguments that returns one. A path ending in ``.zip`` is loaded with SB3's
+    ``load`` for SAC/TD3/PPO/… and queried deterministically on the env's observations.
+    """
+    if spec.endswith(".zip"):
+        from rl_roa.callbacks import policy_controller
+
+        return policy_controller(spec, env_id)
+    if ":" in spec:
+        module, _, name = spec.partition(":")
+        obj = getattr(importlib.import_module(module), name)
+        if isinstance(obj, type) or (callable(obj) and _takes_no_arguments(obj)):
+            obj = obj()
+        if not callable(obj):
+            raise TypeError(f"{spec} is not callable")
+        return obj
+    from rl_roa.envs.controllers import get_controller
+
+    return get_controller(env_id, spec)
+
+
+def _takes_no_arguments(fn) -> bool:
+    import inspect
+
+    try:
+        params = inspect.signature(fn).parameters.values()
+    except (TypeError, ValueError):
+        return False
+    return all(
+        p.default is not p.empty or p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD) for p in params
+    )
+
+
+def _analyze(args: argparse.Namespace) -> int:
+    from rl_roa import analyze
+    from rl_roa.envs.closed_loop import as_system, closed_loop_map, default_grid
+    from rl_roa.refine import gpmg
+    from rl_roa.report import plot_history, plot_morse_graph, plot_roa, plot_sigma
+
+    system = as_system(args.env)
+    ndim = len(system.periodic)
+    grid = default_grid(system, **parse_grid(args.grid, ndim))
+    controller = load_controller(args.controller, args.env)
+    phi = closed_loop_map(system, controller, tau=args.tau)
+    goal = getattr(getattr(system, "goal", None), "center", None)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    truth = None
+    t0 = time.perf_counter()
+    if args.ground_truth:
+        from rl_roa.envs.ground_truth import ground_truth_roa
+
+        truth = ground_truth_roa(args.env, controller, grid, show_progress=True)
+    t_truth = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    history: list[dict] = []
+    sigma = None
+    if args.method == "topmg":
+        result = analyze(
+            phi, grid, padding=args.padding, rule=args.rule, escape=args.escape, show_progress=True
+        )
+        from rl_roa.refine import goal_attractor
+
+        node = goal_attractor(result, goal)
+        propagations = phi.propagations
+    else:
+        run = gpmg(
+            phi,
+            grid,
+            samples=args.samples,
+            rounds=args.rounds,
+            per_round=args.per_round,
+            strategy=args.strategy,
+            confidence=args.confidence,
+            goal_point=goal,
+            budget=args.budget,
+            true_fraction=None if truth is None else truth.true_fraction,
+            seed=args.seed,
+            rule=args.rule,
+            escape=args.escape,
+            show_progress=True,
+        )
+        result, node, history, sigma = run.analysis, run.goal, run.history, run.sigma
+        propagations = run.propagations
+    seconds = time.perf_counter() - t0
+
+    summary = {
+        "env": args.env,
+        "controller": args.controller,
+        "method": args.method,
+        "tau": phi.tau,
+        "grid": list(grid.shape),
+        "cells": grid.n_cells,
+        "morse_nodes": result.n_morse,
+        "attractors": len(result.attractors),
+        "goal_node": node,
+        "coverage": None if node is None else result.coverage(node),
+        "propagations": int(propagations),
+        "seconds": round(seconds, 3),
+        "seconds_ground_truth": round(t_truth, 3),
+        "stages": {k: round(v, 4) for k, v in result.seconds.items()},
+    }
+    if truth is not None and node is not None:
+        summary.update(result.compare(node, truth.true_fraction))
+    plot_roa(result, out / "roa.png").clf()
+    plot_morse_graph(result, out / "morse_graph.png").clf()
+    if sigma is not None:
+        plot_sigma(grid, sigma, out / "sigma.png").clf()
+    if history:
+        plot_history(history, out / "coverage.png").clf()
+    result.to_json(out / "analysis.json")
+    (out / "result.json").write_text(
+        json.dumps({"summary": summary, "history": history}, default=str, indent=1)
+    )
+    width = max(len(k) for k in summary)
+    for k, v in summary.items():
+        if isinstance(v, float):
+            v = f"{v:.4f}"
+        print(f"{k:<{width}}  {v}")
+    print(f"wrote {out}/result.json and figures")
+    return 0
+
+
+def _benchmark(args: argparse.Namespace) -> int:
+    root = Path(__file__).resolve().parents[1] / "benchmarks"
+    script = root / {"perf": "bench_morse.py"}.get(args.suite, "")
+    if not script.is_file():
+        print(f"suite {args.suite!r} is not available in this install ({script})", file=sys.stderr)
+        return 2
+    import runpy
+
+    sys.argv = [str(script)] + (["--quick"] if args.quick else [])
+    runpy.run_path(str(script), run_name="__main__")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``rl-roa``."""
+    parser = argparse.ArgumentParser(prog="rl-roa", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    a = sub.add_parser("analyze", help="Morse graph and RoA of a controller on a benchmark env")
+    a.add_argument("--env", default="rl_roa/Pendulum-v0")
+    a.add_argument(
+        "--controller",
+        default="lqr",
+        help="built-in name, module:callable, or a saved SB3 policy (.zip)",
+    )
+    a.add_argument("--method", choices=("gpmg", "topmg"), default="gpmg")
+    a.add_argument("--confidence", type=float, default=0.95)
+    a.add_argument("--samples", type=int, default=300)
+    a.add_argument("--rounds", type=int, default=0)
+    a.add_argument("--per-round", type=int, default=10)
+    a.add_argument("--strategy", choices=("roa", "sigma", "uniform"), default="roa")
+    a.add_argument("--budget", type=int, default=None, help="propagation budget")
+    a.add_argument("--grid", default="2^14")
+    a.add_argument("--tau", type=float, default=None, help="seconds (default: the env's)")
+    a.add_argument("--padding", type=float, default=1.0, help="TopMG padding in cells")
+    a.add_argument("--rule", choices=("downset", "strict"), default="downset")
+    a.add_argument("--escape", choices=("conservative", "ignore"), default="conservative")
+    a.add_argument("--ground-truth", action=argparse.BooleanOptionalAction, default=True)
+    a.add_argument("--seed", type=int, default=0)
+    a.add_argument("--out", default="out/analyze")
+    a.set_defaults(func=_analyze)
+
+    b = sub.add_parser("benchmark", help="benchmark suites")
+    b.add_argument("--suite", choices=("perf",), default="perf")
+    b.add_argument("--quick", action="store_true")
+    b.set_defaults(func=_benchmark)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``rl-roa`` console script."""
+    args = build_parser().parse_args(argv)
+    np.set_printoptions(precision=4, suppress=True)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,671 @@
+"""GP surrogate of a closed-loop time-``tau`` map (GPMG, DESIGN §1.2).
+
+:class:`GPSurrogate` models ``phi_tau`` from pairs ``(x_i, y_i)`` with one independent exact
+GP per output dimension, batched over the outputs (``batch_shape = [M]``):
+
+- **Targets** are displacements ``y - x`` (wrapped difference along periodic dimensions, see
+  :meth:`rl_roa.grid.Grid.wrap_difference`), standardised per output. Predictions are
+  returned *lifted relative to the query point*: ``mean = x + predicted displacement``.
+- **Inputs** are scaled to the unit box. A periodic dimension ``u in [0, 1)`` becomes the
+  point ``(cos 2 pi u, sin 2 pi u) / (2 pi)`` on a circle of circumference 1 (the (cos, sin)
+  embedding), so that distances across the seam are small and, locally, equal to the
+  unit-box distance. Both coordinates of an angle share one ARD lengthscale, which keeps the
+  kernel invariant under rotations of the angle.
+- **Kernel**: zero mean, ``outputscale * Matern_nu`` with ARD lengthscales (``nu`` 1.5 or
+  2.5, DESIGN requires ``nu > 1``), plus Gaussian noise, all in float64.
+- **ML-II**: the exact marginal likelihood is written directly with a batched
+  ``torch.linalg.cholesky_ex`` and minimised with L-BFGS (strong Wolfe line search), with
+  log-normal hyperparameter priors and box constraints. The value equals gpytorch's
+  ``ExactMarginalLogLikelihood`` for a batch ``ScaleKernel(MaternKernel)`` model with a
+  ``GaussianLikelihood`` (checked in ``tests/test_surrogate.py``); writing it out avoids
+  gpytorch's per-step overhead (DESIGN §5: 8.7 s for 100 Adam steps at N = 1,000).
+- **Numerics**: a failed Cholesky is retried with escalating diagonal jitter; each escalation
+  is counted in :attr:`GPSurrogate.warnings` and reported once as a :class:`GPFitWarning`.
+- **Prediction** uses the cached factor ``L`` and ``alpha = K^-1 y``:
+  ``mean = K_*^T alpha``, ``var = k_** - ||L^-1 K_*||^2``, in chunks under ``torch.no_grad()``.
+- **Large data**: above ``inducing_threshold`` pairs the fit uses a random subsample of the
+  pairs (``info["model"] == "subsample"``); an inducing-point (SVGP) model is not used.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from rl_roa.data import merge_duplicates
+from rl_roa.grid import Grid
+
+__all__ = ["GPFitWarning", "GPSurrogate"]
+
+_DTYPE = torch.float64
+_FORMAT_VERSION = 1
+#: Box constraints on the hyperparameters (unit-box inputs, standardised targets).
+_LENGTHSCALE_BOUNDS = (1e-3, 1e2)
+_OUTPUTSCALE_BOUNDS = (1e-4, 1e4)
+_NOISE_MAX = 1.0
+#: Log-normal priors: (median, standard deviation of the log).
+_LENGTHSCALE_PRIOR = (0.5, 1.5)
+_OUTPUTSCALE_PRIOR = (1.0, 2.0)
+_NOISE_PRIOR = (1e-4, 3.0)
+#: Jitter escalation, relative to the mean kernel diagonal.
+_JITTER_START = 1e-10
+_JITTER_MAX = 1e-1
+#: Elements of one (M, N, chunk) block in :meth:`GPSurrogate.predict`.
+_CHUNK_ELEMENTS = 2**23
+
+
+class GPFitWarning(UserWarning):
+    """A numerical problem the GP fit worked around (jitter, non-convergence, subsampling)."""
+
+
+class _CholeskyFailure(RuntimeError):
+    pass
+
+
+# ---------------------------------------------------------------------------- kernel maths
+def _matern(r: torch.Tensor, nu: float) -> torch.Tensor:
+    """Matérn correlation of scaled distances ``r`` (nu 1.5 or 2.5)."""
+    if nu == 2.5:
+        s = math.sqrt(5.0) * r
+        return (1.0 + s + s * s / 3.0) * torch.exp(-s)
+    s = math.sqrt(3.0) * r
+    return (1.0 + s) * torch.exp(-s)
+
+
+def _sq_dist(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Squared distances of batched point sets ``(B, N, D)``, ``(B, P, D)`` -> ``(B, N, P)``."""
+    sq = (a * a).sum(-1)[..., :, None] + (b * b).sum(-1)[..., None, :] - 2.0 * a @ b.mT
+    return sq.clamp_min(0.0)
+
+
+def _log_box(raw: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
+    """Map an unconstrained parameter to ``log theta`` in ``[log lo, log hi]``."""
+    a, b = math.log(lo), math.log(hi)
+    return a + (b - a) * torch.sigmoid(raw)
+
+
+def _raw_from_value(value: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    a, b = math.log(lo), math.log(hi)
+    t = (np.log(np.clip(value, lo * (1 + 1e-9), hi * (1 - 1e-9))) - a) / (b - a)
+    return np.log(t) - np.log1p(-t)
+
+
+def _lognormal_logpdf(log_value: torch.Tensor, median: float, sd: float) -> torch.Tensor:
+    """Log density of a log-normal prior, in terms of ``log theta`` (up to a constant)."""
+    z = (log_value - math.log(median)) / sd
+    return -0.5 * z * z - log_value
+
+
+class GPSurrogate:
+    """Independent exact GPs of the displacement ``phi_tau(x) - x``, one per state dimension.
+
+    Build one with :meth:`fit` (or :meth:`load`); the constructor is internal.
+
+    Attributes
+    ----------
+    grid : Grid
+        The state box the inputs are scaled to (periodic dimensions taken from it).
+    ndim : int
+        State dimension M (number of inputs and of outputs).
+    nu : float
+        Matérn smoothness.
+    info : dict
+        ``n_pairs`` (pairs in the GP), ``n_input``, ``n_duplicates``, ``model``
+        (``"exact"`` or ``"subsample"``), ``hyperparameters`` (``lengthscale`` (M, M) in state
+        units, row = output, ``outputscale`` and ``noise`` (M,) in target units), ``jitter``,
+        ``iterations``, ``evaluations``, ``converged``, ``loss``, ``fit_seconds``.
+    warnings : list of str
+        Numerical events during the fit (jitter escalations, non-convergence, subsampling).
+    """
+
+    def __init__(
+        self,
+        X: np.ndarray,
+        Y: np.ndarray,
+        grid: Grid,
+        *,
+        nu: float,
+        log_lengthscale: np.ndarray,
+        log_outputscale: np.ndarray,
+        log_noise: np.ndarray,
+        jitter: float,
+        info: dict | None = None,
+        warnings_: list[str] | None = None,
+    ) -> None:
+        self.grid = grid
+        self.nu = float(nu)
+        self.X = np.asarray(X, dtype=np.float64)
+        self.Y = np.asarray(Y, dtype=np.float64)
+        disp = grid.wrap_difference(self.Y - self.X)
+        self._y_mean = disp.mean(axis=0)
+        std = disp.std(axis=0)
+        self._y_std = np.where(std > 1e-12 * (1.0 + np.abs(self._y_mean)), std, 1.0)
+        self._log_lengthscale = torch.as_tensor(log_lengthscale, dtype=_DTYPE).clone()
+        self._log_outputscale = torch.as_tensor(log_outputscale, dtype=_DTYPE).clone()
+        self._log_noise = torch.as_tensor(log_noise, dtype=_DTYPE).clone()
+        self.jitter = float(jitter)
+        self.info = dict(info or {})
+        self.warnings = list(warnings_ or [])
+        self._build_cache()
+
+    # ------------------------------------------------------------------ features
+    @property
+    def ndim(self) -> int:
+        """State dimension M."""
+        return self.grid.ndim
+
+    @staticmethod
+    def _feature_dims(grid: Grid) -> np.ndarray:
+        """State dimension of each input feature (periodic dims give two features)."""
+        return np.concatenate([[d, d] if p else [d] for d, p in enumerate(grid.periodic)]).astype(
+            np.int64
+        )
+
+    @staticmethod
+    def _features(grid: Grid, points: np.ndarray) -> torch.Tensor:
+        """Unit-box features, centred; periodic dims as a circle of circumference 1."""
+        u = (points - grid.lower) / grid.period
+        cols = []
+        for d, p in enumerate(grid.periodic):
+            if p:
+                theta = 2.0 * np.pi * u[:, d]
+                cols += [np.cos(theta) / (2 * np.pi), np.sin(theta) / (2 * np.pi)]
+            else:
+                cols.append(u[:, d] - 0.5)
+        return torch.as_tensor(np.stack(cols, axis=1), dtype=_DTYPE)
+
+    def _targets(self) -> torch.Tensor:
+        disp = self.grid.wrap_difference(self.Y - self.X)
+        return torch.as_tensor(((disp - self._y_mean) / self._y_std).T.copy(), dtype=_DTYPE)
+
+    # ------------------------------------------------------------------ cache
+    def _build_cache(self) -> None:
+        feat_dims = torch.as_tensor(self._feature_dims(self.grid))
+        with torch.no_grad():
+            F = self._features(self.grid, self.X)
+            ls = torch.exp(self._log_lengthscale)[:, feat_dims]  # (M, Df)
+            self._train_scaled = F[None, :, :] / ls[:, None, :]  # (M, N, Df)
+            self._ls_feat = ls
+            self._outputscale = torch.exp(self._log_outputscale)
+            self._noise = torch.exp(self._log_noise)
+            y = self._targets()
+            K = _matern(torch.sqrt(_sq_dist(self._train_scaled, self._train_scaled)), self.nu)
+            K = self._outputscale[:, None, None] * K
+            n = K.shape[-1]
+            eye = torch.eye(n, dtype=_DTYPE)
+            K.diagonal(dim1=-2, dim2=-1).copy_(self._outputscale[:, None].expand(-1, n))
+            K = K + (self._noise + self.jitter * self._outputscale)[:, None, None] * eye
+            L, info = torch.linalg.cholesky_ex(K)
+            if int(info.max()) > 0:
+                raise _CholeskyFailure(f"posterior Cholesky failed with jitter {self.jitter:g}")
+            self._alpha = torch.cholesky_solve(y[..., None], L)[..., 0]  # (M, N)
+            self._L_inv = torch.linalg.solve_triangular(L, eye.expand_as(L), upper=False)
+            self._L = L
+
+    # ------------------------------------------------------------------ fitting
+    @classmethod
+    def fit(
+        cls,
+        X,
+        Y,
+        grid: Grid,
+        *,
+        nu: float = 2.5,
+        max_iter: int = 100,
+        rtol: float = 1e-6,
+        seed: int | None = 0,
+        inducing: int | None = None,
+        inducing_threshold: int = 5000,
+        min_noise: float = 1e-6,
+        warm_start: int | None = 400,
+        verbose: bool = False,
+    ) -> GPSurrogate:
+        """Fit the GP to pairs ``(x_i, y_i = phi_tau(x_i))`` by ML-II.
+
+        Parameters
+        ----------
+        X, Y : array_like, shape (N, M)
+            Initial states and their images (finite). Exact duplicate inputs are merged
+            (images averaged); ``N`` must stay ``>= M + 1``.
+        grid : Grid
+            The state box (input scaling, periodic dimensions).
+        nu : {2.5, 1.5}, default 2.5
+            Matérn smoothness; must be > 1.
+        max_iter : int, default 100
+            Maximum L-BFGS iterations on the full data.
+        rtol : float, default 1e-6
+            Stop when the loss (negative log marginal likelihood per pair plus priors)
+            changes by less than ``rtol * max(1, |loss|)`` over 5 iterations.
+        seed : int, optional
+            Seed of the subsamples (warm start, large data).
+        inducing : int, optional
+            Number of pairs kept when the data are subsampled (default
+            ``inducing_threshold``). Setting it subsamples whenever ``N > inducing``.
+        inducing_threshold : int, default 5000
+            Above this many pairs the GP is fitted to a random subsample
+            (``info["model"] == "subsample"``) and a :class:`GPFitWarning` is issued.
+        min_noise : float, default 1e-6
+            Lower bound of the noise variance, relative to the variance of the standardised
+            targets. Smaller values track deterministic data more closely but make the
+            kernel matrix harder to factor (jitter then steps in).
+        warm_start : int, optional
+            With more pairs than this, first fit the hyperparameters on a random subset of
+            this size, then refine on all pairs (much cheaper; ``None`` disables).
+        verbose : bool, default False
+            Print the loss per block of iterations.
+
+        Returns
+        -------
+        GPSurrogate
+
+        Raises
+        ------
+        ValueError
+            Bad shapes, non-finite pairs, ``nu`` not in {1.5, 2.5}, fewer than ``M + 1``
+            distinct pairs.
+        """
+        t0 = time.perf_counter()
+        if not isinstance(grid, Grid):
+            raise TypeError(f"grid must be a Grid, got {type(grid).__name__}")
+        if nu not in (1.5, 2.5):
+            raise ValueError(f"nu must be 1.5 or 2.5 (Matérn with nu > 1), got {nu!r}")
+        m = grid.ndim
+        X = np.asarray(X, dtype=np.float64)
+        Y = np.asarray(Y, dtype=np.float64)
+        if X.ndim != 2 or X.shape[1] != m:
+            raise ValueError(f"X must have shape (N, {m}), got {X.shape}")
+        if Y.shape != X.shape:
+            raise ValueError(f"Y must have the shape of X {X.shape}, got {Y.shape}")
+        bad = ~(np.all(np.isfinite(X), axis=1) & np.all(np.isfinite(Y), axis=1))
+        if bad.any():
+            raise ValueError(
+                f"{int(bad.sum())} pairs are not finite (rows {np.flatnonzero(bad)[:10].tolist()});"
+                " drop them first (rl_roa.data.rollout_pairs does)"
+            )
+        if not (0 < min_noise < _NOISE_MAX):
+            raise ValueError(f"min_noise must be in (0, {_NOISE_MAX}), got {min_noise!r}")
+        if int(max_iter) != max_iter or max_iter < 1:
+            raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+        n_input = len(X)
+        X, Y, n_dup = merge_duplicates(X, Y, grid)
+        if len(X) < m + 1:
+            raise ValueError(
+                f"need at least M + 1 = {m + 1} distinct pairs to fit a GP in {m} dimensions, "
+                f"got {len(X)} (of {n_input} given)"
+            )
+        rng = np.random.default_rng(seed)
+        notes: list[str] = []
+        kind = "exact"
+        cap = inducing_threshold if inducing is None else int(inducing)
+        if cap < m + 1:
+            raise ValueError(f"inducing must be >= M + 1 = {m + 1}, got {cap}")
+        if len(X) > inducing_threshold or (inducing is not None and len(X) > cap):
+            keep = np.sort(rng.choice(len(X), size=cap, replace=False))
+            notes.append(f"subsampled {cap} of {len(X)} pairs")
+            warnings.warn(
+                f"GP fitted to a random subsample of {cap} of {len(X)} pairs",
+                GPFitWarning,
+                stacklevel=2,
+            )
+            X, Y = X[keep], Y[keep]
+            kind = "subsample"
+
+        fitter = _Fitter(X, Y, grid, nu, min_noise)
+        params = fitter.initial_params()
+        iterations = evaluations = 0
+        converged = False
+        loss = float("nan")
+        if warm_start is not None and len(X) > warm_start:
+            sub = np.sort(rng.choice(len(X), size=int(warm_start), replace=False))
+            warm = _Fitter(X[sub], Y[sub], grid, nu, min_noise, fitter.y_mean, fitter.y_std)
+            params, _, it, ev, _ = warm.optimise(params, 100, rtol, verbose)
+            iterations += it
+            evaluations += ev
+            fitter.jitter = max(fitter.jitter, warm.jitter)
+            fitter.events += warm.events
+        params, loss, it, ev, converged = fitter.optimise(params, max_iter, rtol, verbose)
+        iterations += it
+        evaluations += ev
+        if not converged:
+            notes.append(f"L-BFGS stopped after {max_iter} iterations without converging")
+        if fitter.events:
+            notes.append(
+                f"Cholesky failed {fitter.events} times; jitter raised to {fitter.jitter:g}"
+                " (relative to the output scale)"
+            )
+            warnings.warn(
+                f"kernel matrix not positive definite {fitter.events} times; fitted with "
+                f"jitter {fitter.jitter:g} x outputscale",
+                GPFitWarning,
+                stacklevel=2,
+            )
+        log_ls, log_os, log_noise = (p.detach() for p in fitter.constrained(params))
+        jitter = fitter.jitter
+        # The posterior factor can still fail where the loss did not (rare): escalate.
+        while True:
+            try:
+                gp = cls(
+                    X,
+                    Y,
+                    grid,
+                    nu=nu,
+                    log_lengthscale=log_ls.numpy(),
+                    log_outputscale=log_os.numpy(),
+                    log_noise=log_noise.numpy(),
+                    jitter=jitter,
+                )
+                break
+            except _CholeskyFailure:
+                jitter = _JITTER_START if jitter == 0 else 10 * jitter
+                notes.append(f"posterior Cholesky failed; jitter raised to {jitter:g}")
+                if jitter > _JITTER_MAX:
+                    raise
+        gp.warnings = notes
+        gp.info = {
+            "n_pairs": len(X),
+            "n_input": n_input,
+            "n_duplicates": int(n_dup),
+            "model": kind,
+            "nu": float(nu),
+            "hyperparameters": gp.hyperparameters(),
+            "jitter": float(jitter),
+            "jitter_events": int(fitter.events),
+            "iterations": int(iterations),
+            "evaluations": int(evaluations),
+            "converged": bool(converged),
+            "loss": float(loss),
+            "fit_seconds": time.perf_counter() - t0,
+        }
+        return gp
+
+    # ------------------------------------------------------------------ hyperparameters
+    def hyperparameters(self) -> dict:
+        """Fitted hyperparameters in state / target units (JSON-ready lists).
+
+        ``lengthscale[l][d]`` is output ``l``'s lengthscale along state dimension ``d`` (for
+        a periodic dimension: in the same units, measured along the circle's chord).
+        """
+        ls = torch.exp(self._log_lengthscale).numpy() * self.grid.period[None, :]
+        var = self._y_std**2
+        return {
+            "lengthscale": ls.tolist(),
+            "outputscale": (torch.exp(self._log_outputscale).numpy() * var).tolist(),
+            "noise": (torch.exp(self._log_noise).numpy() * var).tolist(),
+        }
+
+    def log_marginal_likelihood(self) -> np.ndarray:
+        """Log marginal likelihood per pair of each output GP (standardised targets, no priors).
+
+        Equals gpytorch's ``ExactMarginalLogLikelihood`` of the same model, shape (M,).
+        """
+        y = self._targets()
+        n = y.shape[-1]
+        with torch.no_grad():
+            quad = (y * self._alpha).sum(-1)
+            logdet = 2.0 * torch.log(self._L.diagonal(dim1=-2, dim2=-1)).sum(-1)
+            lml = -0.5 * (quad + logdet + n * math.log(2 * math.pi)) / n
+        return lml.numpy()
+
+    # ------------------------------------------------------------------ prediction
+    def _check_points(self, points) -> np.ndarray:
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != self.ndim:
+            raise ValueError(f"points must have shape (N, {self.ndim}), got {pts.shape}")
+        if not np.all(np.isfinite(pts)):
+            bad = np.flatnonzero(~np.all(np.isfinite(pts), axis=1))
+            raise ValueError(f"points has non-finite rows {bad[:10].tolist()}")
+        return pts
+
+    def predict(
+        self,
+        points,
+        chunk_size: int | None = None,
+        include_noise: bool = False,
+        *,
+        return_std: bool = True,
+        progress: bool | None = None,
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Posterior mean image and standard deviation at ``points``.
+
+        Parameters
+        ----------
+        points : array_like, shape (P, M)
+            Query states (finite; periodic coordinates need not be wrapped).
+        chunk_size : int, optional
+            Points per block; default keeps each ``(M, N, chunk)`` block near 64 MiB.
+        include_noise : bool, default False
+            Add the fitted observation noise to the variance (predictive σ of a new
+            observation rather than of the latent map).
+        return_std : bool, default True
+            With False, only the mean is computed (``std`` is None) — about ``N`` times
+            cheaper per point, e.g. for grid vertices.
+        progress : bool, optional
+            Show a tqdm progress bar; default: when ``P > 100,000``.
+
+        Returns
+        -------
+        mean : ndarray, shape (P, M)
+            Predicted image ``x + E[phi_tau(x) - x]``, lifted relative to ``x`` (not wrapped).
+        std : ndarray, shape (P, M) or None
+            Posterior standard deviation of each output.
+        """
+        pts = self._check_points(points)
+        p = len(pts)
+        m, n = self._alpha.shape
+        if chunk_size is None:
+            chunk_size = max(64, _CHUNK_ELEMENTS // (m * n)) if return_std else 2**14
+        if int(chunk_size) != chunk_size or chunk_size < 1:
+            raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
+        chunk_size = int(chunk_size)
+        feats = self._features(self.grid, pts)
+        disp = torch.empty((m, p), dtype=_DTYPE)
+        var = torch.empty((m, p), dtype=_DTYPE) if return_std else None
+        starts = range(0, p, chunk_size)
+        if progress is None:
+            progress = p > 100_000
+        if progress:
+            from tqdm.auto import tqdm
+
+            starts = tqdm(starts, desc="GP predict", unit="chunk", leave=False)
+        s2 = self._outputscale
+        with torch.no_grad():
+            for i in starts:
+                b = feats[None, i : i + chunk_size, :] / self._ls_feat[:, None, :]
+                ks = s2[:, None, None] * _matern(
+                    torch.sqrt(_sq_dist(self._train_scaled, b)), self.nu
+                )  # (M, N, c)
+                disp[:, i : i + chunk_size] = (self._alpha[:, None, :] @ ks)[:, 0, :]
+                if var is not None:
+                    v = self._L_inv @ ks
+                    var[:, i : i + chunk_size] = (s2[:, None] - (v * v).sum(-2)).clamp_min(0.0)
+        mean = pts + disp.numpy().T * self._y_std + self._y_mean
+        if var is None:
+            return mean, None
+        if include_noise:
+            var = var + self._noise[:, None]
+        std = np.sqrt(var.numpy().T) * self._y_std
+        return mean, std
+
+    def rmse(self, X, Y, *, per_dim: bool = False) -> float | np.ndarray:
+        """Root mean squared error of the predicted images against ``Y`` (wrapped difference).
+
+        Parameters
+        ----------
+        X, Y : array_like, shape (N, M)
+            Held-out pairs.
+        per_dim : bool, default False
+            Return the RMSE of each output, shape (M,), instead of the overall one.
+        """
+        X = self._check_points(X)
+        Y = np.asarray(Y, dtype=np.float64)
+        if Y.shape != X.shape:
+            raise ValueError(f"Y must have the shape of X {X.shape}, got {Y.shape}")
+        mean, _ = self.predict(X, return_std=False)
+        err = self.grid.wrap_difference(Y - mean)
+        if per_dim:
+            return np.sqrt(np.mean(err**2, axis=0))
+        return float(np.sqrt(np.mean(err**2)))
+
+    # ------------------------------------------------------------------ persistence
+    def save(self, path: str | Path) -> None:
+        """Save data, hyperparameters and fit info with ``torch.save``.
+
+        The Cholesky factor is recomputed by :meth:`load` from the saved float64 values,
+        which reproduces the predictions exactly on the same machine and library versions.
+        """
+        torch.save(
+            {
+                "format": _FORMAT_VERSION,
+                "grid": self.grid.to_dict(),
+                "X": torch.as_tensor(self.X),
+                "Y": torch.as_tensor(self.Y),
+                "nu": self.nu,
+                "log_lengthscale": self._log_lengthscale,
+                "log_outputscale": self._log_outputscale,
+                "log_noise": self._log_noise,
+                "jitter": self.jitter,
+                "info": self.info,
+                "warnings": self.warnings,
+            },
+            Path(path),
+        )
+
+    @classmethod
+    def load(cls, path: str | Path) -> GPSurrogate:
+        """Load a surrogate written by :meth:`save`."""
+        state = torch.load(Path(path), weights_only=True)
+        if state.get("format") != _FORMAT_VERSION:
+            raise ValueError(f"unknown GPSurrogate file format {state.get('format')!r} in {path}")
+        g = state["grid"]
+        grid = Grid(g["lower"], g["upper"], g["shape"], g["periodic"])
+        return cls(
+            state["X"].numpy(),
+            state["Y"].numpy(),
+            grid,
+            nu=state["nu"],
+            log_lengthscale=state["log_lengthscale"].numpy(),
+            log_outputscale=state["log_outputscale"].numpy(),
+            log_noise=state["log_noise"].numpy(),
+            jitter=state["jitter"],
+            info=state["info"],
+            warnings_=state["warnings"],
+        )
+
+    def __repr__(self) -> str:
+        return (
+            f"GPSurrogate(ndim={self.ndim}, n_pairs={len(self.X)}, nu={self.nu}, "
+            f"model={self.info.get('model', '?')!r})"
+        )
+
+
+class _Fitter:
+    """Negative log marginal likelihood (per pair, plus priors) and its L-BFGS minimisation."""
+
+    def __init__(self, X, Y, grid, nu, min_noise, y_mean=None, y_std=None) -> None:
+        self.grid = grid
+        self.nu = nu
+        self.min_noise = min_noise
+        disp = grid.wrap_difference(Y - X)
+        self.y_mean = disp.mean(axis=0) if y_mean is None else y_mean
+        if y_std is None:
+            std = disp.std(axis=0)
+            y_std = np.where(std > 1e-12 * (1.0 + np.abs(self.y_mean)), std, 1.0)
+        self.y_std = y_std
+        self.y = torch.as_tensor(((disp - self.y_mean) / self.y_std).T.copy(), dtype=_DTYPE)
+        self.F = GPSurrogate._features(grid, X)
+        self.feat_dims = torch.as_tensor(GPSurrogate._feature_dims(grid))
+        self.n = len(X)
+        self.eye = torch.eye(self.n, dtype=_DTYPE)
+        self.jitter = 0.0
+        self.events = 0
+
+    def initial_params(self) -> list[torch.Tensor]:
+        m = self.grid.ndim
+        ls = _raw_from_value(np.full((m, m), 0.3), *_LENGTHSCALE_BOUNDS)
+        os_ = _raw_from_value(np.ones(m), *_OUTPUTSCALE_BOUNDS)
+        noise = _raw_from_value(np.full(m, max(1e-3, 10 * self.min_noise)), self.min_noise, _NOISE_MAX)
+        return [torch.tensor(v, dtype=_DTYPE) for v in (ls, os_, noise)]
+
+    def constrained(self, params) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        raw_ls, raw_os, raw_noise = params
+        return (
+            _log_box(raw_ls, *_LENGTHSCALE_BOUNDS),
+            _log_box(raw_os, *_OUTPUTSCALE_BOUNDS),
+            _log_box(raw_noise, self.min_noise, _NOISE_MAX),
+        )
+
+    def loss(self, params) -> torch.Tensor:
+        log_ls, log_os, log_noise = self.constrained(params)
+        ls = torch.exp(log_ls)[:, self.feat_dims]
+        a = self.F[None, :, :] / ls[:, None, :]
+        sq = _sq_dist(a, a) * (1.0 - self.eye)  # exact zeros on the diagonal
+        # sqrt'(0) is infinite; the Matérn's derivative in r vanishes there, so guard it.
+        r = torch.sqrt(sq + (sq == 0).to(_DTYPE)) * (sq > 0)
+        s2 = torch.exp(log_os)
+        K0 = s2[:, None, None] * _matern(r, self.nu)
+        while True:
+            diag = torch.exp(log_noise) + self.jitter * s2
+            K = K0 + diag[:, None, None] * self.eye
+            L, info = torch.linalg.cholesky_ex(K)
+            if int(info.max()) == 0:
+                break
+            self.events += 1
+            self.jitter = _JITTER_START if self.jitter == 0 else 10 * self.jitter
+            if self.jitter > _JITTER_MAX:
+                raise np.linalg.LinAlgError(
+                    f"kernel matrix not positive definite even with jitter {self.jitter:g}"
+                )
+        alpha = torch.cholesky_solve(self.y[..., None], L)[..., 0]
+        nll = 0.5 * (self.y * alpha).sum(-1) + torch.log(L.diagonal(dim1=-2, dim2=-1)).sum(-1)
+        nll = nll + 0.5 * self.n * math.log(2 * math.pi)
+        prior = (
+            _lognormal_logpdf(log_ls, *_LENGTHSCALE_PRIOR).sum(-1)
+            + _lognormal_logpdf(log_os, *_OUTPUTSCALE_PRIOR)
+            + _lognormal_logpdf(log_noise, *_NOISE_PRIOR)
+        )
+        return (nll - prior).sum() / self.n
+
+    def optimise(self, params, max_iter: int, rtol: float, verbose: bool):
+        """L-BFGS in blocks of 5 iterations until the loss stops changing (relative ``rtol``)."""
+        params = [p.detach().clone().requires_grad_(True) for p in params]
+        opt = torch.optim.LBFGS(
+            params,
+            lr=1.0,
+            max_iter=5,
+            history_size=20,
+            tolerance_grad=1e-9,
+            tolerance_change=0.0,
+            line_search_fn="strong_wolfe",
+        )
+        evaluations = 0
+
+        def closure():
+            nonlocal evaluations
+            evaluations += 1
+            opt.zero_grad()
+            value = self.loss(params)
+            value.backward()
+            return value
+
+        prev = float("inf")
+        iterations = 0
+        converged = False
+        loss = float("nan")
+        while iterations < max_iter:
+            # LBFGS.step returns the loss at the start of the block.
+            loss = float(opt.step(closure))
+            iterations += 5
+            if verbose:
+                print(f"GP fit n={self.n} it={iterations} loss={loss:.6g} jitter={self.jitter:g}")
+            if not math.isfinite(loss):
+                break
+            if abs(prev - loss) <= rtol * max(1.0, abs(loss)):
+                converged = True
+                break
+            prev = loss
+        return [p.detach() for p in params], loss, iterations, evaluations, converged

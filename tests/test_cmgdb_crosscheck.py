@@ -1,0 +1,191 @@
+"""Cross-check of the Morse decomposition against cmgdb on the same grid and box map.
+
+cmgdb gets a batch rect function that computes exactly our ``TrueMap`` box (corners and
+centre, lifted along θ, one-cell padding), so any difference is in the cell graph, the SCCs
+or the Morse graph, not in the map. cmgdb drops the part of an image that leaves X, so we
+compare with ``escape="ignore"``; the sink only adds edges out of cells, so
+``escape="conservative"`` must give the same Morse graph too (checked below).
+
+Known difference, tolerated and counted (``test_cell_graphs_agree_up_to_ties``): cmgdb
+counts a box edge within ~1e-15·(upper − lower) of a grid line as touching it, and places
+its grid lines at ``lower·(1 − i/n) + upper·i/n``, while ``rl_roa.Grid`` uses
+``lower + i·width`` and an exact comparison. A box whose edge lies on a grid line up to
+rounding (an equilibrium on a grid vertex with integer padding: the pendulum's upright
+state at 2^12) may then touch a cell in one and not in the other.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import networkx as nx
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+import _systems as S
+from rl_roa import Grid, TrueMap, analyze
+from rl_roa.analysis import AnalysisResult
+from rl_roa.morse import cell_graph, morse_decomposition
+
+CMGDB = pytest.importorskip("CMGDB")
+
+PADDING = 1.0  # cells
+TIE_TOL = 1e-9  # cell widths: closer than this to touching counts as a rounding tie
+
+CASES = [("bistable", 12), ("bistable", 13), ("pendulum", 12), ("pendulum", 14)]
+
+
+@dataclass
+class Run:
+    name: str
+    subdiv: int
+    grid: Grid
+    ours: AnalysisResult
+    morse_graph: object  # CMGDB.MorseGraph
+    map_graph: object  # CMGDB.MapGraph
+    rects: np.ndarray  # rectangles cmgdb asked for, (n, 2M)
+    images: np.ndarray  # what our rect function returned for them, (n, 2M)
+
+
+def _system(name: str, subdiv: int):
+    if name == "bistable":
+        grid = Grid.from_subdiv(S.BISTABLE_LOWER, S.BISTABLE_UPPER, subdiv)
+        return S.bistable_map(tau=1.5), grid
+    return S.pendulum_lqr_map(tau=1.0), S.pendulum_grid(subdiv)
+
+
+@pytest.fixture(scope="module", params=CASES, ids=[f"{n}-2^{k}" for n, k in CASES])
+def run(request) -> Run:
+    name, subdiv = request.param
+    step, grid = _system(name, subdiv)
+    ours = analyze(TrueMap(step, padding=PADDING), grid, escape="ignore")
+
+    rect_map = S.corner_centre_rects(step, grid, PADDING, snap=True)
+    seen_rects, seen_images = [], []
+
+    def recording(rects):
+        out = rect_map(rects)
+        seen_rects.append(np.array(rects, dtype=np.float64))
+        seen_images.append(out)
+        return out
+
+    model = S.cmgdb_model(grid, subdiv, recording)
+    morse_graph, map_graph = CMGDB.ComputeMorseGraph(model, cache_map_graph=True)
+    return Run(
+        name,
+        subdiv,
+        grid,
+        ours,
+        morse_graph,
+        map_graph,
+        np.vstack(seen_rects),
+        np.vstack(seen_images),
+    )
+
+
+def _key(cells) -> frozenset:
+    return frozenset(np.asarray(cells).tolist())
+
+
+def _cmgdb_cell_of_vertex(run: Run) -> np.ndarray:
+    """Our flat cell index of every cmgdb grid vertex (cmgdb numbers them in tree order)."""
+    boxes = np.array(
+        [run.morse_graph.phase_space_box(v) for v in range(run.map_graph.num_vertices())]
+    )
+    m = run.grid.ndim
+    return run.grid.point_to_cell(0.5 * (boxes[:, :m] + boxes[:, m:]))
+
+
+def _our_morse_graph(run: Run) -> nx.DiGraph:
+    mg = run.ours.morse_graph
+    return nx.relabel_nodes(mg, {n: _key(c) for n, c in mg.nodes(data="cells")})
+
+
+def _cmgdb_morse_graph(run: Run) -> nx.DiGraph:
+    sets = S.cmgdb_morse_sets(run.grid, run.morse_graph)
+    g = nx.DiGraph()
+    g.add_nodes_from(_key(c) for c in sets)
+    g.add_edges_from((_key(sets[u]), _key(sets[v])) for u, v in run.morse_graph.edges())
+    return g
+
+
+def test_same_uniform_grid(run: Run):
+    # cmgdb's Model(k, k, k, ...) is uniform and bisects like Grid.from_subdiv.
+    m = run.grid.ndim
+    widths = run.rects[:, m:] - run.rects[:, :m]
+    np.testing.assert_allclose(widths, np.broadcast_to(run.grid.width, widths.shape), rtol=1e-12)
+    cells = run.grid.point_to_cell(0.5 * (run.rects[:, :m] + run.rects[:, m:]))
+    assert run.map_graph.num_vertices() == run.grid.n_cells
+    assert np.array_equal(np.unique(cells), np.arange(run.grid.n_cells))
+
+
+def test_same_box_map(run: Run):
+    # Our rect function for cmgdb reproduces TrueMap's boxes bit for bit.
+    m = run.grid.ndim
+    cells = run.grid.point_to_cell(0.5 * (run.rects[:, :m] + run.rects[:, m:]))
+    assert np.array_equal(run.images[:, :m], run.ours.images.lo[cells, 0])
+    assert np.array_equal(run.images[:, m:], run.ours.images.hi[cells, 0])
+
+
+def test_same_morse_sets(run: Run):
+    theirs = S.cmgdb_morse_sets(run.grid, run.morse_graph)
+    ours = [c for _, c in run.ours.morse_graph.nodes(data="cells")]
+    assert len(ours) == len(theirs) == run.morse_graph.num_vertices()
+    assert sorted(map(len, ours)) == sorted(map(len, theirs))
+    assert {_key(c) for c in ours} == {_key(c) for c in theirs}
+    if run.name == "bistable":
+        assert len(ours) == 3
+
+
+def test_same_morse_graph_edges(run: Run):
+    ours = nx.transitive_reduction(_our_morse_graph(run))
+    theirs = nx.transitive_reduction(_cmgdb_morse_graph(run))
+    assert set(ours.nodes) == set(theirs.nodes)
+    assert set(ours.edges) == set(theirs.edges)
+
+
+def test_attractors_are_cmgdb_minimal_nodes(run: Run):
+    # Without the sink an attractor is a Morse set with no edge out in cmgdb's graph.
+    theirs = _cmgdb_morse_graph(run)
+    minimal = {n for n in theirs if theirs.out_degree(n) == 0}
+    ours = {_key(d["cells"]) for _, d in run.ours.morse_graph.nodes(data=True) if d["attractor"]}
+    assert ours == minimal
+    if run.name == "pendulum":
+        assert len(ours) == 3  # upright and the two tilted equilibria (DESIGN §5)
+
+
+def test_conservative_escape_gives_the_same_morse_graph(run: Run):
+    cells = cell_graph(run.grid, run.ours.images, escape="conservative")
+    dec = morse_decomposition(cells, run.grid)
+    a = nx.relabel_nodes(dec.graph, {n: _key(c) for n, c in dec.graph.nodes(data="cells")})
+    b = _our_morse_graph(run)
+    assert set(a.nodes) == set(b.nodes)
+    assert set(a.edges) == set(b.edges)
+
+
+def test_cell_graphs_agree_up_to_ties(run: Run):
+    grid = run.grid
+    cell_of = _cmgdb_cell_of_vertex(run)
+    rows, cols = [], []
+    for v in range(run.map_graph.num_vertices()):
+        succ = np.asarray(run.map_graph.adjacencies(v), dtype=np.int64)
+        rows.append(np.full(len(succ), cell_of[v]))
+        cols.append(cell_of[succ])
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    n = grid.n_cells
+    theirs = sp.csr_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(n, n))
+    theirs.data[:] = 1
+    ours = run.ours.cells.adjacency[:n, :n]
+    diff = (theirs != ours).tocoo()
+    # Every difference must be a box that touches the cell up to rounding.
+    lo = run.ours.images.lo[diff.row, 0]
+    hi = run.ours.images.hi[diff.row, 0]
+    c_lo, c_hi = grid.cell_box(diff.col)
+    shift = np.where(grid.periodic, np.round((0.5 * (lo + hi) - c_lo) / grid.period), 0.0)
+    c_lo, c_hi = c_lo + shift * grid.period, c_hi + shift * grid.period
+    gap = np.maximum(c_lo - hi, lo - c_hi) / grid.width  # > 0 apart, < 0 overlapping
+    closest = gap.max(axis=1) if len(gap) else np.zeros(0)
+    print("DIFF", run.name, run.subdiv, diff.nnz, closest)
+    assert np.all(np.abs(closest) <= TIE_TOL), closest
+    assert diff.nnz <= 1e-3 * ours.nnz
