@@ -21,7 +21,7 @@ _ENVS = {
     "rl_roa/Quadrotor1D-v0": ("rl_roa.envs.quadrotor:Quadrotor1DEnv", 200),
     "rl_roa/MountainCar-v0": ("rl_roa.envs.mountain_car:MountainCarEnv", 999),
     "rl_roa/Ackermann-v0": ("rl_roa.envs.ackermann:AckermannEnv", 200),
-    "rl_roa/LunarLander1D-v0": ("rl_roa.envs.lunar_lander:LunarLander1DEnv", 200),
+    "rl_roa/LunarLander1D-v0": ("rl_roa.envs.lunar_lander:LunarLander1DEnv", 1000),
     "rl_roa/Acrobot-v0": ("rl_roa.envs.acrobot:AcrobotEnv", 400),
 }
 ENV_IDS = tuple(_ENVS)

@@ -198,8 +198,10 @@ class LanderTimeOptimalController(Controller):
 
     Full thrust is applied iff the lander is descending and its height is at most the
     distance it needs to stop under full thrust (the switching curve, computed exactly for
-    the varying mass); otherwise the engine is off. With ``margin`` (m) the switch comes
-    that much earlier.
+    the varying mass); otherwise the engine is off. The controller is sampled (zero-order
+    hold of ``env.dt``), so the test is made on the state predicted after one more period of
+    free fall: the switch comes at most one period early instead of up to one period late
+    (late costs ``sqrt(2 a |v| dt)`` of landing speed). ``margin`` (m) switches earlier still.
     """
 
     name = "toc"
@@ -231,7 +233,10 @@ class LanderTimeOptimalController(Controller):
     def physical(self, states):
         """Thrust, 0 or ``max_thrust``."""
         h, v, m = states[:, 0], states[:, 1], states[:, 2]
-        burn = (v < 0) & (h <= self.stopping_distance(v, m) + self.margin)
+        dt = self.env.dt
+        v_next = v - self.env.g * dt
+        h_next = h + v * dt - 0.5 * self.env.g * dt**2
+        burn = (v_next < 0) & (h_next <= self.stopping_distance(v_next, m) + self.margin)
         return np.where(burn, self.env.max_thrust, 0.0)[:, None]
 
     def config(self):

@@ -24,10 +24,11 @@ class LunarLander1DEnv(BenchmarkEnv):
       crosses ``h = 0`` stops at ``h = 0`` with the velocity reached.
     * Goal (success): ``|h| <= 0.1`` and ``|h_dot| <= 0.5``, any mass. With touchdown final,
       a soft landing stays in the goal for ever.
-    * Time: RK4, ``sim_dt`` = 0.01 s, ``dt`` = 0.05 s. The integrator step is 0.01 s (as for
-      the other mechanical systems) because the bang-bang thrust and the touchdown event
-      need it: at 0.1 s a late switch alone costs about 0.25 m/s of landing speed.
-    * Episode: 200 steps (10 s); terminates when the state leaves X (e.g. flying away).
+    * Time: RK4, ``sim_dt = dt`` = 0.01 s. The step is as fine as for the other mechanical
+      systems (not 0.1 s as for car and Ackermann) because bang-bang thrust and touchdown
+      need it: a thrust switch late by one period ``dt`` costs ``sqrt(2 a |h_dot| dt)`` of
+      landing speed (1.2 m/s from h0 = 5 at dt = 0.05 s, against the goal's 0.5).
+    * Episode: 1000 steps (10 s); terminates when the state leaves X (e.g. flying away).
 
     Version history: v0 — first version.
     """
@@ -40,7 +41,7 @@ class LunarLander1DEnv(BenchmarkEnv):
     GOAL_CENTER = (0.0, 0.0, 0.75)
     GOAL_HALFWIDTH = (0.1, 0.5, 0.25)
     SIM_DT = 0.01
-    DT = 0.05
+    DT = 0.01
     DEFAULT_HORIZON = 20.0
     DEFAULT_HOLD = 0.5
     DEFAULT_TAU = 1.0

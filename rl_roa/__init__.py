@@ -5,20 +5,30 @@ environments. Entry point: :func:`analyze`.
 """
 
 from rl_roa.analysis import AnalysisResult, analyze
+from rl_roa.data import Pairs, rollout_pairs, sample_states, segment_trajectories
 from rl_roa.grid import Grid, GridTooLargeError
 from rl_roa.maps import BoxImages, GPMap, TrueMap, confidence_z
+from rl_roa.refine import GPMGResult, gpmg
 from rl_roa.roa import false_positive, roa_ratio
+from rl_roa.surrogate import GPSurrogate
 
 __all__ = [
     "AnalysisResult",
     "BoxImages",
+    "GPMGResult",
     "GPMap",
+    "GPSurrogate",
+    "Pairs",
     "Grid",
     "GridTooLargeError",
     "TrueMap",
     "analyze",
     "confidence_z",
     "false_positive",
+    "gpmg",
     "roa_ratio",
+    "rollout_pairs",
+    "sample_states",
+    "segment_trajectories",
 ]
 __version__ = "0.1.0"

@@ -186,6 +186,5 @@ def test_cell_graphs_agree_up_to_ties(run: Run):
     c_lo, c_hi = c_lo + shift * grid.period, c_hi + shift * grid.period
     gap = np.maximum(c_lo - hi, lo - c_hi) / grid.width  # > 0 apart, < 0 overlapping
     closest = gap.max(axis=1) if len(gap) else np.zeros(0)
-    print("DIFF", run.name, run.subdiv, diff.nnz, closest)
     assert np.all(np.abs(closest) <= TIE_TOL), closest
     assert diff.nnz <= 1e-3 * ours.nnz
