@@ -42,6 +42,7 @@ SOURCES = ("probe", "recorded", "both")
 HISTORY_KEYS = (
     "timesteps",
     "coverage",
+    "goal_attractor_size",
     "morse_nodes",
     "attractors",
     "confidence",
@@ -79,6 +80,9 @@ class RoACallback(BaseCallback):
     ``roa/coverage``
         vol(RoA of the goal attractor) / vol(X); 0 when no attractor holds the goal
         (:func:`rl_roa.refine.goal_attractor`).
+    ``roa/goal_attractor_size``
+        vol(goal attractor's Morse set) / vol(X): a coverage whose attractor is a large
+        blob of uncertainty certifies little (early in training the GP often makes one).
     ``roa/morse_nodes``, ``roa/attractors``
         Sizes of the Morse graph.
     ``roa/confidence``
@@ -128,8 +132,11 @@ class RoACallback(BaseCallback):
         they are biased. ``"both"``: their union. The default is ``"probe"`` (see
         ``benchmarks/results_callback.md`` for the measured hold-out errors).
     probe_budget : int, default 40_000
-        Propagations per evaluation for the probe pairs (``probe_budget // (tau / sim_dt)``
-        initial states; 400 on the pendulum with ``tau = 1``).
+        Propagations per evaluation for the probe pairs: ``probe_budget // (tau / sim_dt)``
+        initial states (400 on ``rl_roa/Pendulum-v0`` with ``tau = 1``), at most
+        ``max_probe``.
+    max_probe : int, default 256
+        Cap on the probe states (the GP fit grows as N^3; 256 pairs fit in about 2 s).
     n_holdout : int, default 32
         Held-out probe pairs for ``roa/gp_rmse`` (their propagations count too).
     max_recorded_pairs : int, default 1000
@@ -196,6 +203,7 @@ class RoACallback(BaseCallback):
         confidence: float = 0.95,
         source: str = "probe",
         probe_budget: int = 40_000,
+        max_probe: int = 256,
         n_holdout: int = 32,
         max_recorded_pairs: int = 1000,
         refine_rounds: int = 0,
@@ -217,6 +225,7 @@ class RoACallback(BaseCallback):
         for name, value in (
             ("eval_freq", eval_freq),
             ("probe_budget", probe_budget),
+            ("max_probe", max_probe),
             ("n_holdout", n_holdout),
             ("max_recorded_pairs", max_recorded_pairs),
             ("refine_rounds", refine_rounds),
@@ -263,6 +272,7 @@ class RoACallback(BaseCallback):
         self.confidence = float(confidence)
         self.source = source
         self.probe_budget = int(probe_budget)
+        self.max_probe = int(max_probe)
         self.n_holdout = int(n_holdout)
         self.max_recorded_pairs = int(max_recorded_pairs)
         self.refine_rounds = int(refine_rounds)
@@ -335,7 +345,7 @@ class RoACallback(BaseCallback):
         # Validates tau against the env's control period.
         probe_map = ClosedLoopMap(self.system, lambda x: x, self.tau)
         per_pair = probe_map.n_control * probe_map.n_substeps
-        n_probe = self.probe_budget // per_pair
+        n_probe = min(self.probe_budget // per_pair, self.max_probe)
         if self.source in ("probe", "both") and n_probe < self.grid.ndim + 1:
             raise ValueError(
                 f"probe_budget={self.probe_budget} buys {n_probe} probe rollouts of "
@@ -493,6 +503,9 @@ class RoACallback(BaseCallback):
             node = self._goal_node(result)
         entry["coverage"] = 0.0 if node is None else float(result.coverage(node))
         entry["goal_node"] = node
+        entry["goal_attractor_size"] = (
+            0.0 if node is None else result.morse_graph.nodes[node]["size"] / grid.n_cells
+        )
         entry["morse_nodes"] = int(result.n_morse)
         entry["attractors"] = len(result.attractors)
         entry["confidence"] = self.confidence
@@ -520,7 +533,7 @@ class RoACallback(BaseCallback):
     def _log_entry(self, entry: dict[str, Any]) -> None:
         rec = self.logger.record
         for key in (
-            "coverage", "morse_nodes", "attractors", "confidence", "propagations", "gp_rmse",
+            "coverage", "goal_attractor_size", "morse_nodes", "attractors", "confidence", "propagations", "gp_rmse",
             "seconds", "roa_ratio", "false_positive",
         ):
             value = entry.get(key)

@@ -1,0 +1,229 @@
+"""Morse graph + RoA of the pendulum-LQR box map: rl-roa against cmgdb, in the same run.
+
+Both sides get the same box map (DESIGN §5): the bounding box of the time-τ map (RK4,
+dt = 0.01 s, τ = 1 s) at the corners and the centre of each cell, θ lifted next to the
+centre image, padded by one cell. rl-roa evaluates the map once per grid vertex and cell
+centre (``TrueMap``); cmgdb gets the natural batch rect function (``2**M + 1`` evaluations a
+cell). Both drop the part of an image that leaves X (``escape="ignore"``), so their Morse
+graphs must be identical — the ``same`` column checks the Morse sets (as cell sets) and the
+transitively reduced edges.
+
+Columns: ``map`` = our map stage (its share inside ``step`` in ``eval``), ``b→c`` box →
+cells (``Grid.boxes_to_cells``), ``csr`` the rest of ``cell_graph`` (index ranges, CSR build),
+``scc`` ``connected_components``, ``cond`` the rest of ``morse_decomposition`` (condensation
+products, reachability pass, Morse graph), ``roa`` the labelling; ``g+r`` = graph + Morse +
+RoA stages (DESIGN target: < 1 s at 2^16). ``cmgdb`` = ``set_batch_map`` +
+``ComputeMorseGraph``, its share inside the rect function in ``c.eval``.
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_morse.py                # 2^12 ... 2^18
+    .venv/bin/python benchmarks/bench_morse.py --max-subdiv 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime as dt
+import functools
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import networkx as nx
+import numpy as np
+import scipy
+
+import rl_roa
+import rl_roa.morse
+from rl_roa import TrueMap, analyze
+from rl_roa.grid import Grid
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+import _systems as S  # noqa: E402  (shared closed-form systems; swap for rl_roa.envs later)
+
+PADDING = 1.0
+
+
+class Timers(dict):
+    """Accumulated seconds per name."""
+
+    def add(self, name: str, seconds: float) -> None:
+        self[name] = self.get(name, 0.0) + seconds
+
+
+def timed(fn, timers: Timers, name: str):
+    """``fn`` that adds its wall time to ``timers[name]``."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        t = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            timers.add(name, time.perf_counter() - t)
+
+    return wrapper
+
+
+@contextlib.contextmanager
+def stage_timers(timers: Timers):
+    """Time engine sub-stages by wrapping a few functions for the duration of a run."""
+    patches = [
+        (Grid, "boxes_to_cells"),
+        (rl_roa.morse, "connected_components"),
+    ]
+    saved = [(obj, name, getattr(obj, name)) for obj, name in patches]
+    try:
+        for obj, name, fn in saved:
+            setattr(obj, name, timed(fn, timers, name))
+        yield timers
+    finally:
+        for obj, name, fn in saved:
+            setattr(obj, name, fn)
+
+
+def run_ours(step, grid: Grid) -> tuple[rl_roa.AnalysisResult, Timers]:
+    timers = Timers()
+    timed_step = timed(step, timers, "eval")
+    with stage_timers(timers):
+        t = time.perf_counter()
+        res = analyze(TrueMap(timed_step, padding=PADDING), grid, escape="ignore")
+        timers["total"] = time.perf_counter() - t
+    return res, timers
+
+
+def run_cmgdb(step, grid: Grid, subdiv: int):
+    import CMGDB
+
+    timers = Timers()
+    rect_map = timed(S.corner_centre_rects(step, grid, PADDING), timers, "eval")
+    t = time.perf_counter()
+    model = S.cmgdb_model(grid, subdiv, rect_map)
+    morse_graph, _ = CMGDB.ComputeMorseGraph(model)
+    timers["total"] = time.perf_counter() - t
+    return morse_graph, timers
+
+
+def same_morse_graph(grid: Grid, ours: nx.DiGraph, theirs) -> bool:
+    key = lambda cells: frozenset(np.asarray(cells).tolist())  # noqa: E731
+    a = nx.relabel_nodes(ours, {n: key(c) for n, c in ours.nodes(data="cells")})
+    sets = S.cmgdb_morse_sets(grid, theirs)
+    b = nx.DiGraph()
+    b.add_nodes_from(key(c) for c in sets)
+    b.add_edges_from((key(sets[u]), key(sets[v])) for u, v in theirs.edges())
+    if set(a.nodes) != set(b.nodes):
+        return False
+    return set(nx.transitive_reduction(a).edges) == set(nx.transitive_reduction(b).edges)
+
+
+def uptime() -> str:
+    try:
+        return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    except OSError:
+        return "n/a"
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def fmt(x: float) -> str:
+    return f"{x:.3f}" if x < 10 else f"{x:.1f}"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--min-subdiv", type=int, default=12)
+    ap.add_argument("--max-subdiv", type=int, default=18)
+    ap.add_argument("--step", type=int, default=2, help="subdiv increment")
+    ap.add_argument("--repeat", type=int, default=3, help="best of N up to 2^14 cells")
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results_morse.md")
+    args = ap.parse_args(argv)
+
+    import CMGDB  # noqa: F401  (fail early if missing)
+    from importlib.metadata import version
+
+    step = S.pendulum_lqr_map(tau=1.0, dt=0.01)
+    load_before = uptime()
+    header = (
+        "| cells | ours s | map (eval) | b→c | csr | scc | cond | roa | g+r | "
+        "evals | cmgdb s (c.eval) | c.evals | ratio | same |"
+    )
+    rule = "|" + "---|" * (header.count("|") - 1)
+    rows = [header, rule]
+    print(header)
+    print(rule)
+    for subdiv in range(args.min_subdiv, args.max_subdiv + 1, args.step):
+        grid = S.pendulum_grid(subdiv)
+        reps = args.repeat if subdiv <= 14 else 1
+        best_ours = best_cmgdb = None
+        for _ in range(reps):
+            res, t_ours = run_ours(step, grid)
+            if best_ours is None or t_ours["total"] < best_ours[1]["total"]:
+                best_ours = (res, t_ours)
+            mg, t_cm = run_cmgdb(step, grid, subdiv)
+            if best_cmgdb is None or t_cm["total"] < best_cmgdb[1]["total"]:
+                best_cmgdb = (mg, t_cm)
+        res, t_ours = best_ours
+        mg, t_cm = best_cmgdb
+        sec = res.seconds
+        b2c = t_ours.get("boxes_to_cells", 0.0)
+        scc = t_ours.get("connected_components", 0.0)
+        gr = sec["graph"] + sec["morse"] + sec["roa"]
+        same = same_morse_graph(grid, res.morse_graph, mg)
+        cells = grid.n_cells
+        line = (
+            f"| 2^{subdiv} ({cells:,}) | **{fmt(t_ours['total'])}** | "
+            f"{fmt(sec['map'])} ({fmt(t_ours['eval'])}) | {fmt(b2c)} | "
+            f"{fmt(sec['graph'] - b2c)} | {fmt(scc)} | {fmt(sec['morse'] - scc)} | "
+            f"{fmt(sec['roa'])} | {fmt(gr)} | {res.evaluations:,} | "
+            f"**{fmt(t_cm['total'])}** ({fmt(t_cm['eval'])}) | {(2**grid.ndim + 1) * cells:,} | "
+            f"**{t_cm['total'] / t_ours['total']:.2f}×** | "
+            f"{'yes' if same else 'NO'} ({res.n_morse} sets) |"
+        )
+        rows.append(line)
+        print(line, flush=True)
+    load_after = uptime()
+
+    meta = [
+        "# Morse graph + RoA: rl-roa vs cmgdb (pendulum-LQR box map)",
+        "",
+        f"Generated by `benchmarks/bench_morse.py` on {dt.datetime.now():%Y-%m-%d %H:%M}.",
+        "",
+        f"- machine: {cpu_model()}, {platform.machine()}, "
+        f"{len(__import__('os').sched_getaffinity(0))} cores available",
+        f"- load before: `{load_before}`",
+        f"- load after: `{load_after}`",
+        f"- python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__},"
+        f" rl-roa {rl_roa.__version__}, cmgdb {version('cmgdb')}",
+        f"- best of {args.repeat} up to 2^14 cells, one run above",
+        "",
+        "Pendulum under saturated LQR, RK4 dt = 0.01 s, τ = 1 s, X = [−π, π] × [−2π, 2π], "
+        "θ periodic; corners + centre box, one-cell padding, `escape=\"ignore\"` (cmgdb's rule).",
+        "Times in seconds. ours = `analyze` end to end; map (eval) = map stage (time inside "
+        "the dynamics); b→c = `Grid.boxes_to_cells`; csr = rest of `cell_graph`; scc = "
+        "`connected_components`; cond = rest of `morse_decomposition` (condensation, "
+        "reachability, Morse graph); roa = labels; g+r = graph + Morse + RoA stages; "
+        "cmgdb = `set_batch_map` + `ComputeMorseGraph` (time inside its rect function); "
+        "ratio = cmgdb / ours; same = identical Morse sets and Morse-graph edges.",
+        "",
+    ]
+    text = "\n".join(meta + rows) + "\n"
+    args.out.write_text(text, encoding="utf-8")
+    print(f"\nwritten to {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,86 @@
+"""GPMG against the true map: the confidence map's coverage and the Morse graph it finds."""
+
+import networkx as nx
+import numpy as np
+import pytest
+
+from rl_roa import GPMap, GPSurrogate, Grid, analyze, gpmg, rollout_pairs, sample_states
+from rl_roa.maps import confidence_z
+from tests.systems import bistable
+
+# Equilibria at (±1, 0) and (0, 0) fall inside cells, not on grid vertices: on a vertex the
+# true map's image touches four cells while a GP mean off by 1e-5 touches one, and the Morse
+# sets split into singletons (a granularity artefact, not a disagreement).
+GRID = Grid([-2.05, -2.05], [1.95, 1.95], (32, 32))
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    pairs = rollout_pairs(bistable, sample_states(GRID, 300, seed=1), GRID)
+    return GPSurrogate.fit(pairs.X, pairs.Y, GRID, seed=0)
+
+
+def _morse_signature(result):
+    """Morse sets as frozensets of cells, and the edges between them."""
+    sets = {n: frozenset(c.tolist()) for n, c in result.morse_graph.nodes(data="cells")}
+    edges = {(sets[a], sets[b]) for a, b in result.morse_graph.edges}
+    return set(sets.values()), edges
+
+
+def test_confidence_z_is_bonferroni_like():
+    assert confidence_z(0.95, 1) == pytest.approx(1.959964, rel=1e-6)
+    # Per-dimension level (1 - δ)^{1/M}: wider for more dimensions.
+    assert confidence_z(0.95, 2) > confidence_z(0.95, 1)
+    with pytest.raises(ValueError):
+        confidence_z(1.0, 2)
+
+
+def test_confidence_map_contains_true_centre_images(fitted):
+    gmap = GPMap(fitted, confidence=0.95)
+    images = gmap.cell_images(GRID)
+    truth = bistable(GRID.cell_centers())
+    inside = np.all((images.lo[:, 1] <= truth) & (truth <= images.hi[:, 1]), axis=1)
+    assert inside.mean() >= 0.95
+
+
+def test_gpmg_finds_the_topmg_morse_graph(fitted):
+    top = analyze(bistable, GRID)
+    gp = analyze(GPMap(fitted, confidence=0.95), GRID)
+    assert top.n_morse == 3 and len(top.attractors) == 2
+    assert _morse_signature(gp) == _morse_signature(top)
+    assert nx.is_isomorphic(gp.morse_graph, top.morse_graph)
+    right = top.node_containing([1.0, 0.0])
+    same = gp.node_containing([1.0, 0.0])
+    # The GP's RoA of the right attractor is the TopMG one up to a column of cells.
+    diff = np.count_nonzero((gp.labels == same) != (top.labels == right))
+    assert diff <= GRID.shape[1]
+
+
+def test_gpmg_pipeline_counts_propagations_and_logs_rounds():
+    calls = []
+
+    def phi(x):
+        calls.append(len(x))
+        return bistable(x)
+
+    run = gpmg(
+        phi,
+        GRID,
+        samples=100,
+        rounds=2,
+        per_round=10,
+        goal_point=[1.0, 0.0],
+        seed=0,
+        fit_kwargs={"max_iter": 30},
+    )
+    assert sum(calls) == 120 == run.propagations  # no counter: one per state
+    assert [h["round"] for h in run.history] == [0, 1, 2]
+    assert [h["pairs"] for h in run.history] == [100, 110, 120]
+    assert run.goal in run.analysis.attractors
+    assert 0.3 < run.coverage() <= 0.55
+    assert "gp_rmse" in run.history[1]
+
+
+def test_gpmg_rejects_too_few_samples():
+    with pytest.raises(ValueError, match="M \\+ 1"):
+        gpmg(bistable, GRID, samples=2)
