@@ -1,12 +1,14 @@
 """Morse graph + RoA of the pendulum-LQR box map: rl-roa against cmgdb, in the same run.
 
-Both sides get the same box map (DESIGN §5): the bounding box of the time-τ map (RK4,
-dt = 0.01 s, τ = 1 s) at the corners and the centre of each cell, θ lifted next to the
-centre image, padded by one cell. rl-roa evaluates the map once per grid vertex and cell
-centre (``TrueMap``); cmgdb gets the natural batch rect function (``2**M + 1`` evaluations a
-cell). Both drop the part of an image that leaves X (``escape="ignore"``), so their Morse
-graphs must be identical — the ``same`` column checks the Morse sets (as cell sets) and the
-transitively reduced edges.
+Both sides get the same box map (DESIGN §5): the bounding box of the time-τ map at the
+corners and the centre of each cell, θ lifted next to the centre image, padded by one cell.
+The map is ``rl_roa.envs.closed_loop_map("rl_roa/Pendulum-v0", "lqr", tau=1.0)`` (RK4 with
+sim_dt = 0.01 s, control held for the env's 0.05 s period); ``tests/_systems.py`` falls back
+to its own copy of the dynamics if ``rl_roa.envs`` does not import. rl-roa evaluates the map
+once per grid vertex and cell centre (``TrueMap``); cmgdb gets the natural batch rect
+function (``2**M + 1`` evaluations a cell). Both drop the part of an image that leaves X
+(``escape="ignore"``), so their Morse graphs must be identical: the ``same`` column checks
+the Morse sets (as cell sets) and the transitively reduced edges.
 
 Columns: ``map`` = our map stage (its share inside ``step`` in ``eval``), ``b→c`` box →
 cells (``Grid.boxes_to_cells``), ``csr`` the rest of ``cell_graph`` (index ranges, CSR build),
@@ -151,10 +153,11 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results_morse.md")
     args = ap.parse_args(argv)
 
-    import CMGDB  # noqa: F401  (fail early if missing)
     from importlib.metadata import version
 
-    step = S.pendulum_lqr_map(tau=1.0, dt=0.01)
+    import CMGDB  # noqa: F401  (fail early if missing)
+
+    step, source = S.pendulum_lqr_map(tau=1.0)
     load_before = uptime()
     header = (
         "| cells | ours s | map (eval) | b→c | csr | scc | cond | roa | g+r | "
@@ -207,10 +210,11 @@ def main(argv=None) -> int:
         f"- load after: `{load_after}`",
         f"- python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__},"
         f" rl-roa {rl_roa.__version__}, cmgdb {version('cmgdb')}",
-        f"- best of {args.repeat} up to 2^14 cells, one run above",
+        f"- best of {args.repeat} up to 2^14 cells, one run above; dynamics from `{source}`",
         "",
-        "Pendulum under saturated LQR, RK4 dt = 0.01 s, τ = 1 s, X = [−π, π] × [−2π, 2π], "
-        "θ periodic; corners + centre box, one-cell padding, `escape=\"ignore\"` (cmgdb's rule).",
+        "Pendulum under saturated LQR (RK4 sim_dt 0.01 s; `rl_roa.envs` holds the control "
+        "for its 0.05 s period), τ = 1 s, X = [−π, π] × [−2π, 2π], "
+        'θ periodic; corners + centre box, one-cell padding, `escape="ignore"` (cmgdb\'s rule).',
         "Times in seconds. ours = `analyze` end to end; map (eval) = map stage (time inside "
         "the dynamics); b→c = `Grid.boxes_to_cells`; csr = rest of `cell_graph`; scc = "
         "`connected_components`; cond = rest of `morse_decomposition` (condensation, "

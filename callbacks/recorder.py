@@ -44,8 +44,10 @@ class _Ring:
 
     def ordered(self, empty_shape: tuple[int, ...], dtype) -> np.ndarray:
         """The rows, oldest first, as a fresh array."""
-        if self.data is None or self.size == 0:
+        if self.data is None:
             return np.empty((0,) + empty_shape, dtype=dtype)
+        if self.size == 0:
+            return np.empty((0,) + self.data.shape[1:], dtype=self.data.dtype)
         if self.size < self.capacity:
             return self.data[: self.size].copy()
         return np.concatenate([self.data[self.pos :], self.data[: self.pos]])
@@ -234,10 +236,11 @@ class TransitionRecorder(
             ``n_recorded`` () int64, the total recorded including overwritten ones.
         """
         r = self._rings
-        states = r["states"].ordered((0,), np.float64)
+        m = 0 if self._state is None else self._state.size
+        states = r["states"].ordered((m,), np.float64)
         out = {
             "states": states,
-            "actions": r["actions"].ordered((0,), np.float64),
+            "actions": r["actions"].ordered(self.action_space.shape or (1,), np.float64),
             "next_states": r["next_states"].ordered((states.shape[1],), np.float64),
             "terminated": r["terminated"].ordered((), bool),
             "truncated": r["truncated"].ordered((), bool),

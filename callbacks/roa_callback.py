@@ -139,7 +139,7 @@ class RoACallback(BaseCallback):
         Cap on the probe states (the GP fit grows as N^3; 256 pairs fit in about 2 s).
     n_holdout : int, default 32
         Held-out probe pairs for ``roa/gp_rmse`` (their propagations count too).
-    max_recorded_pairs : int, default 1000
+    max_recorded_pairs : int, default 256
         Most recent recorded pairs used (shared over the sub-envs).
     refine_rounds : int, default 0
         Refinement rounds (paper, Step 4) per evaluation, each adding ``refine_points``
@@ -205,7 +205,7 @@ class RoACallback(BaseCallback):
         probe_budget: int = 40_000,
         max_probe: int = 256,
         n_holdout: int = 32,
-        max_recorded_pairs: int = 1000,
+        max_recorded_pairs: int = 256,
         refine_rounds: int = 0,
         refine_points: int = 32,
         goal=None,

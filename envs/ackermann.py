@@ -64,12 +64,14 @@ class AckermannEnv(BenchmarkEnv):
         """Physical parameters."""
         return {"wheelbase": self.wheelbase, "max_speed": self.max_speed, "max_steer": self.max_steer}
 
-    def derivatives(self, states, actions):
-        """Vector field, batched (N, 3)."""
-        v = actions[:, 0]
-        th = states[:, 2]
-        out = np.empty_like(states)
-        out[:, 0] = v * np.cos(th)
-        out[:, 1] = v * np.sin(th)
-        out[:, 2] = (v / self.wheelbase) * np.tan(actions[:, 1])
+    def field(self, x, u):
+        """Vector field, component-major (3, N)."""
+        v = u[0]
+        out = np.empty_like(x)
+        np.cos(x[2], out=out[0])
+        out[0] *= v
+        np.sin(x[2], out=out[1])
+        out[1] *= v
+        np.tan(u[1], out=out[2])
+        out[2] *= v * (1.0 / self.wheelbase)
         return out

@@ -83,9 +83,13 @@ class AcrobotEnv(BenchmarkEnv):
         m11 = self.i1 + self.m1 * self.lc1**2 + self.m2 * self.l1**2 + m22 + 2 * a * c2
         return m11, m12, m22
 
-    def bias(self, states):
-        """``h = C(q, qd) qd + b qd - tau_g(q)`` as two arrays (N,)."""
-        t1, t2, w1, w2 = states[:, 0], states[:, 1], states[:, 2], states[:, 3]
+    def bias(self, states, component_major: bool = False):
+        """``h = C(q, qd) qd + b qd - tau_g(q)`` as two arrays (N,).
+
+        ``states`` is (N, 4), or (4, N) with ``component_major=True``.
+        """
+        x = states if component_major else np.asarray(states).T
+        t1, t2, w1, w2 = x[0], x[1], x[2], x[3]
         a = self.m2 * self.l1 * self.lc2
         s2 = np.sin(t2)
         s1 = np.sin(t1)
@@ -96,18 +100,18 @@ class AcrobotEnv(BenchmarkEnv):
         h2 = a * s2 * w1**2 + self.damping * w2 + g2
         return h1, h2
 
-    def derivatives(self, states, actions):
-        """Vector field, batched (N, 4)."""
-        m11, m12, m22 = self.mass_matrix(states[:, 1])
-        h1, h2 = self.bias(states)
+    def field(self, x, u):
+        """Vector field, component-major (4, N)."""
+        m11, m12, m22 = self.mass_matrix(x[1])
+        h1, h2 = self.bias(x, component_major=True)
         r1 = -h1
-        r2 = actions[:, 0] - h2
-        det = m11 * m22 - m12**2
-        out = np.empty_like(states)
-        out[:, 0] = states[:, 2]
-        out[:, 1] = states[:, 3]
-        out[:, 2] = (m22 * r1 - m12 * r2) / det
-        out[:, 3] = (m11 * r2 - m12 * r1) / det
+        r2 = u[0] - h2
+        inv_det = 1.0 / (m11 * m22 - m12**2)
+        out = np.empty_like(x)
+        out[0] = x[2]
+        out[1] = x[3]
+        out[2] = (m22 * r1 - m12 * r2) * inv_det
+        out[3] = (m11 * r2 - m12 * r1) * inv_det
         return out
 
     def energy(self, states) -> np.ndarray:

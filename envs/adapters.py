@@ -211,8 +211,7 @@ class MountainCarContinuousAdapter(StateAdapter):
         return np.atleast_2d(np.asarray(states)).astype(np.float32)
 
     def _stock_step(self, x, a):
-        force = np.clip(a[:, 0], -1.0, 1.0)
-        p, v = mountain_car_update(x[:, 0], x[:, 1], force)
+        p, v = mountain_car_update(x[:, 0], x[:, 1], a[:, 0])
         return np.stack([p, v], axis=1)
 
     def step_batch(self, states, actions, n_substeps=None):

@@ -2,7 +2,7 @@
 
 :class:`BenchmarkEnv` implements ``reset``/``step``/reward/validation/rendering once; a system
 only declares its constants (state box, periodic mask, goal, action bounds, time steps) and its
-vector field :meth:`BenchmarkEnv.derivatives`. The batched integrator
+vector field :meth:`BenchmarkEnv.field` (component-major arrays, for speed). The batched integrator
 :meth:`BenchmarkEnv.step_batch` is the single implementation of the dynamics: ``env.step``
 calls it on a batch of one state.
 
@@ -102,7 +102,8 @@ class BenchmarkEnv(gym.Env[np.ndarray, np.ndarray]):
     trig_obs : bool
         If True, each periodic coordinate (angle) of the observation is replaced by its
         (cos, sin) pair; otherwise the observation is the state itself. Observations are
-        float32; the exact float64 state is in ``info["state"]``.
+        float32 within the bounds of X (see :meth:`obs_from_state`); the exact float64 state
+        is in ``info["state"]``.
 
     Notes
     -----
@@ -179,9 +180,19 @@ class BenchmarkEnv(gym.Env[np.ndarray, np.ndarray]):
         """Physical lower and upper action bounds, each shape (U,)."""
         raise NotImplementedError
 
+    def field(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Vector field in component-major layout: ``x`` (M, N), physical ``u`` (U, N) -> (M, N).
+
+        Subclasses implement this one (rows are state components, so each is a contiguous
+        vector on the hot path); :meth:`derivatives` is its (N, M) face.
+        """
+        raise NotImplementedError
+
     def derivatives(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """Vector field ``dx/dt`` at ``states`` (N, M) under physical ``actions`` (N, U)."""
-        raise NotImplementedError
+        x = np.asarray(states, dtype=np.float64)
+        u = np.asarray(actions, dtype=np.float64)
+        return self.field(x.T, u.T).T
 
     def params(self) -> dict[str, Any]:
         """Physical parameters (JSON-ready), part of every ground-truth cache key."""
@@ -224,15 +235,26 @@ class BenchmarkEnv(gym.Env[np.ndarray, np.ndarray]):
         return np.clip(a, -1.0, 1.0)
 
     # ---- dynamics ----------------------------------------------------------------------
-    def substep(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        """One integrator step of ``sim_dt`` (classical RK4) under physical actions."""
+    def _substep_t(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """One integrator step of ``sim_dt`` (classical RK4), component-major (M, N)."""
         h = self.sim_dt
-        f = self.derivatives
-        k1 = f(states, actions)
-        k2 = f(states + (0.5 * h) * k1, actions)
-        k3 = f(states + (0.5 * h) * k2, actions)
-        k4 = f(states + h * k3, actions)
-        return states + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+        f = self.field
+        k1 = f(x, u)
+        k2 = f(x + (0.5 * h) * k1, u)
+        k3 = f(x + (0.5 * h) * k2, u)
+        k4 = f(x + h * k3, u)
+        k2 += k3
+        k2 *= 2.0
+        k2 += k1
+        k2 += k4
+        k2 *= h / 6.0
+        return x + k2
+
+    def substep(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """One integrator step of ``sim_dt`` on states (N, M) under physical actions (N, U)."""
+        x = np.ascontiguousarray(np.asarray(states, dtype=np.float64).T)
+        u = np.ascontiguousarray(np.asarray(actions, dtype=np.float64).T)
+        return self._substep_t(x, u).T
 
     def step_batch(self, states, actions, n_substeps: int | None = None) -> np.ndarray:
         """Advance a batch of states by one control period (zero-order hold on the action).
@@ -260,12 +282,13 @@ class BenchmarkEnv(gym.Env[np.ndarray, np.ndarray]):
             raise ValueError(
                 f"actions must have shape ({x.shape[0]}, {self.action_dim}), got {a.shape}"
             )
-        u = self.physical_action(a)
+        u = np.ascontiguousarray(self.physical_action(a).T)
+        xt = np.ascontiguousarray(x.T)
         steps = self.n_substeps if n_substeps is None else int(n_substeps)
-        with np.errstate(invalid="ignore", over="ignore"):
+        with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
             for _ in range(steps):
-                x = self.substep(x, u)
-        return self.wrap(x)
+                xt = self._substep_t(xt, u)
+        return self.wrap(xt.T)
 
     # ---- observation / reward ----------------------------------------------------------
     def _make_observation_space(self) -> spaces.Box:
@@ -274,19 +297,22 @@ class BenchmarkEnv(gym.Env[np.ndarray, np.ndarray]):
             if self.periodic[d] and self.trig_obs:
                 low += [-1.0, -1.0]
                 high += [1.0, 1.0]
-            elif self.periodic[d]:
+            else:
                 low.append(self.state_space.low[d])
                 high.append(self.state_space.high[d])
-            else:
-                low.append(-np.inf)
-                high.append(np.inf)
         return spaces.Box(
             np.array(low, dtype=np.float32), np.array(high, dtype=np.float32), dtype=np.float32
         )
 
     def obs_from_state(self, states) -> np.ndarray:
-        """Observations (float32) of a batch of states (N, M), following ``trig_obs``."""
+        """Observations (float32) of a batch of states (N, M), following ``trig_obs``.
+
+        Coordinates are clipped to the bounds of X (and NaN set to 0) so that the observation
+        stays in :attr:`observation_space`; this only matters on the step that terminates an
+        episode by leaving X. The exact state is always in ``info["state"]``.
+        """
         x = np.atleast_2d(np.asarray(states, dtype=np.float64))
+        x = np.clip(np.nan_to_num(x, nan=0.0), self.state_space.low, self.state_space.high)
         if not self.trig_obs:
             return x.astype(np.float32)
         cols = []
@@ -354,8 +380,6 @@ class BenchmarkEnv(gym.Env[np.ndarray, np.ndarray]):
         terminated = not bool(self.in_state_space(x[None])[0])
         reward = -1.0 if terminated else float(self.reward_batch(x[None])[0])
         obs = self.obs_from_state(x)[0]
-        if terminated:
-            obs = np.nan_to_num(obs, nan=0.0, posinf=np.finfo(np.float32).max)
         info = {"state": x.copy(), "in_goal": bool(self.goal.contains(x[None])[0])}
         return obs, reward, terminated, False, info
 

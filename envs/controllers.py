@@ -245,12 +245,13 @@ class LanderTimeOptimalController(Controller):
 
 
 class AcrobotHybridController(Controller):
-    """Energy-pumping swing-up away from the top, LQR near it (Spong 1995).
+    """Swing-up away from the top, LQR near it (Spong 1995), switching on a fixed set.
 
-    The swing-up uses collocated partial feedback linearisation: the elbow follows
-    ``theta2_ddot = -kp theta2 - kd theta2_dot + ke (E* - E) theta1_dot``, the torque that
-    produces it is saturated at ``swing_torque``. The LQR (``lqr``) takes over on the
-    predetermined set ``(x - x*)^T S (x - x*) <= switch_level`` (S: its Riccati solution).
+    Swing-up: collocated partial feedback linearisation makes the elbow track
+    ``theta2_ref = alpha (2/pi) atan(theta1_dot) * clip((E* - E) / energy_scale, -1, 1)``
+    with ``theta2_ddot = kp (theta2_ref - theta2) - kd theta2_dot``; the torque producing it
+    is saturated at ``swing_torque``. The LQR (``lqr``) acts on the predetermined set
+    ``(x - x*)^T S (x - x*) <= switch_level`` (S: its Riccati solution).
     """
 
     name = "hybrid"
@@ -259,16 +260,18 @@ class AcrobotHybridController(Controller):
         self,
         env,
         lqr: LQRController,
-        switch_level: float = 30.0,
+        switch_level: float = 50.0,
+        alpha: float = 1.0,
         kp: float = 50.0,
         kd: float = 10.0,
-        ke: float = 5.0,
+        energy_scale: float = 5.0,
         swing_torque: float | None = None,
     ) -> None:
         super().__init__(env)
         self.lqr = lqr
         self.switch_level = float(switch_level)
-        self.kp, self.kd, self.ke = float(kp), float(kd), float(ke)
+        self.alpha, self.kp, self.kd = float(alpha), float(kp), float(kd)
+        self.energy_scale = float(energy_scale)
         self.swing_torque = env.max_torque if swing_torque is None else float(swing_torque)
         self.e_top = float(env.energy(env.goal.center[None])[0])
 
@@ -279,8 +282,9 @@ class AcrobotHybridController(Controller):
         near = np.einsum("ni,ij,nj->n", e, self.lqr.s, e) <= self.switch_level
         m11, m12, m22 = env.mass_matrix(states[:, 1])
         h1, h2 = env.bias(states)
-        e_err = self.e_top - env.energy(states)
-        v2 = -self.kp * states[:, 1] - self.kd * states[:, 3] + self.ke * e_err * states[:, 2]
+        gain = np.clip((self.e_top - env.energy(states)) / self.energy_scale, -1.0, 1.0)
+        ref = self.alpha * (2 / np.pi) * np.arctan(states[:, 2]) * gain
+        v2 = self.kp * (ref - states[:, 1]) - self.kd * states[:, 3]
         # theta1_ddot = -(m12 v2 + h1) / m11; tau = m12 theta1_ddot + m22 v2 + h2
         tau = (m22 - m12**2 / m11) * v2 + h2 - m12 * h1 / m11
         tau = np.clip(tau, -self.swing_torque, self.swing_torque)
@@ -292,9 +296,10 @@ class AcrobotHybridController(Controller):
         return super().config() | {
             "lqr": self.lqr.config(),
             "switch_level": self.switch_level,
+            "alpha": self.alpha,
             "kp": self.kp,
             "kd": self.kd,
-            "ke": self.ke,
+            "energy_scale": self.energy_scale,
             "swing_torque": self.swing_torque,
         }
 

@@ -85,6 +85,10 @@ class GroundTruth:
     propagations : int
         Integrator steps x states simulated (of that run).
     from_cache : bool
+    cells : ndarray of int64 or None
+        The simulated cells when only a subset was asked for (then ``inside`` holds their
+        samples only, in that order, and ``true_fraction`` is NaN on the other cells); None
+        when every cell was simulated.
     """
 
     grid: Any
@@ -95,15 +99,29 @@ class GroundTruth:
     seconds: float = 0.0
     propagations: int = 0
     from_cache: bool = False
+    cells: np.ndarray | None = None
 
     @property
     def volume_fraction(self) -> float:
-        """Estimated vol(true RoA) / vol(X)."""
-        return float(self.true_fraction.mean())
+        """Estimated vol(true RoA) / vol(X) (over the simulated cells)."""
+        return float(np.nanmean(self.true_fraction))
 
     def samples(self) -> np.ndarray:
-        """The sample states, shape (n_cells * samples_per_cell, M)."""
-        return sample_points(self.grid, self.samples_per_cell)
+        """The sample states, shape (len(inside), M)."""
+        return sample_points(self.grid, self.samples_per_cell, self.cells)
+
+    def scores(self, estimated) -> dict[str, float]:
+        """``roa_ratio`` and ``false_positive`` of an estimated RoA mask (n_cells,).
+
+        On a cell subset these are the subset estimates (ratio of sums over the subset,
+        false positives per simulated cell), unbiased for a uniformly random subset.
+        """
+        from rl_roa.roa import false_positive, roa_ratio
+
+        est = np.asarray(estimated, dtype=bool)
+        sel = slice(None) if self.cells is None else self.cells
+        tf = self.true_fraction[sel]
+        return {"roa_ratio": roa_ratio(est[sel], tf), "false_positive": false_positive(est[sel], tf)}
 
 
 def _fingerprint(controller, system) -> str:
@@ -161,6 +179,7 @@ def ground_truth_roa(
     use_cache: bool = True,
     chunk_size: int = 2**16,
     progress: bool = True,
+    cells=None,
 ) -> GroundTruth:
     """Ground-truth RoA of the goal region by simulating the closed loop from sub-cell samples.
 
@@ -185,6 +204,9 @@ def ground_truth_roa(
         States simulated together.
     progress : bool
         Show a tqdm progress bar over chunks.
+    cells : array_like of int, optional
+        Simulate only these cells (e.g. a random subset of a large 4-D grid); see
+        :attr:`GroundTruth.cells` and :meth:`GroundTruth.scores`.
 
     Returns
     -------
@@ -207,6 +229,10 @@ def ground_truth_roa(
         raise ValueError(f"control_period={period} is not a multiple of sim_dt={sysobj.sim_dt}")
     if horizon <= 0 or hold < 0 or hold > horizon:
         raise ValueError(f"need 0 <= hold <= horizon and horizon > 0, got {hold}, {horizon}")
+    if cells is not None:
+        cells = np.unique(np.asarray(cells, dtype=np.int64).reshape(-1))
+        if cells.size == 0 or cells[0] < 0 or cells[-1] >= grid.n_cells:
+            raise ValueError(f"cells must be flat indices in [0, {grid.n_cells}), got {cells}")
     n_periods = int(np.ceil(horizon / period - 1e-9))
     hold_periods = int(np.ceil(hold / period - 1e-9))
 
@@ -223,11 +249,19 @@ def ground_truth_roa(
         "control_period": period,
         "sim_dt": sysobj.sim_dt,
         "goal": [sysobj.goal.center.tolist(), sysobj.goal.halfwidth.tolist()],
+        "cells": None if cells is None else hashlib.sha256(cells.tobytes()).hexdigest(),
     }
     key = hashlib.sha256(json.dumps(params, sort_keys=True, default=str).encode()).hexdigest()
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     path = cache / f"{key}.npz"
-    n_samples = grid.n_cells * spc
+    todo = np.arange(grid.n_cells) if cells is None else cells
+    n_samples = len(todo) * spc
+
+    def fractions(inside):
+        frac = np.full(grid.n_cells, np.nan)
+        frac[todo] = inside.reshape(len(todo), spc).mean(axis=1)
+        return frac
+
     if use_cache and path.exists():
         with np.load(path, allow_pickle=False) as z:
             inside = np.unpackbits(z["inside"], count=n_samples).astype(bool)
@@ -235,25 +269,26 @@ def ground_truth_roa(
                 grid,
                 spc,
                 inside,
-                inside.reshape(grid.n_cells, spc).mean(axis=1),
+                fractions(inside),
                 params,
                 float(z["seconds"]),
                 int(z["propagations"]),
                 from_cache=True,
+                cells=cells,
             )
 
     t0 = time.perf_counter()
     inside = np.zeros(n_samples, dtype=bool)
     cells_per_chunk = max(1, chunk_size // spc)
-    starts = range(0, grid.n_cells, cells_per_chunk)
+    starts = range(0, len(todo), cells_per_chunk)
     if progress:
         from tqdm.auto import tqdm
 
         starts = tqdm(starts, desc="ground truth", unit="chunk", leave=False)
     total_steps = 0
     for c0 in starts:
-        cells = np.arange(c0, min(c0 + cells_per_chunk, grid.n_cells))
-        x = sample_points(grid, spc, cells)
+        chunk = todo[c0 : c0 + cells_per_chunk]
+        x = sample_points(grid, spc, chunk)
         ok, steps = _simulate(sysobj, controller, x, n_periods, substeps, hold_periods)
         inside[c0 * spc : c0 * spc + len(x)] = ok
         total_steps += steps
@@ -270,11 +305,5 @@ def ground_truth_roa(
         )
         os.replace(tmp, path)
     return GroundTruth(
-        grid,
-        spc,
-        inside,
-        inside.reshape(grid.n_cells, spc).mean(axis=1),
-        params,
-        seconds,
-        total_steps,
+        grid, spc, inside, fractions(inside), params, seconds, total_steps, cells=cells
     )

@@ -71,21 +71,21 @@ class LunarLander1DEnv(BenchmarkEnv):
         """Physical parameters."""
         return {"g": self.g, "k": self.k, "dry_mass": self.dry_mass, "max_thrust": self.max_thrust}
 
-    def derivatives(self, states, actions):
-        """Vector field, batched (N, 3); no thrust once the fuel is spent."""
-        m = states[:, 2]
-        u = np.where(m > self.dry_mass, actions[:, 0], 0.0)
-        out = np.empty_like(states)
-        out[:, 0] = states[:, 1]
-        out[:, 1] = u / m - self.g
-        out[:, 2] = -self.k * u
+    def field(self, x, u):
+        """Vector field, component-major (3, N); no thrust once the fuel is spent."""
+        m = x[2]
+        thrust = np.where(m > self.dry_mass, u[0], 0.0)
+        out = np.empty_like(x)
+        out[0] = x[1]
+        out[1] = thrust / m - self.g
+        out[2] = -self.k * thrust
         return out
 
-    def substep(self, states, actions):
-        """RK4 step with the touchdown event and the dry-mass floor."""
-        nxt = super().substep(states, actions)
-        landed = (states[:, 0] <= 0.0) & (states[:, 1] <= 0.0)
-        nxt[landed] = states[landed]
-        nxt[:, 0] = np.maximum(nxt[:, 0], 0.0)
-        nxt[:, 2] = np.maximum(nxt[:, 2], self.dry_mass)
+    def _substep_t(self, x, u):
+        """RK4 step with the touchdown event and the dry-mass floor, component-major."""
+        nxt = super()._substep_t(x, u)
+        landed = (x[0] <= 0.0) & (x[1] <= 0.0)
+        nxt[:, landed] = x[:, landed]
+        np.maximum(nxt[0], 0.0, out=nxt[0])
+        np.maximum(nxt[2], self.dry_mass, out=nxt[2])
         return nxt

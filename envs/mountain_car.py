@@ -12,21 +12,31 @@ POWER = 0.0015
 MIN_POSITION, MAX_POSITION, MAX_SPEED = -1.2, 0.6, 0.07
 
 
-def mountain_car_update(position, velocity, force):
+def mountain_car_update(position, velocity, action):
     """Gymnasium's ``MountainCarContinuous-v0`` update rule on arrays (one step).
+
+    Reproduces the stock arithmetic bit for bit, dtypes included: the stock env clips the
+    force with Python's ``min``/``max`` (a clipped force becomes a Python float, so its
+    ``force * power - 0.0025 cos(3 x)`` is evaluated in float64) and stores its state as
+    float32 after every step.
 
     Parameters
     ----------
-    position, velocity, force : ndarray, shape (N,)
-        ``force`` already clipped to [-1, 1]. Arithmetic follows the dtypes passed in.
+    position, velocity : ndarray, shape (N,)
+    action : ndarray, shape (N,)
+        The force before clipping to [-1, 1].
 
     Returns
     -------
     position, velocity : ndarray, shape (N,)
     """
+    action = np.asarray(action)
     cos_term = 0.0025 * np.cos(np.asarray(3 * position, dtype=np.float64))
-    velocity = velocity + force * POWER
-    velocity = velocity - cos_term.astype(velocity.dtype, copy=False)
+    clipped = np.abs(action) > 1.0
+    force = np.clip(action, -1.0, 1.0)
+    push = (force * POWER - cos_term.astype(force.dtype, copy=False)).astype(np.float64)
+    push = np.where(clipped, np.where(action > 0, POWER, -POWER) - cos_term, push)
+    velocity = velocity + push.astype(velocity.dtype, copy=False)
     velocity = np.clip(velocity, -MAX_SPEED, MAX_SPEED)
     position = np.clip(position + velocity, MIN_POSITION, MAX_POSITION)
     velocity = np.where((position == MIN_POSITION) & (velocity < 0), 0, velocity)
@@ -69,7 +79,7 @@ class MountainCarEnv(BenchmarkEnv):
         """Physical parameters."""
         return {"power": POWER, "max_position": MAX_POSITION, "max_speed": MAX_SPEED}
 
-    def substep(self, states, actions):
-        """One stock update (0.1 s)."""
-        p, v = mountain_car_update(states[:, 0], states[:, 1], actions[:, 0])
-        return np.stack([p, v], axis=1)
+    def _substep_t(self, x, u):
+        """One stock update (0.1 s), component-major."""
+        p, v = mountain_car_update(x[0], x[1], u[0])
+        return np.stack([p, v])

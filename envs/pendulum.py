@@ -72,16 +72,15 @@ class PendulumEnv(BenchmarkEnv):
             "max_torque": self.max_torque,
         }
 
-    def derivatives(self, states, actions):
-        """Pendulum vector field, batched (N, 2)."""
-        out = np.empty_like(states)
-        w = states[:, 1]
-        out[:, 0] = w
-        out[:, 1] = (
-            (self.g / self.length) * np.sin(states[:, 0])
-            + actions[:, 0] / self.inertia
-            - (self.damping / self.inertia) * w
-        )
+    def field(self, x, u):
+        """Pendulum vector field, component-major (2, N)."""
+        out = np.empty_like(x)
+        out[0] = x[1]
+        acc = out[1]
+        np.sin(x[0], out=acc)
+        acc *= self.g / self.length
+        acc += u[0] * (1.0 / self.inertia)
+        acc -= (self.damping / self.inertia) * x[1]
         return out
 
     def energy(self, states) -> np.ndarray:

@@ -48,9 +48,9 @@ class Quadrotor1DEnv(BenchmarkEnv):
         """Physical parameters."""
         return {"mass": self.mass, "g": self.g}
 
-    def derivatives(self, states, actions):
-        """Vector field, batched (N, 2)."""
-        out = np.empty_like(states)
-        out[:, 0] = states[:, 1]
-        out[:, 1] = actions[:, 0] / self.mass - self.g
+    def field(self, x, u):
+        """Vector field, component-major (2, N)."""
+        out = np.empty_like(x)
+        out[0] = x[1]
+        out[1] = u[0] / self.mass - self.g
         return out

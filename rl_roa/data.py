@@ -149,7 +149,9 @@ class Pairs:
         self.X = _as_states("X", self.X)
         self.Y = _as_states("Y", self.Y, self.X.shape[1])
         if len(self.X) != len(self.Y):
-            raise ValueError(f"X and Y must have the same length, got {len(self.X)} and {len(self.Y)}")
+            raise ValueError(
+                f"X and Y must have the same length, got {len(self.X)} and {len(self.Y)}"
+            )
         if self.propagations < 0:
             raise ValueError(f"propagations must be >= 0, got {self.propagations}")
 
@@ -252,7 +254,9 @@ def rollout_pairs(
             raise ValueError(f"step.propagations decreased by {-propagations} during the call")
     elif steps_per_pair is not None:
         if int(steps_per_pair) != steps_per_pair or steps_per_pair < 0:
-            raise ValueError(f"steps_per_pair must be a non-negative integer, got {steps_per_pair!r}")
+            raise ValueError(
+                f"steps_per_pair must be a non-negative integer, got {steps_per_pair!r}"
+            )
         propagations = int(steps_per_pair) * len(X)
     else:
         propagations = len(X)

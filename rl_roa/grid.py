@@ -268,47 +268,62 @@ class Grid:
         count[~finite] = 0
         return first_c, count, escapes
 
-    def boxes_to_cells(self, lo, hi, *, max_pairs: int = 2**24):
-        """All (box, cell) pairs with the cell meeting the box; the escape flags of the boxes.
+    def boxes_to_cells(self, lo, hi, *, max_pairs: int = 2**26):
+        """The cells meeting each box, in CSR form, and the escape flags of the boxes.
 
         Parameters
         ----------
         lo, hi : ndarray, shape (N, M)
             Box corners in lifted coordinates (periodic dimensions need not be wrapped).
         max_pairs : int
-            Refuse (``GridTooLargeError``) to produce more pairs than this in one call.
+            Refuse (``GridTooLargeError``) to produce more box-cell pairs than this.
 
         Returns
         -------
-        rows : ndarray of int64, shape (P,)
-            Index of the box of each pair.
+        indptr : ndarray of int64, shape (N + 1,)
+            The cells of box ``i`` are ``cells[indptr[i]:indptr[i + 1]]``.
         cells : ndarray of int64, shape (P,)
-            Flat index of the covered cell.
+            Flat indices of the covered cells, each once per box.
         escapes : ndarray of bool, shape (N,)
         """
         first, count, escapes = self.box_index_ranges(lo, hi)
+        n = np.asarray(self.shape, dtype=np.int64)
+        first = np.where(self.periodic, np.mod(first, n), first)
         per_box = np.prod(count, axis=1)
-        total = int(per_box.sum())
+        indptr = np.zeros(len(per_box) + 1, dtype=np.int64)
+        np.cumsum(per_box, out=indptr[1:])
+        total = int(indptr[-1])
         if total > max_pairs:
             raise GridTooLargeError(
                 f"{total:,} box-cell pairs (~{total * 16 / 2**30:.1f} GiB) exceed max_pairs="
-                f"{max_pairs:,}: process fewer boxes at a time"
+                f"{max_pairs:,}: the image boxes are too large for this grid"
             )
-        rows = np.repeat(np.arange(len(per_box), dtype=np.int64), per_box)
-        start = np.cumsum(per_box) - per_box
-        local = np.arange(total, dtype=np.int64) - start[rows]
-        n = np.asarray(self.shape, dtype=np.int64)
-        cells = np.zeros(total, dtype=np.int64)
-        c = count[rows]
-        # Mixed-radix decomposition of the running offset, last dimension fastest.
-        for d in range(self.ndim - 1, -1, -1):
-            off = local % c[:, d]
-            local //= c[:, d]
-            idx = first[rows, d] + off
-            if self.periodic[d]:
-                idx %= n[d]
-            cells += idx * self.strides[d]
-        return rows, cells, escapes
+        cells = np.empty(total, dtype=np.int64)
+        # Boxes with the same count per dimension share one offset pattern: fill each group
+        # with dense broadcasting instead of decomposing every pair's offset.
+        key = np.ravel_multi_index(tuple(count.T), tuple(n + 1))
+        order = np.argsort(key, kind="stable")
+        key_sorted = key[order]
+        starts = np.flatnonzero(np.r_[True, key_sorted[1:] != key_sorted[:-1]])
+        ends = np.r_[starts[1:], len(order)]
+        for s, e in zip(starts, ends, strict=True):
+            c = count[order[s]]
+            n_pat = int(np.prod(c))
+            if n_pat == 0:
+                continue
+            offsets = np.indices(tuple(c)).reshape(self.ndim, -1)  # (M, C), C order
+            step = max(1, 2**22 // n_pat)
+            for b0 in range(s, e, step):
+                boxes = order[b0 : min(e, b0 + step)]
+                flat = np.zeros((len(boxes), n_pat), dtype=np.int64)
+                for d in range(self.ndim):
+                    col = first[boxes, d, None] + offsets[d]
+                    if self.periodic[d]:
+                        col -= n[d] * (col >= n[d])
+                    flat += col * self.strides[d]
+                pos = indptr[boxes, None] + np.arange(n_pat)
+                cells[pos] = flat
+        return indptr, cells, escapes
 
     # ------------------------------------------------------------------ memory
     def memory_estimate(self, edges_per_cell: float | None = None) -> int:

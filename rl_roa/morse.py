@@ -5,11 +5,13 @@ handful of nodes) is a ``networkx.DiGraph``.
 
 Steps (DESIGN §1.5):
 
-1. :func:`cell_graph` — CSR adjacency on cells plus one *sink* node ("escapes X").
+1. :func:`cell_graph` — CSR adjacency on cells, and the cells that map to the *sink*
+   ("escapes X"). The sink has no successors, so it is kept as a mask beside the matrix.
 2. :func:`morse_decomposition` — strongly connected components; the recurrent ones (more
-   than one cell, or a self-loop) are the Morse sets. The condensation is formed by sparse
-   products with the component indicator, and one pass over it in reverse topological order
-   gives, for every component, the bitset of Morse sets (and the sink) it can reach.
+   than one cell, or a self-loop) are the Morse sets. One pass over the condensation in
+   reverse topological order (Kahn's algorithm, one vectorised step per level, walking the
+   transposed cell graph so no condensed matrix is ever built) gives, for every component,
+   the bitset of Morse sets (and the sink) it can reach.
 3. The Morse graph is the transitive reduction of reachability among Morse sets.
 """
 
@@ -22,7 +24,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from rl_roa.grid import Grid, GridTooLargeError
+from rl_roa.grid import Grid
 from rl_roa.maps import BoxImages
 
 __all__ = ["CellGraph", "MorseDecomposition", "cell_graph", "morse_decomposition"]
@@ -32,37 +34,33 @@ ESCAPE_RULES = ("conservative", "ignore")
 
 @dataclass
 class CellGraph:
-    """Directed graph on the cells of a grid and one sink node (index ``n_cells``).
+    """Directed graph on the cells of a grid, and the cells with an edge to the sink.
 
     Attributes
     ----------
-    adjacency : scipy.sparse.csr_matrix, shape (n_cells + 1, n_cells + 1)
+    adjacency : scipy.sparse.csr_matrix, shape (n_cells, n_cells)
         ``adjacency[i, j] != 0`` iff cell j meets the image of cell i.
     escaping : ndarray of bool, shape (n_cells,)
-        Cells with an edge to the sink.
+        Cells with an edge to the sink ("escapes X", or a non-finite image).
     """
 
     adjacency: sp.csr_matrix
     escaping: np.ndarray
 
     @property
-    def sink(self) -> int:
-        """Index of the sink node."""
-        return self.adjacency.shape[0] - 1
-
-    @property
     def n_edges(self) -> int:
-        """Number of edges (duplicates merged)."""
-        return int(self.adjacency.nnz)
+        """Number of edges, those to the sink included."""
+        return int(self.adjacency.nnz + np.count_nonzero(self.escaping))
+
+    def with_sink(self) -> sp.csr_matrix:
+        """The adjacency with the sink as an extra last node, shape (n + 1, n + 1)."""
+        n = self.adjacency.shape[0]
+        sink_col = sp.csr_matrix(self.escaping.astype(np.int8)[:, None])
+        top = sp.hstack([self.adjacency, sink_col])
+        return sp.vstack([top, sp.csr_matrix((1, n + 1), dtype=np.int8)]).tocsr()
 
 
-def cell_graph(
-    grid: Grid,
-    images: BoxImages,
-    *,
-    escape: str = "conservative",
-    chunk_pairs: int = 2**23,
-) -> CellGraph:
+def cell_graph(grid: Grid, images: BoxImages, *, escape: str = "conservative") -> CellGraph:
     """Build the cell graph from image boxes.
 
     Parameters
@@ -74,48 +72,37 @@ def cell_graph(
         ``"conservative"``: a cell whose image reaches outside X (non-periodic dimensions)
         also maps to the sink. ``"ignore"``: the part outside X is dropped, as CMGDB does.
         Non-finite images map to the sink under both rules.
-    chunk_pairs : int
-        Box-cell pairs produced at a time (bounds the temporaries).
     """
     if escape not in ESCAPE_RULES:
         raise ValueError(f"escape must be one of {ESCAPE_RULES}, got {escape!r}")
     n = grid.n_cells
-    lo = images.lo.reshape(-1, grid.ndim)
-    hi = images.hi.reshape(-1, grid.ndim)
-    k = images.lo.shape[1]
     if images.lo.shape[0] != n:
         raise ValueError(f"images hold {images.lo.shape[0]} cells, the grid has {n}")
-    _, count, escapes = grid.box_index_ranges(lo, hi)
-    sizes = np.prod(count, axis=1)
-    total = int(sizes.sum())
-    est = total * 12 + n * 16
-    if est > 2**34:
-        raise GridTooLargeError(
-            f"the cell graph would hold {total:,} edges (~{est / 2**30:.1f} GiB): "
-            "the image boxes are too large for this grid (GP σ too big, or padding)"
-        )
-    rows_all, cols_all = [], []
-    # Chunk boundaries so that each chunk holds at most chunk_pairs pairs.
-    bounds = np.searchsorted(np.cumsum(sizes), np.arange(chunk_pairs, total, chunk_pairs))
-    starts = np.unique(np.r_[0, bounds, len(lo)])
-    for a, b in zip(starts[:-1], starts[1:], strict=True):
-        rows, cols, _ = grid.boxes_to_cells(lo[a:b], hi[a:b], max_pairs=max(total, 1))
-        rows_all.append(((rows + a) // k).astype(np.int32 if n < 2**31 else np.int64))
-        cols_all.append(cols.astype(rows_all[-1].dtype))
-    box_escapes = escapes.reshape(n, k).any(axis=1)
+    k = images.lo.shape[1]
+    lo = images.lo.reshape(-1, grid.ndim)
+    hi = images.hi.reshape(-1, grid.ndim)
+    box_ptr, box_cells, escapes = grid.boxes_to_cells(lo, hi, max_pairs=_max_pairs(n))
     to_sink = images.invalid.copy()
     if escape == "conservative":
-        to_sink |= box_escapes
-    sink_rows = np.flatnonzero(to_sink)
-    rows_all.append(sink_rows.astype(rows_all[0].dtype if rows_all else np.int64))
-    cols_all.append(np.full(len(sink_rows), n, dtype=rows_all[-1].dtype))
-    rows = np.concatenate(rows_all)
-    cols = np.concatenate(cols_all)
-    data = np.ones(len(rows), dtype=np.int8)
-    adj = sp.csr_matrix((data, (rows, cols)), shape=(n + 1, n + 1))
-    adj.sum_duplicates()
-    adj.data[:] = 1
+        to_sink |= escapes.reshape(n, k).any(axis=1)
+    if k == 1:
+        # One box per cell: its cover is already the CSR row, duplicate-free.
+        data = np.ones(len(box_cells), dtype=np.int8)
+        adj = sp.csr_matrix((data, box_cells, box_ptr), shape=(n, n))
+    else:
+        rows = np.repeat(np.arange(n * k, dtype=np.int64) // k, np.diff(box_ptr))
+        data = np.ones(len(rows), dtype=np.int8)
+        adj = sp.csr_matrix((data, (rows, box_cells)), shape=(n, n))
+        adj.sum_duplicates()
+        adj.data[:] = 1
     return CellGraph(adj, to_sink)
+
+
+def _max_pairs(n_cells: int) -> int:
+    """Edges allowed in one cell graph: a memory guard (about 12 bytes an edge)."""
+    from rl_roa.grid import DEFAULT_MEMORY_LIMIT
+
+    return max(DEFAULT_MEMORY_LIMIT // 24, 64 * n_cells)
 
 
 @dataclass
@@ -124,8 +111,8 @@ class MorseDecomposition:
 
     Attributes
     ----------
-    component : ndarray of int64, shape (n_cells + 1,)
-        Strongly connected component of every node (the sink included).
+    component : ndarray of int64, shape (n_cells,)
+        Strongly connected component of every cell.
     morse_components : ndarray of int64, shape (G,)
         Component id of each Morse set, in topological order (Morse set 0 reaches no set
         before it).
@@ -152,8 +139,8 @@ class MorseDecomposition:
         return len(self.morse_components)
 
     def cell_reach(self) -> np.ndarray:
-        """Reach bitset of every cell (not the sink), shape (n_cells, W)."""
-        return self.reach[self.component[:-1]]
+        """Reach bitset of every cell, shape (n_cells, W)."""
+        return self.reach[self.component]
 
     def reaches(self, node: int) -> np.ndarray:
         """Per component, whether it reaches Morse node ``node`` (``G``: the sink)."""
@@ -169,58 +156,80 @@ class MorseDecomposition:
         return mask
 
 
-def _reverse_topological_reach(cond: sp.csr_matrix, seeds: np.ndarray) -> np.ndarray:
-    """OR the seed bitsets backwards along a DAG, sinks first (Kahn's algorithm by levels).
+def _gather(indptr: np.ndarray, indices: np.ndarray, rows: np.ndarray):
+    """Concatenated ``indices[indptr[r]:indptr[r + 1]]`` over ``rows``, and each row's count."""
+    counts = indptr[rows + 1] - indptr[rows]
+    total = int(counts.sum())
+    offsets = np.repeat(indptr[rows] - (np.cumsum(counts) - counts), counts)
+    return indices[offsets + np.arange(total)], counts
 
-    ``cond`` is the condensation without self-loops; ``seeds`` (n, W) the own bits of each
-    node. Each level is one vectorised step, so the cost is O(V + E) plus a small constant
-    per level.
+
+def _unique_unsorted(values: np.ndarray, last: np.ndarray) -> np.ndarray:
+    """Distinct entries of ``values`` in O(len), no sort; ``last`` is scratch of size > max."""
+    last[values] = np.arange(len(values))
+    return values[last[values] == np.arange(len(values))]
+
+
+def _reverse_topological_reach(
+    adjacency: sp.csr_matrix, comp: np.ndarray, n_comp: int, seeds: np.ndarray
+) -> np.ndarray:
+    """OR the seed bitsets of components backwards along the condensation, sinks first.
+
+    Kahn's algorithm by levels on the condensation, walked through the transposed *cell*
+    graph: a component is final once every edge leaving it has been visited, and each cell
+    edge is visited once, when its target's component is final. O(V + E) plus a small
+    constant per level.
     """
+    n = adjacency.shape[0]
+    src_comp = comp[np.repeat(np.arange(n), np.diff(adjacency.indptr))]
+    leaving = src_comp != comp[adjacency.indices]
+    outdeg = np.bincount(src_comp[leaving], minlength=n_comp)
+    pred = adjacency.T.tocsr()  # pred[v] = the cells u with an edge u -> v
+    order = np.argsort(comp, kind="stable")
+    comp_ptr = np.zeros(n_comp + 1, dtype=np.int64)
+    np.cumsum(np.bincount(comp, minlength=n_comp), out=comp_ptr[1:])
+
     reach = seeds.copy()
-    pred = cond.T.tocsr()  # pred[v] lists the u with u -> v
-    outdeg = np.diff(cond.indptr).astype(np.int64)
+    flat = reach[:, 0] if reach.shape[1] == 1 else reach  # 1-D ufunc.at is much faster
+    scratch = np.empty(n_comp, dtype=np.int64)
     frontier = np.flatnonzero(outdeg == 0)
+    levels = 0
     while frontier.size:
-        sub = pred[frontier].tocoo()
-        if sub.nnz == 0:
+        levels += 1
+        cells, per_comp = _gather(comp_ptr, order, frontier)
+        preds, per_cell = _gather(pred.indptr, pred.indices, cells)
+        target = np.repeat(np.repeat(frontier, per_comp), per_cell)
+        source = comp[preds]
+        keep = source != target
+        source, target = source[keep], target[keep]
+        if source.size == 0:
             break
-        src = frontier[sub.row]
-        dst = sub.col.astype(np.int64)
-        np.bitwise_or.at(reach, dst, reach[src])
-        np.subtract.at(outdeg, dst, 1)
-        cand = np.unique(dst)
-        frontier = cand[outdeg[cand] == 0]
+        np.bitwise_or.at(flat, source, flat[target])
+        np.subtract.at(outdeg, source, 1)
+        frontier = _unique_unsorted(source[outdeg[source] == 0], scratch)
+    if reach.shape[1] == 1:
+        reach[:, 0] = flat
     return reach
 
 
 def morse_decomposition(graph: CellGraph, grid: Grid) -> MorseDecomposition:
     """Morse sets, their reachability and the Morse graph of a cell graph."""
     adj = graph.adjacency
-    n_nodes = adj.shape[0]
-    sink = graph.sink
     n_comp, comp = connected_components(adj, directed=True, connection="strong")
     comp = comp.astype(np.int64)  # scipy returns int32
     sizes = np.bincount(comp, minlength=n_comp)
     self_loop = np.bincount(comp, weights=(adj.diagonal() > 0), minlength=n_comp) > 0
     recurrent = (sizes > 1) | self_loop
-    recurrent[comp[sink]] = False
-
-    # Condensation by sparse products with the indicator P (nodes x components).
-    ind = sp.csr_matrix(
-        (np.ones(n_nodes, dtype=np.int8), (np.arange(n_nodes), comp)), shape=(n_nodes, n_comp)
-    )
-    cond = (ind.T @ adj @ ind).tocsr()
-    cond.setdiag(0)
-    cond.eliminate_zeros()
 
     morse_comp = np.flatnonzero(recurrent)
     g = len(morse_comp)
     words = (g + 1 + 63) // 64
     seeds = np.zeros((n_comp, words), dtype=np.uint64)
-    own = np.r_[morse_comp, comp[sink]]
-    bits = np.arange(g + 1)
-    np.bitwise_or.at(seeds, (own, bits // 64), np.uint64(1) << (bits % 64).astype(np.uint64))
-    reach = _reverse_topological_reach(cond, seeds)
+    bits = np.arange(g)
+    np.bitwise_or.at(seeds, (morse_comp, bits // 64), np.uint64(1) << (bits % 64).astype(np.uint64))
+    sink_word, sink_mask = g // 64, np.uint64(1) << np.uint64(g % 64)
+    seeds[np.unique(comp[graph.escaping]), sink_word] |= sink_mask
+    reach = _reverse_topological_reach(adj, comp, n_comp, seeds)
 
     # Number Morse sets topologically: a set reaches strictly more sets than any it reaches.
     n_reached = np.unpackbits(reach[morse_comp].view(np.uint8), axis=1).sum(axis=1)
@@ -241,8 +250,8 @@ def _bits_of(row: np.ndarray, n_bits: int) -> np.ndarray:
 def _morse_graph(grid, comp, morse_comp, reach, node_bit) -> nx.DiGraph:
     g = len(morse_comp)
     node_of_bit = np.argsort(node_bit)
-    cells_of = np.argsort(comp[:-1], kind="stable")
-    bounds = np.searchsorted(comp[:-1][cells_of], np.r_[morse_comp, morse_comp + 1])
+    cells_of = np.argsort(comp, kind="stable")
+    bounds = np.searchsorted(comp[cells_of], np.r_[morse_comp, morse_comp + 1])
     mg = nx.DiGraph()
     for i, c in enumerate(morse_comp):
         cells = np.sort(cells_of[bounds[i] : bounds[g + i]])

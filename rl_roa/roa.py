@@ -72,7 +72,7 @@ def roa_labels(
                 if only_a and clean:
                     members |= decomposition.node_mask([s])
         comp_label[comp_ok & _subset(sets, members)] = a
-    return comp_label[decomposition.component[:-1]]
+    return comp_label[decomposition.component]
 
 
 def _check_pair(estimated: np.ndarray, true_fraction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

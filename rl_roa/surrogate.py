@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy import optimize
 
 from rl_roa.data import merge_duplicates
 from rl_roa.grid import Grid
@@ -68,37 +69,33 @@ class _CholeskyFailure(RuntimeError):
 
 
 # ---------------------------------------------------------------------------- kernel maths
-def _matern(r: torch.Tensor, nu: float) -> torch.Tensor:
-    """Matérn correlation of scaled distances ``r`` (nu 1.5 or 2.5)."""
+def _matern_cross(a: torch.Tensor, b: torch.Tensor, nu: float) -> torch.Tensor:
+    """Matérn correlation between scaled point sets ``(M, N, D)`` and ``(M, P, D)``.
+
+    Distances are summed from per-feature differences (exact, no ``|a|^2 + |b|^2 - 2ab``
+    cancellation); the polynomial and the exponential are formed in place.
+    """
+    r2 = torch.zeros((a.shape[0], a.shape[1], b.shape[1]), dtype=a.dtype)
+    for f in range(a.shape[-1]):
+        diff = a[:, :, None, f] - b[:, None, :, f]
+        r2.addcmul_(diff, diff)
+    c = math.sqrt(2.0 * nu)
+    s = r2.sqrt_().mul_(c)  # c r, in place
+    e = torch.exp(-s)
     if nu == 2.5:
-        s = math.sqrt(5.0) * r
-        return (1.0 + s + s * s / 3.0) * torch.exp(-s)
-    s = math.sqrt(3.0) * r
-    return (1.0 + s) * torch.exp(-s)
+        poly = s * s
+        poly.div_(3.0).add_(s).add_(1.0)  # 1 + c r + (c r)^2 / 3 = 1 + sqrt5 r + 5/3 r^2
+    else:
+        poly = s.add_(1.0)
+    return poly.mul_(e)
 
 
-def _sq_dist(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Squared distances of batched point sets ``(B, N, D)``, ``(B, P, D)`` -> ``(B, N, P)``."""
-    sq = (a * a).sum(-1)[..., :, None] + (b * b).sum(-1)[..., None, :] - 2.0 * a @ b.mT
-    return sq.clamp_min(0.0)
-
-
-def _log_box(raw: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
-    """Map an unconstrained parameter to ``log theta`` in ``[log lo, log hi]``."""
-    a, b = math.log(lo), math.log(hi)
-    return a + (b - a) * torch.sigmoid(raw)
-
-
-def _raw_from_value(value: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    a, b = math.log(lo), math.log(hi)
-    t = (np.log(np.clip(value, lo * (1 + 1e-9), hi * (1 - 1e-9))) - a) / (b - a)
-    return np.log(t) - np.log1p(-t)
-
-
-def _lognormal_logpdf(log_value: torch.Tensor, median: float, sd: float) -> torch.Tensor:
-    """Log density of a log-normal prior, in terms of ``log theta`` (up to a constant)."""
-    z = (log_value - math.log(median)) / sd
-    return -0.5 * z * z - log_value
+def _standardisation(grid: Grid, X: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and standard deviation of the (wrapped) displacements, per output."""
+    disp = grid.wrap_difference(Y - X)
+    mean = disp.mean(axis=0)
+    std = disp.std(axis=0)
+    return mean, np.where(std > 1e-12 * (1.0 + np.abs(mean)), std, 1.0)
 
 
 class GPSurrogate:
@@ -141,10 +138,7 @@ class GPSurrogate:
         self.nu = float(nu)
         self.X = np.asarray(X, dtype=np.float64)
         self.Y = np.asarray(Y, dtype=np.float64)
-        disp = grid.wrap_difference(self.Y - self.X)
-        self._y_mean = disp.mean(axis=0)
-        std = disp.std(axis=0)
-        self._y_std = np.where(std > 1e-12 * (1.0 + np.abs(self._y_mean)), std, 1.0)
+        self._y_mean, self._y_std = _standardisation(grid, self.X, self.Y)
         self._log_lengthscale = torch.as_tensor(log_lengthscale, dtype=_DTYPE).clone()
         self._log_outputscale = torch.as_tensor(log_outputscale, dtype=_DTYPE).clone()
         self._log_noise = torch.as_tensor(log_noise, dtype=_DTYPE).clone()
@@ -194,12 +188,11 @@ class GPSurrogate:
             self._outputscale = torch.exp(self._log_outputscale)
             self._noise = torch.exp(self._log_noise)
             y = self._targets()
-            K = _matern(torch.sqrt(_sq_dist(self._train_scaled, self._train_scaled)), self.nu)
-            K = self._outputscale[:, None, None] * K
+            K = _matern_cross(self._train_scaled, self._train_scaled, self.nu)
+            K.mul_(self._outputscale[:, None, None])
             n = K.shape[-1]
             eye = torch.eye(n, dtype=_DTYPE)
-            K.diagonal(dim1=-2, dim2=-1).copy_(self._outputscale[:, None].expand(-1, n))
-            K = K + (self._noise + self.jitter * self._outputscale)[:, None, None] * eye
+            K += (self._noise + self.jitter)[:, None, None] * eye
             L, info = torch.linalg.cholesky_ex(K)
             if int(info.max()) > 0:
                 raise _CholeskyFailure(f"posterior Cholesky failed with jitter {self.jitter:g}")
@@ -239,8 +232,9 @@ class GPSurrogate:
         max_iter : int, default 100
             Maximum L-BFGS iterations on the full data.
         rtol : float, default 1e-6
-            Stop when the loss (negative log marginal likelihood per pair plus priors)
-            changes by less than ``rtol * max(1, |loss|)`` over 5 iterations.
+            Stopping rule: L-BFGS-B stops when the loss (negative log marginal likelihood
+            per pair, minus log priors) changes by less than ``rtol * max(1, |loss|)`` in
+            one iteration (scipy's ``ftol``).
         seed : int, optional
             Seed of the subsamples (warm start, large data).
         inducing : int, optional
@@ -315,36 +309,40 @@ class GPSurrogate:
             X, Y = X[keep], Y[keep]
             kind = "subsample"
 
-        fitter = _Fitter(X, Y, grid, nu, min_noise)
-        params = fitter.initial_params()
-        iterations = evaluations = 0
-        converged = False
-        loss = float("nan")
+        y_mean, y_std = _standardisation(grid, X, Y)
+        disp = (grid.wrap_difference(Y - X) - y_mean) / y_std
+        F = cls._features(grid, X)
+        y = torch.as_tensor(disp.T.copy(), dtype=_DTYPE)
+        feat_dims = cls._feature_dims(grid)
+        fitter = _Fitter(F, y, feat_dims, m, nu, min_noise)
+        theta = fitter.initial()
+        iterations = events = evaluations = 0
         if warm_start is not None and len(X) > warm_start:
             sub = np.sort(rng.choice(len(X), size=int(warm_start), replace=False))
-            warm = _Fitter(X[sub], Y[sub], grid, nu, min_noise, fitter.y_mean, fitter.y_std)
-            params, _, it, ev, _ = warm.optimise(params, 100, rtol, verbose)
+            warm = _Fitter(F[sub], y[:, sub], feat_dims, m, nu, min_noise)
+            theta, _, it, _ = warm.optimise(theta, max(max_iter, 100), rtol, verbose)
             iterations += it
-            evaluations += ev
-            fitter.jitter = max(fitter.jitter, warm.jitter)
-            fitter.events += warm.events
-        params, loss, it, ev, converged = fitter.optimise(params, max_iter, rtol, verbose)
+            fitter.jitter = warm.jitter
+            events += warm.events
+            evaluations += warm.evaluations
+        theta, loss, it, converged = fitter.optimise(theta, max_iter, rtol, verbose)
         iterations += it
-        evaluations += ev
+        events += fitter.events
+        evaluations += fitter.evaluations
         if not converged:
-            notes.append(f"L-BFGS stopped after {max_iter} iterations without converging")
-        if fitter.events:
+            notes.append(f"L-BFGS-B stopped after {max_iter} iterations without converging")
+        if events:
             notes.append(
-                f"Cholesky failed {fitter.events} times; jitter raised to {fitter.jitter:g}"
-                " (relative to the output scale)"
+                f"Cholesky failed {events} times; jitter raised to {fitter.jitter:g}"
+                " (relative to the standardised target variance)"
             )
             warnings.warn(
-                f"kernel matrix not positive definite {fitter.events} times; fitted with "
-                f"jitter {fitter.jitter:g} x outputscale",
+                f"kernel matrix not positive definite {events} times; fitted with "
+                f"jitter {fitter.jitter:g} (standardised units)",
                 GPFitWarning,
                 stacklevel=2,
             )
-        log_ls, log_os, log_noise = (p.detach() for p in fitter.constrained(params))
+        log_ls, log_os, log_noise = fitter.split(theta)
         jitter = fitter.jitter
         # The posterior factor can still fail where the loss did not (rare): escalate.
         while True:
@@ -354,17 +352,20 @@ class GPSurrogate:
                     Y,
                     grid,
                     nu=nu,
-                    log_lengthscale=log_ls.numpy(),
-                    log_outputscale=log_os.numpy(),
-                    log_noise=log_noise.numpy(),
+                    log_lengthscale=log_ls,
+                    log_outputscale=log_os,
+                    log_noise=log_noise,
                     jitter=jitter,
                 )
                 break
             except _CholeskyFailure:
                 jitter = _JITTER_START if jitter == 0 else 10 * jitter
+                events += 1
                 notes.append(f"posterior Cholesky failed; jitter raised to {jitter:g}")
                 if jitter > _JITTER_MAX:
-                    raise
+                    raise np.linalg.LinAlgError(
+                        f"kernel matrix not positive definite even with jitter {jitter:g}"
+                    ) from None
         gp.warnings = notes
         gp.info = {
             "n_pairs": len(X),
@@ -374,7 +375,7 @@ class GPSurrogate:
             "nu": float(nu),
             "hyperparameters": gp.hyperparameters(),
             "jitter": float(jitter),
-            "jitter_events": int(fitter.events),
+            "jitter_events": int(events),
             "iterations": int(iterations),
             "evaluations": int(evaluations),
             "converged": bool(converged),
@@ -476,9 +477,7 @@ class GPSurrogate:
         with torch.no_grad():
             for i in starts:
                 b = feats[None, i : i + chunk_size, :] / self._ls_feat[:, None, :]
-                ks = s2[:, None, None] * _matern(
-                    torch.sqrt(_sq_dist(self._train_scaled, b)), self.nu
-                )  # (M, N, c)
+                ks = _matern_cross(self._train_scaled, b, self.nu).mul_(s2[:, None, None])
                 disp[:, i : i + chunk_size] = (self._alpha[:, None, :] @ ks)[:, 0, :]
                 if var is not None:
                     v = self._L_inv @ ks
@@ -564,108 +563,124 @@ class GPSurrogate:
 
 
 class _Fitter:
-    """Negative log marginal likelihood (per pair, plus priors) and its L-BFGS minimisation."""
+    """Negative log marginal likelihood per pair (plus priors), its gradient, and L-BFGS-B.
 
-    def __init__(self, X, Y, grid, nu, min_noise, y_mean=None, y_std=None) -> None:
-        self.grid = grid
+    The parameter vector is ``theta = [log lengthscale (M, M) | log outputscale (M,) |
+    log noise (M,)]`` for unit-box inputs and standardised targets. The gradient is the
+    closed form ``1/2 tr((K^-1 - alpha alpha^T) dK/dtheta)``, cheaper than autograd
+    through the Cholesky factor.
+    """
+
+    def __init__(self, F: torch.Tensor, y: torch.Tensor, feat_dims, m: int, nu, min_noise):
         self.nu = nu
+        self.m = m
         self.min_noise = min_noise
-        disp = grid.wrap_difference(Y - X)
-        self.y_mean = disp.mean(axis=0) if y_mean is None else y_mean
-        if y_std is None:
-            std = disp.std(axis=0)
-            y_std = np.where(std > 1e-12 * (1.0 + np.abs(self.y_mean)), std, 1.0)
-        self.y_std = y_std
-        self.y = torch.as_tensor(((disp - self.y_mean) / self.y_std).T.copy(), dtype=_DTYPE)
-        self.F = GPSurrogate._features(grid, X)
-        self.feat_dims = torch.as_tensor(GPSurrogate._feature_dims(grid))
-        self.n = len(X)
+        self.y = y  # (M, N)
+        self.n = y.shape[-1]
+        # Squared unscaled distance along each state dimension, (M_state, N, N); exact
+        # differences, no |a|^2 + |b|^2 - 2ab cancellation.
+        d2 = torch.zeros((m, self.n, self.n), dtype=_DTYPE)
+        for f, d in enumerate(np.asarray(feat_dims)):
+            diff = F[:, f, None] - F[None, :, f]
+            d2[d] += diff * diff
+        self.d2 = d2
         self.eye = torch.eye(self.n, dtype=_DTYPE)
         self.jitter = 0.0
         self.events = 0
+        self.evaluations = 0
 
-    def initial_params(self) -> list[torch.Tensor]:
-        m = self.grid.ndim
-        ls = _raw_from_value(np.full((m, m), 0.3), *_LENGTHSCALE_BOUNDS)
-        os_ = _raw_from_value(np.ones(m), *_OUTPUTSCALE_BOUNDS)
-        noise = _raw_from_value(np.full(m, max(1e-3, 10 * self.min_noise)), self.min_noise, _NOISE_MAX)
-        return [torch.tensor(v, dtype=_DTYPE) for v in (ls, os_, noise)]
+    def bounds(self) -> list[tuple[float, float]]:
+        m = self.m
+        ls = [tuple(np.log(_LENGTHSCALE_BOUNDS))] * (m * m)
+        os_ = [tuple(np.log(_OUTPUTSCALE_BOUNDS))] * m
+        noise = [(math.log(self.min_noise), math.log(_NOISE_MAX))] * m
+        return ls + os_ + noise
 
-    def constrained(self, params) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        raw_ls, raw_os, raw_noise = params
-        return (
-            _log_box(raw_ls, *_LENGTHSCALE_BOUNDS),
-            _log_box(raw_os, *_OUTPUTSCALE_BOUNDS),
-            _log_box(raw_noise, self.min_noise, _NOISE_MAX),
+    def initial(self) -> np.ndarray:
+        m = self.m
+        return np.concatenate(
+            [
+                np.full(m * m, math.log(0.3)),
+                np.zeros(m),
+                np.full(m, math.log(max(1e-3, 10 * self.min_noise))),
+            ]
         )
 
-    def loss(self, params) -> torch.Tensor:
-        log_ls, log_os, log_noise = self.constrained(params)
-        ls = torch.exp(log_ls)[:, self.feat_dims]
-        a = self.F[None, :, :] / ls[:, None, :]
-        sq = _sq_dist(a, a) * (1.0 - self.eye)  # exact zeros on the diagonal
-        # sqrt'(0) is infinite; the Matérn's derivative in r vanishes there, so guard it.
-        r = torch.sqrt(sq + (sq == 0).to(_DTYPE)) * (sq > 0)
-        s2 = torch.exp(log_os)
-        K0 = s2[:, None, None] * _matern(r, self.nu)
+    def split(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        m = self.m
+        return theta[: m * m].reshape(m, m), theta[m * m : m * m + m], theta[m * m + m :]
+
+    def factor(self, K0: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """Cholesky factor of ``K0 + (noise + jitter) I``, escalating the jitter on failure."""
         while True:
-            diag = torch.exp(log_noise) + self.jitter * s2
-            K = K0 + diag[:, None, None] * self.eye
+            K = K0 + (noise + self.jitter)[:, None, None] * self.eye
             L, info = torch.linalg.cholesky_ex(K)
             if int(info.max()) == 0:
-                break
+                return L
             self.events += 1
             self.jitter = _JITTER_START if self.jitter == 0 else 10 * self.jitter
             if self.jitter > _JITTER_MAX:
                 raise np.linalg.LinAlgError(
                     f"kernel matrix not positive definite even with jitter {self.jitter:g}"
                 )
-        alpha = torch.cholesky_solve(self.y[..., None], L)[..., 0]
+
+    def __call__(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
+        self.evaluations += 1
+        log_ls, log_os, log_noise = (torch.as_tensor(v, dtype=_DTYPE) for v in self.split(theta))
+        inv_ls2 = torch.exp(-2.0 * log_ls)  # (M, M_state)
+        r2 = torch.einsum("md,dij->mij", inv_ls2, self.d2)
+        r = torch.sqrt(r2)
+        c = math.sqrt(2.0 * self.nu)
+        e = torch.exp(-c * r)
+        if self.nu == 2.5:
+            corr = (1.0 + c * r + (5.0 / 3.0) * r2) * e
+            g = (5.0 / 3.0) * (1.0 + c * r) * e
+        else:
+            corr = (1.0 + c * r) * e
+            g = 3.0 * e
+        s2 = torch.exp(log_os)
+        noise = torch.exp(log_noise)
+        L = self.factor(s2[:, None, None] * corr, noise)
+        alpha = torch.cholesky_solve(self.y[..., None], L)[..., 0]  # (M, N)
         nll = 0.5 * (self.y * alpha).sum(-1) + torch.log(L.diagonal(dim1=-2, dim2=-1)).sum(-1)
         nll = nll + 0.5 * self.n * math.log(2 * math.pi)
-        prior = (
-            _lognormal_logpdf(log_ls, *_LENGTHSCALE_PRIOR).sum(-1)
-            + _lognormal_logpdf(log_os, *_OUTPUTSCALE_PRIOR)
-            + _lognormal_logpdf(log_noise, *_NOISE_PRIOR)
+        W = torch.cholesky_inverse(L)
+        W -= alpha[:, :, None] * alpha[:, None, :]
+        g_os = 0.5 * s2 * (W * corr).sum((-2, -1))
+        g_noise = 0.5 * noise * W.diagonal(dim1=-2, dim2=-1).sum(-1)
+        wg = (W * g).reshape(self.m, -1)
+        g_ls = 0.5 * s2[:, None] * inv_ls2 * (wg @ self.d2.reshape(self.m, -1).T)
+        value = float(nll.sum())
+        grad = np.concatenate([g_ls.reshape(-1).numpy(), g_os.numpy(), g_noise.numpy()])
+        # Log-normal priors on the hyperparameters (densities in theta, hence the -log theta).
+        prior, dprior = 0.0, np.zeros_like(theta)
+        offset = 0
+        for (median, sd), size in (
+            (_LENGTHSCALE_PRIOR, self.m * self.m),
+            (_OUTPUTSCALE_PRIOR, self.m),
+            (_NOISE_PRIOR, self.m),
+        ):
+            v = theta[offset : offset + size]
+            z = (v - math.log(median)) / sd
+            prior += float(np.sum(-0.5 * z * z - v))
+            dprior[offset : offset + size] = -z / sd - 1.0
+            offset += size
+        return (value - prior) / self.n, (grad - dprior) / self.n
+
+    def optimise(self, theta0: np.ndarray, max_iter: int, rtol: float, verbose: bool):
+        """Minimise by L-BFGS-B; stop when the loss changes by less than ``rtol`` (relative)."""
+        res = optimize.minimize(
+            self,
+            theta0,
+            jac=True,
+            method="L-BFGS-B",
+            bounds=self.bounds(),
+            options={"maxiter": int(max_iter), "ftol": float(rtol), "gtol": 1e-8},
         )
-        return (nll - prior).sum() / self.n
-
-    def optimise(self, params, max_iter: int, rtol: float, verbose: bool):
-        """L-BFGS in blocks of 5 iterations until the loss stops changing (relative ``rtol``)."""
-        params = [p.detach().clone().requires_grad_(True) for p in params]
-        opt = torch.optim.LBFGS(
-            params,
-            lr=1.0,
-            max_iter=5,
-            history_size=20,
-            tolerance_grad=1e-9,
-            tolerance_change=0.0,
-            line_search_fn="strong_wolfe",
-        )
-        evaluations = 0
-
-        def closure():
-            nonlocal evaluations
-            evaluations += 1
-            opt.zero_grad()
-            value = self.loss(params)
-            value.backward()
-            return value
-
-        prev = float("inf")
-        iterations = 0
-        converged = False
-        loss = float("nan")
-        while iterations < max_iter:
-            # LBFGS.step returns the loss at the start of the block.
-            loss = float(opt.step(closure))
-            iterations += 5
-            if verbose:
-                print(f"GP fit n={self.n} it={iterations} loss={loss:.6g} jitter={self.jitter:g}")
-            if not math.isfinite(loss):
-                break
-            if abs(prev - loss) <= rtol * max(1.0, abs(loss)):
-                converged = True
-                break
-            prev = loss
-        return [p.detach() for p in params], loss, iterations, evaluations, converged
+        if verbose:
+            print(
+                f"GP fit n={self.n}: loss {res.fun:.6g} after {res.nit} iterations "
+                f"({res.nfev} evaluations), jitter {self.jitter:g}: {res.message}"
+            )
+        converged = bool(res.success) or res.nit < max_iter
+        return np.asarray(res.x), float(res.fun), int(res.nit), converged

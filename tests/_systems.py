@@ -1,8 +1,10 @@
 """Closed-form test systems and a cmgdb adapter shared by the cross-check test and benchmark.
 
-Nothing here belongs to the engine. The pendulum is written out from DESIGN §3 because
-``rl_roa.envs`` does not exist yet; once ``rl_roa.envs.closed_loop_map("rl_roa/Pendulum-v0",
-"lqr", tau)`` does, :func:`pendulum_lqr_map` should become a thin call to it.
+Nothing here belongs to the engine. :func:`pendulum_lqr_map` is the official closed loop
+``rl_roa.envs.closed_loop_map("rl_roa/Pendulum-v0", "lqr", tau)`` when ``rl_roa.envs`` imports,
+and otherwise the same system written out from DESIGN §3 (:func:`local_pendulum_lqr_map`;
+the two agree to ~1e-15 away from separatrices), so that the engine cross-check does not
+depend on the envs package.
 """
 
 from __future__ import annotations
@@ -68,7 +70,16 @@ def pendulum_lqr_gain() -> np.ndarray:
     return b.T @ p  # R^{-1} B^T P with R = 1
 
 
-def pendulum_lqr_map(tau: float = 1.0, dt: float = 0.01):
+def pendulum_lqr_map(tau: float = 1.0):
+    """The pendulum-LQR time-τ map and where it comes from (``"rl_roa.envs"`` or ``"local"``)."""
+    try:
+        from rl_roa.envs.closed_loop import closed_loop_map
+    except ImportError:
+        return local_pendulum_lqr_map(tau), "local"
+    return closed_loop_map("rl_roa/Pendulum-v0", "lqr", tau=tau), "rl_roa.envs"
+
+
+def local_pendulum_lqr_map(tau: float = 1.0, dt: float = 0.01):
     """Batched time-τ map of the pendulum under saturated LQR (θ = 0 upright).
 
     θ̈ = (g/l) sin θ + u/I − (b/I) θ̇ with u = clip(−K (wrap(θ), θ̇), ±u_max), the control

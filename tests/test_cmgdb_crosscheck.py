@@ -18,12 +18,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import _systems as S
 import networkx as nx
 import numpy as np
 import pytest
 import scipy.sparse as sp
 
-import _systems as S
 from rl_roa import Grid, TrueMap, analyze
 from rl_roa.analysis import AnalysisResult
 from rl_roa.morse import cell_graph, morse_decomposition
@@ -52,7 +52,8 @@ def _system(name: str, subdiv: int):
     if name == "bistable":
         grid = Grid.from_subdiv(S.BISTABLE_LOWER, S.BISTABLE_UPPER, subdiv)
         return S.bistable_map(tau=1.5), grid
-    return S.pendulum_lqr_map(tau=1.0), S.pendulum_grid(subdiv)
+    step, _source = S.pendulum_lqr_map(tau=1.0)
+    return step, S.pendulum_grid(subdiv)
 
 
 @pytest.fixture(scope="module", params=CASES, ids=[f"{n}-2^{k}" for n, k in CASES])

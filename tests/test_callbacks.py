@@ -1,0 +1,213 @@
+"""RoACallback with real SB3 training: TensorBoard metrics, figures, report, failures."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import SAC
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+import rl_roa.envs  # noqa: F401  (registers rl_roa/... ids)
+from rl_roa import GridTooLargeError
+from rl_roa.callbacks import (
+    ClosedLoopMap,
+    PolicyFunction,
+    RoAAnalysisWarning,
+    RoACallback,
+    TransitionRecorder,
+    resolve_system,
+)
+from rl_roa.callbacks.training import TrainConfig, run_name, train_sac
+
+torch.set_num_threads(1)
+ROOT = Path(__file__).resolve().parents[1]
+# Small but real: a tiny network, a few hundred steps, a small probe set.
+FAST = {"probe_budget": 2_000, "max_probe": 48, "n_holdout": 8, "max_recorded_pairs": 64}
+
+
+def _sac(env, tmp_path, **kwargs):
+    return SAC(
+        "MlpPolicy", env, policy_kwargs={"net_arch": [16]}, learning_starts=100,
+        batch_size=64, tensorboard_log=str(tmp_path / "tb"), seed=0, **kwargs,
+    )
+
+
+def _events(tmp_path) -> EventAccumulator:
+    (run,) = (tmp_path / "tb").iterdir()
+    ea = EventAccumulator(str(run), size_guidance={"scalars": 0, "images": 0})
+    ea.Reload()
+    return ea
+
+
+@pytest.mark.parametrize("env_id", ["Pendulum-v1", "rl_roa/Pendulum-v0"])
+def test_training_logs_roa_metrics_figure_and_report(env_id, tmp_path):
+    env = TransitionRecorder(gym.make(env_id))
+    cb = RoACallback(eval_freq=200, source="both", log_path=tmp_path / "roa", **FAST)
+    _sac(env, tmp_path).learn(600, callback=cb)
+
+    ea = _events(tmp_path)
+    scalars = set(ea.Tags()["scalars"])
+    for key in ("coverage", "morse_nodes", "attractors", "confidence", "propagations",
+                "gp_rmse", "seconds", "failures", "goal_attractor_size"):
+        assert f"roa/{key}" in scalars, key
+    steps = [e.step for e in ea.Scalars("roa/coverage")]
+    assert steps == [200, 400, 600]  # one point per evaluation, at its timestep
+    assert all(0.0 <= e.value <= 1.0 for e in ea.Scalars("roa/coverage"))
+    assert all(e.value == pytest.approx(0.95) for e in ea.Scalars("roa/confidence"))
+    assert all(e.value > 0 for e in ea.Scalars("roa/propagations"))
+    assert all(e.value >= 1 for e in ea.Scalars("roa/morse_nodes"))
+    assert [e.value for e in ea.Scalars("roa/failures")] == [0, 0, 0]
+    images = ea.Tags()["images"]
+    assert "roa/map" in images and len(ea.Images("roa/map")) == 3
+    assert {"roa/report/roa", "roa/report/coverage"} <= set(images)
+
+    hist = np.load(tmp_path / "roa" / "evaluations.npz")
+    np.testing.assert_array_equal(hist["timesteps"], [200, 400, 600])
+    assert np.all((hist["coverage"] >= 0) & (hist["coverage"] <= 1))
+    report = tmp_path / "roa" / "report"
+    assert cb.report_path == report / "index.html" and cb.report_path.exists()
+    assert (report / "roa.png").exists() and (report / "coverage_over_training.png").exists()
+    data = json.loads((report / "report.json").read_text())
+    assert len(data["history"]) == 3 and len(data["result"]["labels"]) == cb.grid.n_cells
+    assert cb.grid.n_cells == 2**12
+
+
+def test_subproc_vec_env_callback_sees_both_envs(tmp_path):
+    venv = make_vec_env(
+        lambda: TransitionRecorder(gym.make("rl_roa/Pendulum-v0")), n_envs=2, seed=0,
+        vec_env_cls=SubprocVecEnv,
+    )
+    cb = RoACallback(eval_every_timesteps=300, source="recorded", final_analysis=False, **FAST)
+    try:
+        _sac(venv, tmp_path).learn(300, callback=cb)
+    finally:
+        venv.close()
+    (entry,) = cb.history
+    assert "error" not in entry, entry
+    assert entry["recorded_envs"] == 2
+    # 150 transitions in each env, episodes of 200: 150 - 20 + 1 segments of tau = 1 s each.
+    assert entry["recorded_pairs"] == 64  # the newest 32 of each env (max_recorded_pairs)
+    ea = _events(tmp_path)
+    assert [e.value for e in ea.Scalars("roa/recorded_envs")] == [2.0]
+
+
+def test_failing_analysis_is_logged_and_training_completes(tmp_path):
+    env = TransitionRecorder(gym.make("rl_roa/Pendulum-v0"))
+    cb = RoACallback(eval_freq=150, memory_limit=1, log_path=tmp_path / "roa", **FAST)
+    model = _sac(env, tmp_path)
+    with pytest.warns(RoAAnalysisWarning, match="GridTooLargeError"):
+        model.learn(300, callback=cb)
+    assert model.num_timesteps == 300
+    assert cb.failures == 2 and all("error" in h for h in cb.history)
+    ea = _events(tmp_path)
+    assert [(e.step, e.value) for e in ea.Scalars("roa/failures")] == [(150, 1.0), (300, 2.0)]
+    assert "roa/coverage" not in ea.Tags()["scalars"]
+    hist = np.load(tmp_path / "roa" / "evaluations.npz")
+    assert list(hist["failures"]) == [1, 2] and "GridTooLargeError" in hist["errors"][0]
+
+
+def test_strict_reraises(tmp_path):
+    env = TransitionRecorder(gym.make("rl_roa/Pendulum-v0"))
+    cb = RoACallback(eval_freq=150, memory_limit=1, strict=True, **FAST)
+    with pytest.raises(GridTooLargeError):
+        _sac(env, tmp_path).learn(300, callback=cb)
+
+
+def test_eval_freq_counts_calls_and_warns_with_several_envs(tmp_path):
+    venv = make_vec_env("rl_roa/Pendulum-v0", n_envs=2, seed=0, vec_env_cls=DummyVecEnv)
+    cb = RoACallback(eval_freq=100, final_analysis=False, **FAST)
+    with pytest.warns(UserWarning, match="eval_every_timesteps"):
+        _sac(venv, tmp_path).learn(400, callback=cb)
+    assert [h["timesteps"] for h in cb.history] == [200, 400]  # a call is 2 timesteps
+    cb = RoACallback(eval_every_timesteps=150, final_analysis=False, **FAST)
+    _sac(venv, tmp_path).learn(400, callback=cb)
+    assert [h["timesteps"] for h in cb.history] == [150, 300]
+
+
+@pytest.mark.parametrize("env_id", ["Pendulum-v1", "rl_roa/Pendulum-v0"])
+def test_policy_function_matches_model_predict(env_id, tmp_path):
+    env = gym.make(env_id)
+    model = _sac(env, tmp_path)
+    system = resolve_system(env)
+    states = np.array([[0.3, -1.0], [-2.5, 2.0], [3.0, 0.1]])
+    want, _ = model.predict(system.obs_from_state(states), deterministic=True)
+    got = PolicyFunction(model.policy, system)(states)
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+    # One closed-loop step equals one env step from the same state.
+    phi = ClosedLoopMap(system, PolicyFunction(model.policy, system), tau=system.dt)
+    env.reset(seed=0)
+    env.unwrapped.state = states[0].copy()
+    env.step(want[0])
+    y = phi(states[:1])
+    np.testing.assert_allclose(
+        system.wrap(np.asarray(env.unwrapped.state, dtype=float)[None]), y, atol=1e-6
+    )
+    assert phi.propagations == getattr(system, "n_substeps", 1)
+
+
+def test_closed_loop_map_counts_and_stops_escaped_states():
+    system = resolve_system("rl_roa/Pendulum-v0")
+    phi = ClosedLoopMap(system, lambda x: np.ones((len(x), 1)), tau=1.0)
+    y = phi(np.array([[0.0, 0.0], [0.0, 6.2]]))
+    assert y.shape == (2, 2)
+    assert phi.propagations < 200  # the fast state leaves X and stops costing
+    with pytest.raises(ValueError, match="multiple"):
+        ClosedLoopMap(system, lambda x: x, tau=0.07)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error"),
+    [
+        ({"source": "replay"}, ValueError),
+        ({"eval_freq": 1.5}, TypeError),
+        ({"confidence": 1.0}, ValueError),
+        ({"tau": -1.0}, ValueError),
+        ({"eval_every_timesteps": 0}, ValueError),
+        ({"grid": "64x64"}, TypeError),
+        ({"probe_budget": -1}, ValueError),
+    ],
+)
+def test_constructor_validation(kwargs, error):
+    with pytest.raises(error):
+        RoACallback(**kwargs)
+
+
+def test_recorded_source_needs_the_recorder(tmp_path):
+    cb = RoACallback(eval_freq=100, source="recorded", **FAST)
+    with pytest.raises(ValueError, match="TransitionRecorder"):
+        _sac(gym.make("rl_roa/Pendulum-v0"), tmp_path).learn(10, callback=cb)
+
+
+def test_train_sac_saves_policy_and_report(tmp_path):
+    config = TrainConfig(
+        total_timesteps=300, roa_every=300, learning_starts=100, net_arch=[16],
+        batch_size=64, callback_kwargs=FAST, out=str(tmp_path),
+    )
+    result = train_sac(config)
+    assert result.model_path.exists() and result.report_path.exists()
+    assert result.run_dir.name.startswith("rl_roa_Pendulum-v0__sac__0__")
+    assert (result.run_dir / "roa" / "evaluations.npz").exists()
+    SAC.load(result.model_path)
+    assert run_name("a/b", "x", 3, when=5) == "a_b__x__3__5"
+
+
+def test_train_script_smoke(tmp_path):
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "train" / "sac.py"), "--env", "Pendulum-v1", "--steps",
+         "200", "--roa-every", "200", "--seed", "2", "--out", str(tmp_path),
+         "--learning-starts", "100", "--net-arch", "16", "--probe-budget", "600"],
+        capture_output=True, text=True, timeout=300, check=True,
+    )
+    assert "tensorboard --logdir" in out.stdout
+    (run,) = tmp_path.iterdir()
+    assert run.name.startswith("Pendulum-v1__sac__2__")
+    assert (run / "model.zip").exists() and (run / "roa" / "report" / "index.html").exists()

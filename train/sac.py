@@ -1,0 +1,98 @@
+"""Train SAC on a Gymnasium env while rl-roa certifies the policy's regions of attraction.
+
+    python train/sac.py --env rl_roa/Pendulum-v0 --steps 20000 --roa-every 5000 --seed 1 \
+        --out runs
+
+Writes ``runs/{env}__{exp}__{seed}__{time}/``: TensorBoard events (``tb/``), the RoA history
+and report (``roa/evaluations.npz``, ``roa/report/index.html``), ``model.zip`` and
+``config.json``. Watch it with ``tensorboard --logdir runs``.
+
+The whole algorithm is Stable-Baselines3's SAC; what this script adds is the
+``TransitionRecorder`` around every env and the ``RoACallback`` (rl_roa.callbacks.training).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from dataclasses import dataclass
+
+from rl_roa.callbacks.training import TrainConfig, run_name, train_sac
+
+
+@dataclass
+class Args:
+    env: str = "rl_roa/Pendulum-v0"
+    """Gymnasium id (rl_roa/... ids or stock ones with an adapter, e.g. Pendulum-v1)"""
+    steps: int = 20_000
+    """total SAC timesteps"""
+    roa_every: int = 5_000
+    """timesteps between RoA evaluations (0: none)"""
+    seed: int = 1
+    """seed of random, numpy, torch, the envs and the RoA probes"""
+    out: str = "runs"
+    """parent folder of the run folder"""
+    exp_name: str = "sac"
+    """experiment name (part of the run name)"""
+    reward: str | None = None
+    """'sparse' (paper) or 'shaped' for rl_roa/... envs"""
+    n_envs: int = 1
+    """parallel envs"""
+    vec_env: str = "dummy"
+    """'dummy' or 'subproc'"""
+    net_arch: str = "256,256"
+    """hidden layer sizes of actor and critics"""
+    learning_starts: int = 1_000
+    """random-action steps before learning"""
+    source: str = "probe"
+    """RoA data: 'probe', 'recorded' or 'both'"""
+    probe_budget: int = 40_000
+    """propagations per RoA evaluation for the probe rollouts"""
+    confidence: float = 0.95
+    """pointwise confidence of the GP map"""
+    tau: float | None = None
+    """time-tau of the closed-loop map, seconds (default: the env's)"""
+    verbose: int = 1
+    """0 quiet, 1 one line per RoA evaluation"""
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    for f in dataclasses.fields(Args):
+        flag = "--" + f.name.replace("_", "-")
+        kind = {"int": int, "float": float, "str": str}.get(str(f.type).split(" ")[0], str)
+        parser.add_argument(flag, type=kind, default=f.default)
+    return Args(**vars(parser.parse_args(argv)))
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    name = run_name(args.env, args.exp_name, args.seed, time.time())
+    config = TrainConfig(
+        env_id=args.env,
+        total_timesteps=args.steps,
+        roa_every=args.roa_every,
+        seed=args.seed,
+        out=args.out,
+        exp_name=args.exp_name,
+        n_envs=args.n_envs,
+        vec_env=args.vec_env,
+        reward=args.reward,
+        net_arch=[int(n) for n in args.net_arch.split(",") if n],
+        learning_starts=args.learning_starts,
+        source=args.source,
+        probe_budget=args.probe_budget,
+        confidence=args.confidence,
+        tau=args.tau,
+        verbose=args.verbose,
+    )
+    result = train_sac(config, run_dir=f"{args.out}/{name}")
+    print(f"trained {args.steps} steps in {result.seconds:.0f} s; policy: {result.model_path}")
+    if result.report_path is not None:
+        print(f"RoA report: {result.report_path}")
+    print(f"tensorboard --logdir {args.out}")
+
+
+if __name__ == "__main__":
+    main()
