@@ -4,7 +4,7 @@ The engine is framework-agnostic: it imports neither Stable-Baselines3 nor the b
 environments. Entry point: :func:`analyze`.
 """
 
-from rl_roa.analysis import AnalysisResult, analyze
+from rl_roa.analysis import AnalysisResult, ShortTauWarning, analyze
 from rl_roa.data import Pairs, rollout_pairs, sample_states, segment_trajectories
 from rl_roa.grid import Grid, GridTooLargeError
 from rl_roa.maps import BoxImages, GPMap, TrueMap, confidence_z
@@ -19,6 +19,7 @@ __all__ = [
     "GPMap",
     "GPSurrogate",
     "Pairs",
+    "ShortTauWarning",
     "Grid",
     "GridTooLargeError",
     "TrueMap",

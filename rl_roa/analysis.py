@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -15,7 +16,14 @@ from rl_roa.maps import BoxImages, BoxMap, GPMap, TrueMap
 from rl_roa.morse import CellGraph, MorseDecomposition, cell_graph, morse_decomposition
 from rl_roa.roa import false_positive, roa_labels, roa_ratio
 
-__all__ = ["analyze", "AnalysisResult"]
+__all__ = ["analyze", "AnalysisResult", "ShortTauWarning"]
+
+#: Median centre displacement (in cells) below which :func:`analyze` warns.
+MIN_DISPLACEMENT_CELLS = 2.0
+
+
+class ShortTauWarning(UserWarning):
+    """The time-τ map moves most cells by less than ~2 cells: spurious Morse sets likely."""
 
 
 @dataclass
@@ -234,6 +242,16 @@ def analyze(
     images = box_map.cell_images(grid, show_progress=show_progress)
     seconds["map"] = time.perf_counter() - t
 
+    displacement = images.median_displacement(grid)
+    if displacement < MIN_DISPLACEMENT_CELLS:
+        warnings.warn(
+            f"the map moves the median cell centre by {displacement:.2f} cells (< "
+            f"{MIN_DISPLACEMENT_CELLS:g}): weak contraction will look recurrent and give "
+            "spurious Morse sets; lengthen tau or coarsen the grid",
+            ShortTauWarning,
+            stacklevel=2,
+        )
+
     t = time.perf_counter()
     cells = cell_graph(grid, images, escape=escape)
     seconds["graph"] = time.perf_counter() - t
@@ -258,5 +276,5 @@ def analyze(
         images=images if keep else None,
         cells=cells if keep else None,
         decomposition=dec if keep else None,
-        metadata={"map": type(box_map).__name__},
+        metadata={"map": type(box_map).__name__, "median_displacement_cells": displacement},
     )

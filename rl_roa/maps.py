@@ -37,12 +37,27 @@ class BoxImages:
         Cells with a non-finite image somewhere: they map to the sink.
     evaluations : int
         Points at which the underlying function was evaluated.
+    center_images : ndarray, shape (n_cells, M), optional
+        The (mean) image of each cell centre, for the displacement diagnostic.
     """
 
     lo: np.ndarray
     hi: np.ndarray
     invalid: np.ndarray
     evaluations: int
+    center_images: np.ndarray | None = None
+
+    def median_displacement(self, grid: Grid) -> float:
+        """Median over cells of the centre's displacement, in cell widths (max norm).
+
+        Below about 2 cells, weak contraction looks recurrent: images overlap their own
+        cell and spurious Morse sets appear (DESIGN §1.9) — lengthen τ.
+        """
+        if self.center_images is None:
+            return float("nan")
+        d = grid.wrap_difference(self.center_images - grid.cell_centers()) / grid.width
+        d = np.max(np.abs(d), axis=1)
+        return float(np.median(d[np.isfinite(d)])) if np.isfinite(d).any() else float("nan")
 
 
 @runtime_checkable
@@ -134,7 +149,7 @@ class TrueMap:
         hi = np.maximum(hi, cent)
         invalid |= ~np.all(np.isfinite(cent), axis=1)
         pad = self.padding * grid.width
-        return BoxImages((lo - pad)[:, None], (hi + pad)[:, None], invalid, n_eval)
+        return BoxImages((lo - pad)[:, None], (hi + pad)[:, None], invalid, n_eval, cent)
 
 
 def confidence_z(confidence: float, ndim: int) -> float:
@@ -205,4 +220,4 @@ class GPMap:
         pad = self.padding * grid.width
         lo = np.stack([lo_r, mu - z * sigma], axis=1) - pad
         hi = np.stack([hi_r, mu + z * sigma], axis=1) + pad
-        return BoxImages(lo, hi, invalid, len(vert) + len(centers))
+        return BoxImages(lo, hi, invalid, len(vert) + len(centers), mu)

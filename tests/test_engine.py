@@ -166,3 +166,10 @@ def test_engine_imports_without_sb3():
         " 'rl_roa.callbacks'))]; assert not bad, bad"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_short_tau_warns_with_the_displacement():
+    grid = Grid([-2, -2], [2, 2], (64, 64))
+    with pytest.warns(UserWarning, match="cells"):
+        res = analyze(lambda x: 0.99 * x, grid)
+    assert res.metadata["median_displacement_cells"] < 2
