@@ -99,19 +99,23 @@ def run_ours(step, grid: Grid) -> tuple[rl_roa.AnalysisResult, Timers]:
     return res, timers
 
 
-def run_cmgdb(step, grid: Grid, subdiv: int):
+def run_cmgdb(step, grid: Grid, subdiv: int, chunk: int | None):
+    """cmgdb end to end; ``chunk`` rectangles per batch call (None: cmgdb's default)."""
     import CMGDB
 
     timers = Timers()
     rect_map = timed(S.corner_centre_rects(step, grid, PADDING), timers, "eval")
+    kwargs = {} if chunk is None else {"batch_chunk_size": chunk}
     t = time.perf_counter()
     model = S.cmgdb_model(grid, subdiv, rect_map)
-    morse_graph, _ = CMGDB.ComputeMorseGraph(model)
+    morse_graph, _ = CMGDB.ComputeMorseGraph(model, **kwargs)
     timers["total"] = time.perf_counter() - t
+    timers["chunk"] = chunk
     return morse_graph, timers
 
 
-def same_morse_graph(grid: Grid, ours: nx.DiGraph, theirs) -> bool:
+def compare_morse_graphs(grid: Grid, ours: nx.DiGraph, theirs) -> str:
+    """``"yes"`` if Morse sets (as cell sets) and reduced edges agree, else what differs."""
     key = lambda cells: frozenset(np.asarray(cells).tolist())  # noqa: E731
     a = nx.relabel_nodes(ours, {n: key(c) for n, c in ours.nodes(data="cells")})
     sets = S.cmgdb_morse_sets(grid, theirs)
@@ -119,8 +123,30 @@ def same_morse_graph(grid: Grid, ours: nx.DiGraph, theirs) -> bool:
     b.add_nodes_from(key(c) for c in sets)
     b.add_edges_from((key(sets[u]), key(sets[v])) for u, v in theirs.edges())
     if set(a.nodes) != set(b.nodes):
-        return False
-    return set(nx.transitive_reduction(a).edges) == set(nx.transitive_reduction(b).edges)
+        common = len(set(a.nodes) & set(b.nodes))
+        return f"NO: sets {a.number_of_nodes()} vs {b.number_of_nodes()}, {common} common"
+    ea = set(nx.transitive_reduction(a).edges)
+    eb = set(nx.transitive_reduction(b).edges)
+    if ea != eb:
+        return f"NO: edges {len(ea)} vs {len(eb)}, {len(ea & eb)} common"
+    return "yes"
+
+
+def git_state() -> str:
+    try:
+        rev = subprocess.run(
+            ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(ROOT), "status", "--porcelain", "--", "rl_roa"],
+            capture_output=True,
+            text=True,
+        ).stdout.strip()
+    except OSError:
+        return "unknown"
+    return f"{rev}{' (rl_roa/ modified)' if dirty else ''}"
 
 
 def uptime() -> str:
@@ -150,6 +176,12 @@ def main(argv=None) -> int:
     ap.add_argument("--max-subdiv", type=int, default=18)
     ap.add_argument("--step", type=int, default=2, help="subdiv increment")
     ap.add_argument("--repeat", type=int, default=3, help="best of N up to 2^14 cells")
+    ap.add_argument(
+        "--cmgdb-chunks",
+        default="default,2048",
+        help="cmgdb batch_chunk_size values to try (rectangles a call; 'default' = cmgdb's "
+        "65536); the fastest counts",
+    )
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results_morse.md")
     args = ap.parse_args(argv)
 
@@ -157,11 +189,12 @@ def main(argv=None) -> int:
 
     import CMGDB  # noqa: F401  (fail early if missing)
 
+    chunks = [None if c == "default" else int(c) for c in args.cmgdb_chunks.split(",")]
     step, source = S.pendulum_lqr_map(tau=1.0)
     load_before = uptime()
     header = (
         "| cells | ours s | map (eval) | b→c | csr | scc | cond | roa | g+r | "
-        "evals | cmgdb s (c.eval) | c.evals | ratio | same |"
+        "evals | cmgdb s (c.eval) | c.chunk | c.evals | ratio | same |"
     )
     rule = "|" + "---|" * (header.count("|") - 1)
     rows = [header, rule]
@@ -175,25 +208,27 @@ def main(argv=None) -> int:
             res, t_ours = run_ours(step, grid)
             if best_ours is None or t_ours["total"] < best_ours[1]["total"]:
                 best_ours = (res, t_ours)
-            mg, t_cm = run_cmgdb(step, grid, subdiv)
-            if best_cmgdb is None or t_cm["total"] < best_cmgdb[1]["total"]:
-                best_cmgdb = (mg, t_cm)
+            for chunk in chunks:
+                mg, t_cm = run_cmgdb(step, grid, subdiv, chunk)
+                if best_cmgdb is None or t_cm["total"] < best_cmgdb[1]["total"]:
+                    best_cmgdb = (mg, t_cm)
         res, t_ours = best_ours
         mg, t_cm = best_cmgdb
         sec = res.seconds
         b2c = t_ours.get("boxes_to_cells", 0.0)
         scc = t_ours.get("connected_components", 0.0)
         gr = sec["graph"] + sec["morse"] + sec["roa"]
-        same = same_morse_graph(grid, res.morse_graph, mg)
+        same = compare_morse_graphs(grid, res.morse_graph, mg)
         cells = grid.n_cells
         line = (
             f"| 2^{subdiv} ({cells:,}) | **{fmt(t_ours['total'])}** | "
             f"{fmt(sec['map'])} ({fmt(t_ours['eval'])}) | {fmt(b2c)} | "
             f"{fmt(sec['graph'] - b2c)} | {fmt(scc)} | {fmt(sec['morse'] - scc)} | "
             f"{fmt(sec['roa'])} | {fmt(gr)} | {res.evaluations:,} | "
-            f"**{fmt(t_cm['total'])}** ({fmt(t_cm['eval'])}) | {(2**grid.ndim + 1) * cells:,} | "
+            f"**{fmt(t_cm['total'])}** ({fmt(t_cm['eval'])}) | {t_cm['chunk'] or 'default'} | "
+            f"{(2**grid.ndim + 1) * cells:,} | "
             f"**{t_cm['total'] / t_ours['total']:.2f}×** | "
-            f"{'yes' if same else 'NO'} ({res.n_morse} sets) |"
+            f"{same} ({res.n_morse} sets) |"
         )
         rows.append(line)
         print(line, flush=True)
@@ -210,7 +245,9 @@ def main(argv=None) -> int:
         f"- load after: `{load_after}`",
         f"- python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__},"
         f" rl-roa {rl_roa.__version__}, cmgdb {version('cmgdb')}",
-        f"- best of {args.repeat} up to 2^14 cells, one run above; dynamics from `{source}`",
+        f"- rl-roa commit {git_state()}; dynamics from `{source}`",
+        f"- best of {args.repeat} up to 2^14 cells, one run above; cmgdb tried with "
+        f"batch_chunk_size in {args.cmgdb_chunks} (c.chunk: the fastest, which counts)",
         "",
         "Pendulum under saturated LQR (RK4 sim_dt 0.01 s; `rl_roa.envs` holds the control "
         "for its 0.05 s period), τ = 1 s, X = [−π, π] × [−2π, 2π], "

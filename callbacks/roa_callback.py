@@ -165,8 +165,8 @@ class RoACallback(BaseCallback):
     log_path : str or Path, optional
         Folder of ``evaluations.npz`` (rewritten after each evaluation) and of the report.
     report_dir : str or Path, optional
-        Where the final report goes (default ``log_path / "report"``, else the logger's
-        folder ``/ "roa_report"``, else no report).
+        Where the final report goes (default ``log_path / "report"``, else, when the model
+        logs to TensorBoard, its run folder ``/ "roa_report"``, else no report).
     strict : bool, default False
         Re-raise analysis errors instead of logging and counting them.
     verbose : int, default 0
@@ -630,6 +630,8 @@ class RoACallback(BaseCallback):
             return self.report_dir
         if self.log_path is not None:
             return self.log_path / "report"
+        if getattr(self.model, "tensorboard_log", None) is None:
+            return None  # SB3's default logger folder is a throw-away temp dir
         folder = self.logger.get_dir() if self.logger is not None else None
         return Path(folder) / "roa_report" if folder else None
 

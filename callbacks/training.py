@@ -233,19 +233,19 @@ def train_sac(config: TrainConfig, *, run_dir: str | Path | None = None) -> Trai
     )
     callback = None
     if config.roa_every > 0:
-        callback = RoACallback(
-            eval_every_timesteps=config.roa_every,
-            tau=config.tau,
-            confidence=config.confidence,
-            source=config.source,
-            probe_budget=config.probe_budget,
-            max_probe=config.max_probe,
-            refine_rounds=config.refine_rounds,
-            seed=config.seed,
-            log_path=run_dir / "roa",
-            verbose=config.verbose,
-            **config.callback_kwargs,
-        )
+        kwargs: dict[str, Any] = {
+            "tau": config.tau,
+            "confidence": config.confidence,
+            "source": config.source,
+            "probe_budget": config.probe_budget,
+            "max_probe": config.max_probe,
+            "refine_rounds": config.refine_rounds,
+            "seed": config.seed,
+            "log_path": run_dir / "roa",
+            "verbose": config.verbose,
+        }
+        kwargs.update(config.callback_kwargs)  # explicit extras win
+        callback = RoACallback(eval_every_timesteps=config.roa_every, **kwargs)
     t0 = time.perf_counter()
     try:
         model.learn(config.total_timesteps, callback=callback, tb_log_name="sac")

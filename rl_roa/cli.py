@@ -93,7 +93,7 @@ def _analyze(args: argparse.Namespace) -> int:
     if args.ground_truth:
         from rl_roa.envs.ground_truth import ground_truth_roa
 
-        truth = ground_truth_roa(args.env, controller, grid, show_progress=True)
+        truth = ground_truth_roa(args.env, controller, grid, progress=True)
     t_truth = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -166,10 +166,20 @@ def _analyze(args: argparse.Namespace) -> int:
 
 
 def _benchmark(args: argparse.Namespace) -> int:
+    if args.suite == "paper":
+        from rl_roa.benchmark import run_paper_suite
+
+        rows = args.rows.split(",") if args.rows else None
+        methods = args.methods.split(",") if args.methods else None
+        seeds = tuple(range(args.seeds))
+        run_paper_suite(rows, methods, quick=args.quick, seeds=seeds, out_dir=args.out)
+        print((Path(args.out) / "paper_tables.md").read_text())
+        print(f"wrote {args.out}/paper_tables.md and results.json")
+        return 0
     root = Path(__file__).resolve().parents[1] / "benchmarks"
-    script = root / {"perf": "bench_morse.py"}.get(args.suite, "")
+    script = root / "bench_morse.py"
     if not script.is_file():
-        print(f"suite {args.suite!r} is not available in this install ({script})", file=sys.stderr)
+        print(f"the perf suite needs the repository's benchmarks/ ({script})", file=sys.stderr)
         return 2
     import runpy
 
@@ -208,8 +218,12 @@ def build_parser() -> argparse.ArgumentParser:
     a.set_defaults(func=_analyze)
 
     b = sub.add_parser("benchmark", help="benchmark suites")
-    b.add_argument("--suite", choices=("perf",), default="perf")
-    b.add_argument("--quick", action="store_true")
+    b.add_argument("--suite", choices=("paper", "perf"), default="paper")
+    b.add_argument("--quick", action="store_true", help="small grids and budgets")
+    b.add_argument("--rows", default=None, help="comma-separated row keys, e.g. pend-lqr")
+    b.add_argument("--methods", default=None, help="comma-separated: gpmg,topmg,llqr,lsos,lnn")
+    b.add_argument("--seeds", type=int, default=1, help="seeds per stochastic method")
+    b.add_argument("--out", default="out/benchmark")
     b.set_defaults(func=_benchmark)
     return parser
 

@@ -73,7 +73,7 @@ def analyse_examples(out: Path) -> None:
 
     env_id = "rl_roa/Pendulum-v0"
     grid = default_grid(env_id, subdiv=14)
-    truth = ground_truth_roa(env_id, "lqr", grid, show_progress=True)
+    truth = ground_truth_roa(env_id, "lqr", grid, progress=True)
     phi = closed_loop_map(env_id, "lqr", tau=1.0)
     res = analyze(phi, grid, padding=1.0, show_progress=True)
     goal = goal_attractor(res, [0.0, 0.0])

@@ -204,6 +204,33 @@ class Grid:
             cells = np.arange(self.n_cells)
         return self.lower + (self.flat_to_multi(cells) + 0.5) * self.width
 
+    def sub_cell_points(self, samples_per_cell: int, cells=None) -> np.ndarray:
+        """Centres of the ``s**M`` equal sub-cells of each cell, cell-major.
+
+        Parameters
+        ----------
+        samples_per_cell : int
+            ``s**M`` for an integer ``s >= 1`` (1: the cell centres).
+        cells : array_like of int, optional
+            Flat cell indices (default: all, in order).
+
+        Returns
+        -------
+        ndarray, shape (len(cells) * samples_per_cell, M)
+        """
+        m = self.ndim
+        s = int(round(samples_per_cell ** (1.0 / m)))
+        if s < 1 or s**m != samples_per_cell:
+            raise ValueError(
+                f"samples_per_cell must be s**{m} for an integer s >= 1, got {samples_per_cell}"
+            )
+        if cells is None:
+            cells = np.arange(self.n_cells)
+        lo, _ = self.cell_box(cells)
+        sub = np.indices((s,) * m).reshape(m, -1).T
+        offsets = (sub + 0.5) / s * self.width
+        return (lo[:, None, :] + offsets[None, :, :]).reshape(-1, m)
+
     def vertices(self) -> np.ndarray:
         """Coordinates of all distinct grid vertices in C order, shape (n_vertices, M)."""
         axes = [

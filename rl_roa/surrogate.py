@@ -53,6 +53,8 @@ _NOISE_MAX = 1.0
 _LENGTHSCALE_PRIOR = (0.5, 1.5)
 _OUTPUTSCALE_PRIOR = (1.0, 2.0)
 _NOISE_PRIOR = (1e-4, 3.0)
+#: Starting points of the optimiser: (lengthscale in the unit box, noise variance).
+_RESTARTS = ((0.3, 1e-3), (0.1, 1e-5), (1.0, 1e-2))
 #: Jitter escalation, relative to the mean kernel diagonal.
 _JITTER_START = 1e-10
 _JITTER_MAX = 1e-1
@@ -216,6 +218,7 @@ class GPSurrogate:
         inducing_threshold: int = 5000,
         min_noise: float = 1e-6,
         warm_start: int | None = 400,
+        restarts: int = 2,
         verbose: bool = False,
     ) -> GPSurrogate:
         """Fit the GP to pairs ``(x_i, y_i = phi_tau(x_i))`` by ML-II.
@@ -250,8 +253,11 @@ class GPSurrogate:
         warm_start : int, optional
             With more pairs than this, first fit the hyperparameters on a random subset of
             this size, then refine on all pairs (much cheaper; ``None`` disables).
+        restarts : int, default 2
+            Number of starting points of the optimiser (a short list of lengthscale / noise
+            guesses); the lowest loss wins. With a warm start they run on the subset only.
         verbose : bool, default False
-            Print the loss per block of iterations.
+            Print the result of each optimisation.
 
         Returns
         -------
@@ -315,17 +321,23 @@ class GPSurrogate:
         y = torch.as_tensor(disp.T.copy(), dtype=_DTYPE)
         feat_dims = cls._feature_dims(grid)
         fitter = _Fitter(F, y, feat_dims, m, nu, min_noise)
-        theta = fitter.initial()
         iterations = events = evaluations = 0
+        starts = [fitter.initial(*_RESTARTS[k % len(_RESTARTS)]) for k in range(max(1, restarts))]
         if warm_start is not None and len(X) > warm_start:
+            # Hyperparameters first on a subset (restarts are cheap there), then refined.
             sub = np.sort(rng.choice(len(X), size=int(warm_start), replace=False))
             warm = _Fitter(F[sub], y[:, sub], feat_dims, m, nu, min_noise)
-            theta, _, it, _ = warm.optimise(theta, max(max_iter, 100), rtol, verbose)
-            iterations += it
+            best = min(
+                (warm.optimise(t, max(max_iter, 100), rtol, verbose) for t in starts),
+                key=lambda res: res[1],
+            )
+            iterations += best[2]
+            starts = [best[0]]
             fitter.jitter = warm.jitter
             events += warm.events
             evaluations += warm.evaluations
-        theta, loss, it, converged = fitter.optimise(theta, max_iter, rtol, verbose)
+        results = [fitter.optimise(t, max_iter, rtol, verbose) for t in starts]
+        theta, loss, it, converged = min(results, key=lambda res: res[1])
         iterations += it
         events += fitter.events
         evaluations += fitter.evaluations
@@ -596,13 +608,13 @@ class _Fitter:
         noise = [(math.log(self.min_noise), math.log(_NOISE_MAX))] * m
         return ls + os_ + noise
 
-    def initial(self) -> np.ndarray:
+    def initial(self, lengthscale: float = 0.3, noise: float = 1e-3) -> np.ndarray:
         m = self.m
         return np.concatenate(
             [
-                np.full(m * m, math.log(0.3)),
+                np.full(m * m, math.log(lengthscale)),
                 np.zeros(m),
-                np.full(m, math.log(max(1e-3, 10 * self.min_noise))),
+                np.full(m, math.log(max(noise, 10 * self.min_noise))),
             ]
         )
 
@@ -613,7 +625,8 @@ class _Fitter:
     def factor(self, K0: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         """Cholesky factor of ``K0 + (noise + jitter) I``, escalating the jitter on failure."""
         while True:
-            K = K0 + (noise + self.jitter)[:, None, None] * self.eye
+            K = K0.clone()
+            K.diagonal(dim1=-2, dim2=-1).add_((noise + self.jitter)[:, None])
             L, info = torch.linalg.cholesky_ex(K)
             if int(info.max()) == 0:
                 return L
@@ -626,30 +639,34 @@ class _Fitter:
 
     def __call__(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
         self.evaluations += 1
+        m = self.m
         log_ls, log_os, log_noise = (torch.as_tensor(v, dtype=_DTYPE) for v in self.split(theta))
         inv_ls2 = torch.exp(-2.0 * log_ls)  # (M, M_state)
-        r2 = torch.einsum("md,dij->mij", inv_ls2, self.d2)
-        r = torch.sqrt(r2)
+        r = torch.einsum("md,dij->mij", inv_ls2, self.d2).sqrt_()
         c = math.sqrt(2.0 * self.nu)
-        e = torch.exp(-c * r)
+        r.mul_(c)  # r <- c r
+        e = torch.exp(-r)
         if self.nu == 2.5:
-            corr = (1.0 + c * r + (5.0 / 3.0) * r2) * e
-            g = (5.0 / 3.0) * (1.0 + c * r) * e
+            g = r + 1.0
+            corr = r * r
+            corr.div_(3.0).add_(g).mul_(e)  # (1 + cr + (cr)^2/3) e
+            g.mul_(e).mul_(5.0 / 3.0)  # -2 dcorr/d(r^2)
         else:
-            corr = (1.0 + c * r) * e
-            g = 3.0 * e
+            corr = r.add_(1.0).mul_(e)
+            g = e.mul_(3.0)
         s2 = torch.exp(log_os)
         noise = torch.exp(log_noise)
-        L = self.factor(s2[:, None, None] * corr, noise)
-        alpha = torch.cholesky_solve(self.y[..., None], L)[..., 0]  # (M, N)
-        nll = 0.5 * (self.y * alpha).sum(-1) + torch.log(L.diagonal(dim1=-2, dim2=-1)).sum(-1)
+        L = self.factor(corr * s2[:, None, None], noise)
+        alpha = torch.cholesky_solve(self.y[..., None], L)  # (M, N, 1)
+        nll = 0.5 * (self.y * alpha[..., 0]).sum(-1)
+        nll = nll + torch.log(L.diagonal(dim1=-2, dim2=-1)).sum(-1)
         nll = nll + 0.5 * self.n * math.log(2 * math.pi)
-        W = torch.cholesky_inverse(L)
-        W -= alpha[:, :, None] * alpha[:, None, :]
-        g_os = 0.5 * s2 * (W * corr).sum((-2, -1))
+        W = torch.baddbmm(torch.cholesky_inverse(L), alpha, alpha.mT, alpha=-1.0)
+        flat_w = W.reshape(m, 1, -1)
+        g_os = 0.5 * s2 * (flat_w @ corr.reshape(m, -1, 1))[:, 0, 0]
         g_noise = 0.5 * noise * W.diagonal(dim1=-2, dim2=-1).sum(-1)
-        wg = (W * g).reshape(self.m, -1)
-        g_ls = 0.5 * s2[:, None] * inv_ls2 * (wg @ self.d2.reshape(self.m, -1).T)
+        wg = g.mul_(W).reshape(m, -1)
+        g_ls = 0.5 * s2[:, None] * inv_ls2 * (wg @ self.d2.reshape(m, -1).T)
         value = float(nll.sum())
         grad = np.concatenate([g_ls.reshape(-1).numpy(), g_os.numpy(), g_noise.numpy()])
         # Log-normal priors on the hyperparameters (densities in theta, hence the -log theta).

@@ -17,7 +17,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import rl_roa.envs  # noqa: F401  (registers rl_roa/... ids)
-from rl_roa import GridTooLargeError
+from rl_roa import Grid, GridTooLargeError
 from rl_roa.callbacks import (
     ClosedLoopMap,
     PolicyFunction,
@@ -26,7 +26,7 @@ from rl_roa.callbacks import (
     TransitionRecorder,
     resolve_system,
 )
-from rl_roa.callbacks.training import TrainConfig, run_name, train_sac
+from rl_roa.callbacks.training import TrainConfig, make_training_vec_env, run_name, train_sac
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[1]
@@ -82,11 +82,12 @@ def test_training_logs_roa_metrics_figure_and_report(env_id, tmp_path):
 
 
 def test_subproc_vec_env_callback_sees_both_envs(tmp_path):
-    venv = make_vec_env(
-        lambda: TransitionRecorder(gym.make("rl_roa/Pendulum-v0")), n_envs=2, seed=0,
-        vec_env_cls=SubprocVecEnv,
+    venv = make_training_vec_env("rl_roa/Pendulum-v0", 2, seed=0, vec_env="subproc")
+    assert isinstance(venv, SubprocVecEnv)
+    grid = Grid([-np.pi, -2 * np.pi], [np.pi, 2 * np.pi], (32, 32), [True, False])
+    cb = RoACallback(
+        eval_every_timesteps=300, source="recorded", final_analysis=False, grid=grid, **FAST
     )
-    cb = RoACallback(eval_every_timesteps=300, source="recorded", final_analysis=False, **FAST)
     try:
         _sac(venv, tmp_path).learn(300, callback=cb)
     finally:

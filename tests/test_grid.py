@@ -161,3 +161,15 @@ def test_memory_estimate_and_limit():
     with pytest.raises(GridTooLargeError, match=f"{est / 2**30:.2f} GiB"):
         grid.check_memory(limit=est - 1)
     grid.check_memory(limit=est)
+
+
+@given(grids(max_dim=3), st.integers(1, 3))
+def test_sub_cell_points_stay_in_their_cell(grid, s):
+    spc = s**grid.ndim
+    cells = np.arange(min(grid.n_cells, 7))
+    pts = grid.sub_cell_points(spc, cells)
+    assert pts.shape == (len(cells) * spc, grid.ndim)
+    assert np.array_equal(grid.point_to_cell(pts), np.repeat(cells, spc))
+    # Their mean is the cell centre.
+    means = pts.reshape(len(cells), spc, grid.ndim).mean(axis=1)
+    assert np.allclose(means, grid.cell_centers(cells))

@@ -219,6 +219,7 @@ def verify_level(
     level_max: float,
     *,
     images: np.ndarray | None = None,
+    decrease: str = "map",
     first_chunk: int = 1024,
     max_chunk: int = 2**16,
     margin: float = 0.0,
@@ -243,6 +244,10 @@ def verify_level(
         Upper limit of the level (the largest level inside X).
     images : ndarray, shape (N, M), optional
         Precomputed images of ``points`` (no propagations are then spent).
+    decrease : {"map", "field"}
+        Check ``V(phi_tau(x)) < (1 - margin) V(x)`` along the time-τ map (default), or
+        ``dV/dt < -margin V`` along the vector field (central difference in time of ``V``
+        along ``f``; costs field evaluations, no propagations).
     first_chunk, max_chunk : int
         Chunk sizes of the scan (doubling from the first to the largest).
     margin : float
@@ -257,6 +262,8 @@ def verify_level(
     """
     if not 0.0 <= margin < 1.0:
         raise ValueError(f"margin must lie in [0, 1), got {margin}")
+    if decrease not in ("map", "field"):
+        raise ValueError(f"decrease must be 'map' or 'field', got {decrease!r}")
     goal = closed_loop.goal
     v = _values(V, grid.wrap_difference(points - goal))
     tiny = 1e-12 * max(level_max, 1e-300)
@@ -266,9 +273,12 @@ def verify_level(
     start, size = 0, int(first_chunk)
     while start < len(order):
         idx = order[start : start + size]
-        y = images[idx] if images is not None else closed_loop.map(points[idx])
-        vy = _values(V, grid.wrap_difference(y - goal))
-        ok = grid.contains(y) & (vy < (1.0 - margin) * v[idx])
+        if decrease == "field":
+            ok = _rate(V, closed_loop, grid, points[idx]) < -margin * v[idx]
+        else:
+            y = images[idx] if images is not None else closed_loop.map(points[idx])
+            vy = _values(V, grid.wrap_difference(y - goal))
+            ok = grid.contains(y) & (vy < (1.0 - margin) * v[idx])
         ok |= v[idx] <= tiny
         if not np.all(ok):
             first = int(np.argmin(ok))
@@ -283,6 +293,15 @@ def verify_level(
         start += len(idx)
         size = min(2 * size, int(max_chunk))
     return float(level_max), {"checked": len(order), "limited_by": "box", "violation": None}
+
+
+def _rate(V, closed_loop: ClosedLoop, grid: Grid, x: np.ndarray, h: float = 1e-6):
+    """``dV/dt`` along the closed-loop vector field by a central difference in time."""
+    f = closed_loop.field(x)
+    e = grid.wrap_difference(x - closed_loop.goal)
+    rate = (_values(V, e + h * f) - _values(V, e - h * f)) / (2 * h)
+    rate[~np.isfinite(rate)] = np.inf
+    return rate
 
 
 def box_level(

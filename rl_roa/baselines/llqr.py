@@ -136,6 +136,7 @@ def llqr(
     jacobian: str = "auto",
     samples_per_cell: int | None = None,
     margin: float = 0.0,
+    decrease: str = "map",
     eps: float = 1e-6,
 ) -> RoAEstimate:
     """L-LQR estimate of the RoA of the goal.
@@ -157,6 +158,9 @@ def llqr(
         (discrete); ``"auto"`` prefers the field.
     samples_per_cell : int, optional
         ``s**M`` decrease-check samples per cell (default ``2**M``).
+    decrease : {"map", "field"}
+        Check the decrease along the true time-τ map (default; costs propagations) or along
+        the vector field (costs field evaluations).
     margin : float
         Required relative decrease along the map (default 0: strict decrease).
     eps : float
@@ -186,7 +190,7 @@ def llqr(
     lo, hi = difference_box(grid, cl.goal)
     c_box = quadratic_box_level(p, lo, hi)
     points = sample_points(grid, spc)
-    level, info = verify_level(V, cl, grid, points, c_box, margin=margin)
+    level, info = verify_level(V, cl, grid, points, c_box, margin=margin, decrease=decrease)
     inside = cells_inside(V, grid, cl.goal, level, points, spc)
     goal_vec = cl.goal.copy()
 
@@ -209,6 +213,7 @@ def llqr(
             "violation": info["violation"],
             "samples_per_cell": spc,
             "margin": margin,
+            "decrease": decrease,
         },
         propagations=cl.propagations - p0,
         seconds=time.perf_counter() - t0,

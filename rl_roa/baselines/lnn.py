@@ -14,7 +14,8 @@ true time-τ map (images computed once, so training spends no further propagatio
    trajectory (``rollout`` τ-steps, simulated once up front) enters ``{V <= c}``;
 3. a few Adam steps minimise ``relu(V(x) / c' - 1)`` on safe states (pull them into the
    target level ``c' = growth * c``), ``relu(1 - V(x) / c')`` on unsafe states below it (push
-   them out) and ``relu(V(phi_tau(x)) - (1 - margin) V(x)) / c'`` (the decrease condition).
+   them out) and ``relu(V(phi_tau(x)) / V(x) - (1 - margin))`` (the decrease condition, relative, so
+   that violations at small ``V`` — the ones that limit the level — weigh as much as others).
 
 The estimate is the largest sublevel set of the best network (largest verified training
 set) verified on the dense sample of X, like L-LQR and L-SoS.
@@ -119,11 +120,11 @@ def lnn(
     hidden: Sequence[int] = (32, 32),
     n_iterations: int = 12,
     steps_per_iteration: int = 60,
-    lr: float = 1e-2,
+    lr: float = 2e-3,
     growth: float = 2.0,
     rollout: int = 5,
     decrease_margin: float = 0.05,
-    decrease_weight: float = 10.0,
+    decrease_weight: float = 1.0,
     initial_fraction: float = 0.01,
     samples_per_cell: int | None = None,
     margin: float = 0.0,
@@ -215,7 +216,6 @@ def lnn(
         zk = torch.as_tensor(
             np.where(alive[:, None], grid.wrap_difference(end - cl.goal), 0.0) / scale
         )
-        opt = torch.optim.Adam(net.parameters(), lr=lr)
         log: list[dict] = []
         best_state, best_cov = None, -1.0
         for it in range(int(n_iterations) + 1):
@@ -239,6 +239,9 @@ def lnn(
             unsafe_t = torch.as_tensor(np.flatnonzero(in_set & ~safe))
             dec_t = torch.as_tensor(np.flatnonzero(in_set & ok1))
             esc_t = torch.as_tensor(np.flatnonzero(in_set & ~ok1))
+            # A fresh optimiser each iteration: Adam's momentum from the previous target set
+            # would otherwise keep moving V after the loss has reached zero.
+            opt = torch.optim.Adam(net.parameters(), lr=lr)
             for _ in range(int(steps_per_iteration)):
                 opt.zero_grad()
                 loss = torch.zeros((), dtype=torch.float64)
@@ -250,7 +253,8 @@ def lnn(
                 if len(dec_t):
                     vx = net(z[dec_t])
                     vy = net(z1[dec_t])
-                    dec = torch.relu(vy - (1.0 - decrease_margin) * vx) / target
+                    # Relative to V(x): violations at small V limit the level the most.
+                    dec = torch.relu(vy / vx - (1.0 - decrease_margin))
                     loss = loss + decrease_weight * dec.mean()
                 loss.backward()
                 opt.step()

@@ -327,10 +327,11 @@ def lsos(
     field_degree: int = 3,
     radius: float | None = None,
     n_bisect: int = 4,
-    min_radius: float = 0.125,
+    min_radius: float = 1 / 32,
     n_fit: int = 2000,
     samples_per_cell: int | None = None,
     margin: float = 0.0,
+    decrease: str = "map",
     seed: int = 0,
     solver_options: dict | None = None,
 ) -> RoAEstimate:
@@ -359,6 +360,9 @@ def lsos(
         Vector-field evaluations per polynomial fit.
     samples_per_cell : int, optional
         Decrease-check samples per cell (default ``2**M``).
+    decrease : {"map", "field"}
+        Check the decrease along the true time-τ map (default; costs propagations) or along
+        the vector field (costs field evaluations).
     margin : float
         Required relative decrease along the true map.
     seed : int
@@ -439,7 +443,7 @@ def lsos(
     points = sample_points(grid, 2**m if samples_per_cell is None else int(samples_per_cell))
     spc = len(points) // grid.n_cells
     c_box = box_level(V, grid, cl.goal)
-    level, vinfo = verify_level(V, cl, grid, points, c_box, margin=margin)
+    level, vinfo = verify_level(V, cl, grid, points, c_box, margin=margin, decrease=decrease)
     inside = cells_inside(V, grid, cl.goal, level, points, spc)
     goal_vec = cl.goal.copy()
 
@@ -460,13 +464,14 @@ def lsos(
             "scale": scale.tolist(),
             "goal": goal_vec.tolist(),
             "radius": info["radius"],
-            "decrease": info["decrease"],
+            "sdp_decrease": info["decrease"],
             "fit_residual": info["fit_residual"],
             "sdp_log": log,
             "level_box": c_box,
             "limited_by": vinfo["limited_by"],
             "violation": vinfo["violation"],
             "samples_per_cell": spc,
+            "decrease": decrease,
         },
         propagations=cl.propagations - p0,
         seconds=time.perf_counter() - t0,
