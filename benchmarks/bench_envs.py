@@ -20,10 +20,9 @@ import os
 import platform
 import sys
 import time
+import warnings
 
 import numpy as np
-
-from rl_roa import analyze
 from rl_roa.envs import (
     ENV_IDS,
     closed_loop_map,
@@ -32,6 +31,8 @@ from rl_roa.envs import (
     ground_truth_roa,
     make_env,
 )
+
+from rl_roa import analyze
 
 PAPER = {  # (TopMG RoA ratio, TopMG propagations) from Tables II/III
     ("rl_roa/Pendulum-v0", "lqr"): ("0.97", "6.6M"),
@@ -63,18 +64,21 @@ def goal_cells(grid, goal) -> np.ndarray:
     return np.all(d <= goal.halfwidth + grid.width / 2, axis=1)
 
 
-def topmg_row(env_id, name, subdiv, tau, gt_spc, gt_subset, cache, padding=1.0):
+def topmg_row(
+    env_id, name, subdiv, tau, gt_spc, gt_subset, cache, padding=1.0, escape="conservative"
+):
     env = make_env(env_id)
     ctrl = get_controller(env_id, name)
     grid = default_grid(env_id, subdiv=subdiv)
     phi = closed_loop_map(env_id, ctrl, tau=tau)
     t0 = time.perf_counter()
-    res = analyze(phi, grid, padding=padding, keep=False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = analyze(phi, grid, padding=padding, escape=escape, keep=False)
+    notes = sorted({type(w.message).__name__ for w in caught})
     t_mg = time.perf_counter() - t0
     in_goal = goal_cells(grid, env.goal)
-    goal_attr = [
-        n for n in res.attractors if np.any(in_goal[res.morse_set_cells(n)])
-    ]
+    goal_attr = [n for n in res.attractors if np.any(in_goal[res.morse_set_cells(n)])]
     est = np.isin(res.labels, goal_attr)
     cells = None
     if gt_subset is not None and gt_subset < grid.n_cells:
@@ -92,6 +96,7 @@ def topmg_row(env_id, name, subdiv, tau, gt_spc, gt_subset, cache, padding=1.0):
         "ctrl": name,
         "cells": f"2^{subdiv}",
         "tau": tau,
+        "escape": escape + (f" ({', '.join(notes)})" if notes else ""),
         "morse": res.n_morse,
         "attractors": len(res.attractors),
         "goal_attr": f"{len(goal_attr)} ({sum(attr_sizes)} cells)",
@@ -147,7 +152,10 @@ def main(argv=None) -> int:
     emit()
     emit("## Ground truth at 2^16 sample points (reference controller, default horizon)")
     emit()
-    emit("| system | controller | grid | samples/cell | horizon (s) | seconds | propagations | vol fraction |")
+    emit(
+        "| system | controller | grid | samples/cell | horizon (s) | seconds | propagations "
+        "| vol fraction |"
+    )
     emit("|---|---|---|---|---|---|---|---|")
     gt_cases = [
         ("rl_roa/Pendulum-v0", "lqr", 14),
@@ -161,7 +169,9 @@ def main(argv=None) -> int:
         env = make_env(env_id)
         grid = default_grid(env_id, subdiv=sub)
         spc = 2**env.state_dim
-        gt = ground_truth_roa(env_id, name, grid, samples_per_cell=spc, use_cache=False, progress=False)
+        gt = ground_truth_roa(
+            env_id, name, grid, samples_per_cell=spc, use_cache=False, progress=False
+        )
         emit(
             f"| {env_id} | {name} | 2^{sub} | {spc} | {env.DEFAULT_HORIZON:g} | {gt.seconds:.1f} | "
             f"{human(gt.propagations)} | {gt.volume_fraction:.3f} |"
@@ -170,29 +180,43 @@ def main(argv=None) -> int:
     emit("## TopMG (true map, corners + centre, padding 1 cell, down-set rule) vs ground truth")
     emit()
     q = args.quick
+    big = 15 if q else 18
+    sub_gt = 2**15  # ground truth on a random cell subset above this many cells
     rows_spec = [
-        ("rl_roa/Pendulum-v0", "lqr", 14, 1.0, 4, None),
-        ("rl_roa/Pendulum-v0", "lqr", 16, 1.0, 1, None),
-        ("rl_roa/MountainCar-v0", "energy", 14 if q else 16, 1.0, 1, None),
-        ("rl_roa/LunarLander1D-v0", "toc", 15 if q else 18, 1.0, 1, None),
-        ("rl_roa/Ackermann-v0", "corke", 15 if q else 18, 1.0, 1, None),
-        ("rl_roa/Ackermann-v0", "lqr", 15 if q else 18, 1.0, 1, None),
-        ("rl_roa/Acrobot-v0", "lqr", 16, 1.0, 1, 4096),
-        ("rl_roa/Acrobot-v0", "hybrid", 16, 1.0, 1, 4096),
+        # env, controller, subdiv, tau, GT samples per cell, GT cell subset, padding, escape
+        ("rl_roa/Pendulum-v0", "lqr", 14, 1.0, 4, None, 1.0, "conservative"),
+        ("rl_roa/Pendulum-v0", "lqr", 16, 1.0, 1, None, 1.0, "conservative"),
+        ("rl_roa/MountainCar-v0", "energy", 14 if q else 16, 1.0, 1, None, 1.0, "conservative"),
+        ("rl_roa/MountainCar-v0", "energy", 14 if q else 16, 1.0, 1, None, 1.0, "ignore"),
+        ("rl_roa/LunarLander1D-v0", "toc", big, 1.0, 1, sub_gt, 1.0, "conservative"),
+        ("rl_roa/LunarLander1D-v0", "toc", big, 1.0, 1, sub_gt, 1.0, "ignore"),
+        ("rl_roa/Ackermann-v0", "corke", big, 1.0, 1, sub_gt, 1.0, "conservative"),
+        ("rl_roa/Ackermann-v0", "corke", big, 1.0, 1, sub_gt, 1.0, "ignore"),
+        ("rl_roa/Ackermann-v0", "lqr", big, 1.0, 1, sub_gt, 1.0, "ignore"),
+        ("rl_roa/Acrobot-v0", "lqr", 12, 1.0, 1, 4096, 1.0, "conservative"),
+        ("rl_roa/Acrobot-v0", "lqr", 16, 0.3, 1, 4096, 1.0, "conservative"),
+        ("rl_roa/Acrobot-v0", "hybrid", 12, 1.0, 1, 4096, 1.0, "conservative"),
     ]
     emit(
-        "| system | ctrl | cells | τ | Morse sets | attractors | goal attractors | est. RoA "
-        "(of X) | true RoA (of X) | RoA ratio | FP (of X) | propagations | TopMG s | ground "
-        "truth | GT s | paper TopMG ratio | paper TopMG props |"
+        "| system | ctrl | cells | τ | escape | Morse sets | attractors | goal attractors | est. "
+        "RoA (of X) | true RoA (of X) | RoA ratio | FP (of X) | propagations | TopMG s | ground "
+        "truth (cells x samples) | GT s | paper TopMG ratio | paper TopMG props |"
     )
-    emit("|" + "---|" * 17)
+    emit("|" + "---|" * 18)
     for spec in rows_spec:
-        r = topmg_row(*spec, cache=args.cache)
+        try:
+            r = topmg_row(*spec[:6], cache=args.cache, padding=spec[6], escape=spec[7])
+        except Exception as exc:  # noqa: BLE001 - a benchmark row reports its failure
+            emit(
+                f"| {spec[0]} | {spec[1]} | 2^{spec[2]} | {spec[3]:g} | {spec[7]} | "
+                f"failed: {type(exc).__name__}: {str(exc)[:90]} |" + " |" * 12
+            )
+            continue
         emit(
-            f"| {r['system']} | {r['ctrl']} | {r['cells']} | {r['tau']:g} | {r['morse']} | "
-            f"{r['attractors']} | {r['goal_attr']} | {r['coverage']:.3f} | {r['true_vol']:.3f} | "
-            f"{r['ratio']:.3f} | {r['fp']:.4f} | {human(r['props'])} | {r['t_mg']:.1f} | "
-            f"{r['gt']} | {r['t_gt']:.1f} | {r['paper']} | {r['paper_props']} |"
+            f"| {r['system']} | {r['ctrl']} | {r['cells']} | {r['tau']:g} | {r['escape']} | "
+            f"{r['morse']} | {r['attractors']} | {r['goal_attr']} | {r['coverage']:.3f} | "
+            f"{r['true_vol']:.3f} | {r['ratio']:.3f} | {r['fp']:.4f} | {human(r['props'])} | "
+            f"{r['t_mg']:.1f} | {r['gt']} | {r['t_gt']:.1f} | {r['paper']} | {r['paper_props']} |"
         )
     emit()
     with open(args.out, "w", encoding="utf-8") as fh:

@@ -29,6 +29,7 @@ import argparse
 import contextlib
 import datetime as dt
 import functools
+import os
 import platform
 import subprocess
 import sys
@@ -93,9 +94,10 @@ def run_ours(step, grid: Grid) -> tuple[rl_roa.AnalysisResult, Timers]:
     timers = Timers()
     timed_step = timed(step, timers, "eval")
     with stage_timers(timers):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         res = analyze(TrueMap(timed_step, padding=PADDING), grid, escape="ignore")
         timers["total"] = time.perf_counter() - t
+        timers["cpu"] = time.process_time() - c
     return res, timers
 
 
@@ -106,10 +108,11 @@ def run_cmgdb(step, grid: Grid, subdiv: int, chunk: int | None):
     timers = Timers()
     rect_map = timed(S.corner_centre_rects(step, grid, PADDING), timers, "eval")
     kwargs = {} if chunk is None else {"batch_chunk_size": chunk}
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     model = S.cmgdb_model(grid, subdiv, rect_map)
     morse_graph, _ = CMGDB.ComputeMorseGraph(model, **kwargs)
     timers["total"] = time.perf_counter() - t
+    timers["cpu"] = time.process_time() - c
     timers["chunk"] = chunk
     return morse_graph, timers
 
@@ -170,6 +173,10 @@ def fmt(x: float) -> str:
     return f"{x:.3f}" if x < 10 else f"{x:.1f}"
 
 
+def chunk_label(chunk: int | None) -> str:
+    return "default" if chunk is None else str(chunk)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--min-subdiv", type=int, default=12)
@@ -179,8 +186,8 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--cmgdb-chunks",
         default="default,2048",
-        help="cmgdb batch_chunk_size values to try (rectangles a call; 'default' = cmgdb's "
-        "65536); the fastest counts",
+        help="cmgdb batch_chunk_size values (rectangles a call; 'default' = cmgdb's 65536), "
+        "each timed and compared with separately",
     )
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results_morse.md")
     args = ap.parse_args(argv)
@@ -192,9 +199,10 @@ def main(argv=None) -> int:
     chunks = [None if c == "default" else int(c) for c in args.cmgdb_chunks.split(",")]
     step, source = S.pendulum_lqr_map(tau=1.0)
     load_before = uptime()
+    cm_cols = "".join(f"cmgdb[{chunk_label(c)}] s (eval) | ratio | " for c in chunks)
     header = (
-        "| cells | ours s | map (eval) | b→c | csr | scc | cond | roa | g+r | "
-        "evals | cmgdb s (c.eval) | c.chunk | c.evals | ratio | same |"
+        "| cells | ours s | map (eval) | b→c | csr | scc | cond | roa | g+r | evals | "
+        f"{cm_cols}c.evals | same |"
     )
     rule = "|" + "---|" * (header.count("|") - 1)
     rows = [header, rule]
@@ -203,32 +211,35 @@ def main(argv=None) -> int:
     for subdiv in range(args.min_subdiv, args.max_subdiv + 1, args.step):
         grid = S.pendulum_grid(subdiv)
         reps = args.repeat if subdiv <= 14 else 1
-        best_ours = best_cmgdb = None
+        best_ours = None
+        best_cm: dict = {}
         for _ in range(reps):
             res, t_ours = run_ours(step, grid)
             if best_ours is None or t_ours["total"] < best_ours[1]["total"]:
                 best_ours = (res, t_ours)
             for chunk in chunks:
                 mg, t_cm = run_cmgdb(step, grid, subdiv, chunk)
-                if best_cmgdb is None or t_cm["total"] < best_cmgdb[1]["total"]:
-                    best_cmgdb = (mg, t_cm)
+                if chunk not in best_cm or t_cm["total"] < best_cm[chunk][1]["total"]:
+                    best_cm[chunk] = (mg, t_cm)
         res, t_ours = best_ours
-        mg, t_cm = best_cmgdb
         sec = res.seconds
         b2c = t_ours.get("boxes_to_cells", 0.0)
         scc = t_ours.get("connected_components", 0.0)
         gr = sec["graph"] + sec["morse"] + sec["roa"]
-        same = compare_morse_graphs(grid, res.morse_graph, mg)
+        verdicts = {compare_morse_graphs(grid, res.morse_graph, mg) for mg, _ in best_cm.values()}
+        same = "yes" if verdicts == {"yes"} else "; ".join(sorted(verdicts - {"yes"}))
         cells = grid.n_cells
+        cm_cells = "".join(
+            f"**{fmt(t['total'])}** ({fmt(t['eval'])}) | **{t['total'] / t_ours['total']:.2f}×**"
+            f" ({t['cpu'] / t_ours['cpu']:.2f}×) | "
+            for _, t in (best_cm[c] for c in chunks)
+        )
         line = (
             f"| 2^{subdiv} ({cells:,}) | **{fmt(t_ours['total'])}** | "
             f"{fmt(sec['map'])} ({fmt(t_ours['eval'])}) | {fmt(b2c)} | "
             f"{fmt(sec['graph'] - b2c)} | {fmt(scc)} | {fmt(sec['morse'] - scc)} | "
-            f"{fmt(sec['roa'])} | {fmt(gr)} | {res.evaluations:,} | "
-            f"**{fmt(t_cm['total'])}** ({fmt(t_cm['eval'])}) | {t_cm['chunk'] or 'default'} | "
-            f"{(2**grid.ndim + 1) * cells:,} | "
-            f"**{t_cm['total'] / t_ours['total']:.2f}×** | "
-            f"{same} ({res.n_morse} sets) |"
+            f"{fmt(sec['roa'])} | {fmt(gr)} | {res.evaluations:,} | {cm_cells}"
+            f"{(2**grid.ndim + 1) * cells:,} | {same} ({res.n_morse} sets) |"
         )
         rows.append(line)
         print(line, flush=True)
@@ -240,24 +251,27 @@ def main(argv=None) -> int:
         f"Generated by `benchmarks/bench_morse.py` on {dt.datetime.now():%Y-%m-%d %H:%M}.",
         "",
         f"- machine: {cpu_model()}, {platform.machine()}, "
-        f"{len(__import__('os').sched_getaffinity(0))} cores available",
+        f"{len(os.sched_getaffinity(0))} cores available (shared with other jobs)",
         f"- load before: `{load_before}`",
         f"- load after: `{load_after}`",
         f"- python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__},"
         f" rl-roa {rl_roa.__version__}, cmgdb {version('cmgdb')}",
         f"- rl-roa commit {git_state()}; dynamics from `{source}`",
-        f"- best of {args.repeat} up to 2^14 cells, one run above; cmgdb tried with "
-        f"batch_chunk_size in {args.cmgdb_chunks} (c.chunk: the fastest, which counts)",
+        f"- best of {args.repeat} up to 2^14 cells, one run above",
         "",
         "Pendulum under saturated LQR (RK4 sim_dt 0.01 s; `rl_roa.envs` holds the control "
         "for its 0.05 s period), τ = 1 s, X = [−π, π] × [−2π, 2π], "
         'θ periodic; corners + centre box, one-cell padding, `escape="ignore"` (cmgdb\'s rule).',
+        "",
         "Times in seconds. ours = `analyze` end to end; map (eval) = map stage (time inside "
         "the dynamics); b→c = `Grid.boxes_to_cells`; csr = rest of `cell_graph`; scc = "
         "`connected_components`; cond = rest of `morse_decomposition` (condensation, "
-        "reachability, Morse graph); roa = labels; g+r = graph + Morse + RoA stages; "
-        "cmgdb = `set_batch_map` + `ComputeMorseGraph` (time inside its rect function); "
-        "ratio = cmgdb / ours; same = identical Morse sets and Morse-graph edges.",
+        "reachability, Morse graph); roa = labels; g+r = graph + Morse + RoA stages "
+        "(target < 1 s at 2^16); cmgdb[c] = `set_batch_map` + `ComputeMorseGraph` with "
+        "`batch_chunk_size=c` rectangles a call (time inside its rect function); ratio = "
+        "cmgdb / ours in wall time (in CPU time in brackets: less sensitive to the load of "
+        "other jobs); same = identical Morse sets (as cell sets) and transitively reduced "
+        "Morse-graph edges against every cmgdb run.",
         "",
     ]
     text = "\n".join(meta + rows) + "\n"

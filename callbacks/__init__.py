@@ -17,7 +17,11 @@ from rl_roa.callbacks.closed_loop import (
     system_grid,
 )
 from rl_roa.callbacks.recorder import TransitionRecorder, transitions_to_trajectories
-from rl_roa.callbacks.roa_callback import RoAAnalysisWarning, RoACallback
+from rl_roa.callbacks.roa_callback import (
+    RoAAnalysisWarning,
+    RoACallback,
+    simulated_ground_truth,
+)
 
 __all__ = [
     "ClosedLoopMap",
@@ -26,6 +30,7 @@ __all__ = [
     "RoACallback",
     "TransitionRecorder",
     "resolve_system",
+    "simulated_ground_truth",
     "system_grid",
     "transitions_to_trajectories",
 ]

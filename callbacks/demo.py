@@ -15,9 +15,9 @@ __all__ = ["run_demo"]
 
 def run_demo(
     out_dir: str | Path = "demo_out",
-    steps: int = 4_000,
+    steps: int = 8_000,
     *,
-    roa_every: int = 1_000,
+    roa_every: int = 2_000,
     seed: int = 0,
     env_id: str = "rl_roa/Pendulum-v0",
     verbose: int = 1,
@@ -31,9 +31,9 @@ def run_demo(
     ----------
     out_dir : str or Path, default "demo_out"
         The run goes to ``out_dir / "sac"``.
-    steps : int, default 4_000
+    steps : int, default 8_000
         SAC timesteps.
-    roa_every : int, default 1_000
+    roa_every : int, default 2_000
         Timesteps between RoA evaluations.
     seed : int, default 0
     env_id : str, default "rl_roa/Pendulum-v0"
@@ -52,6 +52,7 @@ def run_demo(
         out=str(out),
         exp_name="demo",
         reward="shaped" if env_id.startswith("rl_roa/") else None,
+        termination_penalty=-100.0 if env_id.startswith("rl_roa/") else 0.0,
         net_arch=[64, 64],
         learning_starts=500,
         max_probe=128,

@@ -57,9 +57,7 @@ class _Ring:
         self.size = 0
 
 
-class TransitionRecorder(
-    gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructorArgs
-):
+class TransitionRecorder(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructorArgs):
     """Record the true state transitions of an environment into a bounded ring buffer.
 
     Every ``step`` stores ``(state, action, next_state, terminated, truncated, dt)``. The

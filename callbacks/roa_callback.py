@@ -19,6 +19,13 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from rl_roa.callbacks.closed_loop import (
+    ClosedLoopMap,
+    PolicyFunction,
+    resolve_system,
+    system_grid,
+)
+from rl_roa.callbacks.recorder import TransitionRecorder, transitions_to_trajectories
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Figure, HParam
 from stable_baselines3.common.vec_env import DummyVecEnv
@@ -27,15 +34,14 @@ from rl_roa.analysis import AnalysisResult, analyze
 from rl_roa.data import Pairs, rollout_pairs, sample_states, segment_trajectories
 from rl_roa.grid import Grid
 from rl_roa.maps import GPMap
-from rl_roa.callbacks.closed_loop import (
-    ClosedLoopMap,
-    PolicyFunction,
-    resolve_system,
-    system_grid,
-)
-from rl_roa.callbacks.recorder import TransitionRecorder, transitions_to_trajectories
 
-__all__ = ["RoACallback", "RoAAnalysisWarning", "SOURCES", "HISTORY_KEYS"]
+__all__ = [
+    "HISTORY_KEYS",
+    "SOURCES",
+    "RoAAnalysisWarning",
+    "RoACallback",
+    "simulated_ground_truth",
+]
 
 SOURCES = ("probe", "recorded", "both")
 #: Scalars kept per evaluation (in ``evaluations.npz`` and the report), NaN when unknown.
@@ -61,6 +67,46 @@ _FIG_EXCLUDE = ("stdout", "log", "json", "csv")
 
 class RoAAnalysisWarning(UserWarning):
     """An RoA analysis failed during training; it was logged and counted in ``roa/failures``."""
+
+
+def simulated_ground_truth(
+    samples_per_cell: int | None = 1, horizon: float | None = None, hold: float | None = None
+):
+    """A ``ground_truth`` for :class:`RoACallback` that simulates the current policy.
+
+    At each evaluation the true closed loop of the current policy is simulated from
+    ``samples_per_cell`` states per grid cell with
+    :func:`rl_roa.envs.ground_truth.ground_truth_roa` (no cache: the policy changes). Its
+    propagations are verification cost and are not counted in ``roa/propagations``.
+
+    Parameters
+    ----------
+    samples_per_cell : int, optional
+        Default 1 (the cell centres' neighbourhood, cheap); ``None``: ``2**M``.
+    horizon, hold : float, optional
+        Seconds simulated and held in the goal (default: the env's).
+
+    Returns
+    -------
+    callable
+        ``truth(phi, grid) -> GroundTruth``.
+    """
+
+    def truth(phi, grid):
+        from rl_roa.envs.ground_truth import ground_truth_roa
+
+        return ground_truth_roa(
+            phi.system,
+            phi.controller,
+            grid,
+            samples_per_cell,
+            horizon,
+            hold,
+            use_cache=False,
+            progress=False,
+        )
+
+    return truth
 
 
 def _as_true_fraction(value) -> np.ndarray:
@@ -394,9 +440,7 @@ class RoACallback(BaseCallback):
             value = getattr(self.model, key, None)
             if isinstance(value, int | float) and not isinstance(value, bool):
                 hparams[f"algo/{key}"] = float(value)
-        self.logger.record(
-            "hparams", HParam(hparams, {"roa/coverage": 0.0}), exclude=_FIG_EXCLUDE
-        )
+        self.logger.record("hparams", HParam(hparams, {"roa/coverage": 0.0}), exclude=_FIG_EXCLUDE)
 
     # ------------------------------------------------------------------ data
     def _recorded_pairs(self) -> tuple[Pairs, int]:
@@ -430,12 +474,12 @@ class RoACallback(BaseCallback):
     def _truth(self, phi) -> np.ndarray | None:
         if self.ground_truth is None:
             return None
-        value = self.ground_truth(phi, self.grid) if callable(self.ground_truth) else self.ground_truth
+        value = (
+            self.ground_truth(phi, self.grid) if callable(self.ground_truth) else self.ground_truth
+        )
         frac = _as_true_fraction(value)
         if frac.shape != (self.grid.n_cells,):
-            raise ValueError(
-                f"ground truth has {frac.size} cells, the grid {self.grid.n_cells}"
-            )
+            raise ValueError(f"ground truth has {frac.size} cells, the grid {self.grid.n_cells}")
         return frac
 
     # ------------------------------------------------------------------ analysis
@@ -493,8 +537,12 @@ class RoACallback(BaseCallback):
         node = self._goal_node(result)
         for _ in range(self.refine_rounds):
             new_x = propose_states(
-                result, self.refine_points, strategy="roa", goal=node,
-                sigma=gmap.center_sigma, rng=rng,
+                result,
+                self.refine_points,
+                strategy="roa",
+                goal=node,
+                sigma=gmap.center_sigma,
+                rng=rng,
             )
             pairs = pairs + rollout_pairs(phi, new_x, grid)
             gp = GPSurrogate.fit(pairs.X, pairs.Y, grid, **fit_kwargs)
@@ -522,8 +570,13 @@ class RoACallback(BaseCallback):
                 entry.update(result.compare(node, truth))
         entry["propagations"] = int(propagations)
         result.metadata.update(
-            method="gpmg", confidence=self.confidence, source=self.source, tau=self.tau,
-            timesteps=int(self.num_timesteps), goal_node=node, gp=gp.info,
+            method="gpmg",
+            confidence=self.confidence,
+            source=self.source,
+            tau=self.tau,
+            timesteps=int(self.num_timesteps),
+            goal_node=node,
+            gp=gp.info,
         )
         self.last_result = result
         self.last_sigma = gmap.center_sigma
@@ -533,11 +586,20 @@ class RoACallback(BaseCallback):
     def _log_entry(self, entry: dict[str, Any]) -> None:
         rec = self.logger.record
         for key in (
-            "coverage", "goal_attractor_size", "morse_nodes", "attractors", "confidence", "propagations", "gp_rmse",
-            "seconds", "roa_ratio", "false_positive",
+            "coverage",
+            "goal_attractor_size",
+            "morse_nodes",
+            "attractors",
+            "confidence",
+            "propagations",
+            "gp_rmse",
+            "seconds",
+            "roa_ratio",
+            "false_positive",
         ):
             value = entry.get(key)
-            if value is not None and np.isfinite(value):
+            # roa_ratio is NaN (undefined) when the true RoA is empty: logged as such.
+            if value is not None and (np.isfinite(value) or key == "roa_ratio"):
                 rec(f"roa/{key}", float(value))
         if self._has_recorder:
             rec("roa/recorded_pairs", float(entry.get("recorded_pairs", 0)))
@@ -584,7 +646,8 @@ class RoACallback(BaseCallback):
                 print(f"RoA num_timesteps={self.num_timesteps}: failed ({entry['error']})")
             else:
                 print(
-                    f"RoA num_timesteps={self.num_timesteps}: coverage={entry['coverage']:.3f}, "
+                    f"RoA num_timesteps={self.num_timesteps}: coverage={entry['coverage']:.3f} "
+                    f"(goal attractor {entry['goal_attractor_size']:.1%} of X), "
                     f"{entry['morse_nodes']} Morse sets, {entry['attractors']} attractors, "
                     f"{entry['propagations']} propagations, {entry['seconds']:.1f} s"
                 )
@@ -604,9 +667,7 @@ class RoACallback(BaseCallback):
         if self.log_path is None:
             return
         arrays = {
-            key: np.array(
-                [np.nan if h.get(key) is None else float(h[key]) for h in self.history]
-            )
+            key: np.array([np.nan if h.get(key) is None else float(h[key]) for h in self.history])
             for key in HISTORY_KEYS
         }
         arrays["timesteps"] = arrays["timesteps"].astype(np.int64)
@@ -687,8 +748,12 @@ class RoACallback(BaseCallback):
             "seed": self.seed,
         }
         index = write_report(
-            folder, self.last_result, history=[h for h in history if "error" not in h],
-            sigma=self.last_sigma, extra=extra, title="rl-roa: regions of attraction of the policy",
+            folder,
+            self.last_result,
+            history=[h for h in history if "error" not in h],
+            sigma=self.last_sigma,
+            extra=extra,
+            title="rl-roa: regions of attraction of the policy",
         )
         # Coverage over training against timesteps (the engine plots against propagations).
         fig_hist = plot_history(ok, Path(folder) / "coverage_over_training.png", x="timesteps")

@@ -25,11 +25,11 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
-
 from rl_roa.callbacks.recorder import TransitionRecorder
 from rl_roa.callbacks.roa_callback import RoACallback
 
 __all__ = [
+    "TerminationPenalty",
     "TrainConfig",
     "TrainResult",
     "make_recorded_env",
@@ -45,7 +45,7 @@ def seed_everything(seed: int, torch_deterministic: bool = True) -> None:
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
         raise TypeError(f"seed must be an int, got {seed!r}")
     random.seed(int(seed))
-    np.random.seed(int(seed) % 2**32)
+    np.random.seed(int(seed) % 2**32)  # noqa: NPY002 - seeds legacy global-RNG users (SB3, gym)
     torch.manual_seed(int(seed))
     torch.backends.cudnn.deterministic = torch_deterministic
 
@@ -56,8 +56,42 @@ def run_name(env_id: str, exp_name: str, seed: int, when: float | None = None) -
     return f"{env_id.replace('/', '_')}__{exp_name}__{seed}__{stamp}"
 
 
+class TerminationPenalty(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Add ``penalty`` to the reward of a terminating step (leaving X).
+
+    The ``rl_roa/...`` envs give -1 per step outside the goal and terminate when the state
+    leaves X with reward -1: ending an episode early then *saves* reward, and SAC learns to
+    spin the pendulum out of X. A penalty of about ``-1 / (1 - gamma)`` removes the incentive.
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+    penalty : float
+        Added to the reward when ``terminated`` is True (typically negative).
+    """
+
+    def __init__(self, env: gym.Env, penalty: float) -> None:
+        if not np.isfinite(penalty):
+            raise ValueError(f"penalty must be finite, got {penalty!r}")
+        gym.utils.RecordConstructorArgs.__init__(self, penalty=penalty)
+        gym.Wrapper.__init__(self, env)
+        self.penalty = float(penalty)
+
+    def step(self, action):
+        """Step; the reward of a terminating step gets the penalty."""
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if terminated:
+            reward = float(reward) + self.penalty
+        return obs, reward, terminated, truncated, info
+
+
 def make_recorded_env(
-    env_id: str, *, reward: str | None = None, capacity: int = 100_000, **kwargs: Any
+    env_id: str,
+    *,
+    reward: str | None = None,
+    capacity: int = 100_000,
+    termination_penalty: float = 0.0,
+    **kwargs: Any,
 ) -> gym.Env:
     """``gymnasium.make(env_id)`` wrapped in a :class:`TransitionRecorder`.
 
@@ -69,6 +103,8 @@ def make_recorded_env(
         Reward of an ``rl_roa/...`` env (default: the env's own, sparse).
     capacity : int, default 100_000
         Transitions the recorder keeps.
+    termination_penalty : float, default 0.0
+        Added to the reward of a terminating step (:class:`TerminationPenalty`), if nonzero.
     **kwargs
         Passed to ``gymnasium.make``.
     """
@@ -79,13 +115,18 @@ def make_recorded_env(
             kwargs["reward"] = reward
     elif reward is not None:
         raise ValueError(f"reward={reward!r} is only understood by rl_roa/... envs, not {env_id}")
-    return TransitionRecorder(gym.make(env_id, **kwargs), capacity=capacity)
+    env = gym.make(env_id, **kwargs)
+    if termination_penalty:
+        env = TerminationPenalty(env, termination_penalty)
+    return TransitionRecorder(env, capacity=capacity)
 
 
-def _env_factory(env_id: str, reward: str | None, capacity: int):
-    # A module-level function (not a lambda closure over locals) pickles for SubprocVecEnv.
+def _env_factory(env_id: str, reward: str | None, capacity: int, penalty: float):
+    # Plain arguments only, so that cloudpickle ships it to SubprocVecEnv workers.
     def _make() -> gym.Env:
-        return make_recorded_env(env_id, reward=reward, capacity=capacity)
+        return make_recorded_env(
+            env_id, reward=reward, capacity=capacity, termination_penalty=penalty
+        )
 
     return _make
 
@@ -98,6 +139,7 @@ def make_training_vec_env(
     vec_env: str = "dummy",
     reward: str | None = None,
     capacity: int = 100_000,
+    termination_penalty: float = 0.0,
 ):
     """``n_envs`` recorded envs under SB3's ``Monitor`` in a vectorised env.
 
@@ -112,6 +154,8 @@ def make_training_vec_env(
         See :func:`make_recorded_env`.
     capacity : int
         Recorder capacity per sub-env.
+    termination_penalty : float, default 0.0
+        See :func:`make_recorded_env`.
     """
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
@@ -122,7 +166,7 @@ def make_training_vec_env(
     if n_envs < 1:
         raise ValueError(f"n_envs must be >= 1, got {n_envs}")
     return make_vec_env(
-        _env_factory(env_id, reward, capacity),
+        _env_factory(env_id, reward, capacity, termination_penalty),
         n_envs=n_envs,
         seed=seed,
         vec_env_cls=classes[vec_env],
@@ -149,6 +193,8 @@ class TrainConfig:
     vec_env: str = "dummy"
     reward: str | None = None
     """``"sparse"`` or ``"shaped"`` for ``rl_roa/...`` envs (default: the env's, sparse)."""
+    termination_penalty: float = 0.0
+    """Added to the reward when an episode terminates (state left X); see TerminationPenalty."""
     net_arch: list[int] = field(default_factory=lambda: [256, 256])
     learning_starts: int = 1_000
     learning_rate: float = 3e-4
@@ -216,8 +262,12 @@ def train_sac(config: TrainConfig, *, run_dir: str | Path | None = None) -> Trai
     (run_dir / "config.json").write_text(json.dumps(asdict(config), indent=1), encoding="utf-8")
 
     env = make_training_vec_env(
-        config.env_id, config.n_envs, seed=config.seed, vec_env=config.vec_env,
+        config.env_id,
+        config.n_envs,
+        seed=config.seed,
+        vec_env=config.vec_env,
         reward=config.reward,
+        termination_penalty=config.termination_penalty,
     )
     model = SAC(
         "MlpPolicy",

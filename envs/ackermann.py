@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-
 from rl_roa.envs.base import BenchmarkEnv
 
 __all__ = ["AckermannEnv"]
@@ -62,7 +61,11 @@ class AckermannEnv(BenchmarkEnv):
 
     def params(self):
         """Physical parameters."""
-        return {"wheelbase": self.wheelbase, "max_speed": self.max_speed, "max_steer": self.max_steer}
+        return {
+            "wheelbase": self.wheelbase,
+            "max_speed": self.max_speed,
+            "max_steer": self.max_steer,
+        }
 
     def field(self, x, u):
         """Vector field, component-major (3, N)."""

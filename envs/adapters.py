@@ -22,7 +22,6 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-
 from rl_roa.envs.base import BoxGoal, wrap_states
 from rl_roa.envs.mountain_car import MAX_SPEED, mountain_car_update
 
@@ -154,7 +153,9 @@ class PendulumV1Adapter(StateAdapter):
             np.array([-np.pi, -self.max_speed]), np.array([np.pi, self.max_speed]), dtype=np.float64
         )
         self.periodic = np.array([True, False])
-        self.goal = BoxGoal(np.zeros(2), np.array([0.1, 0.1]), self.periodic, np.array([2 * np.pi, 1]))
+        self.goal = BoxGoal(
+            np.zeros(2), np.array([0.1, 0.1]), self.periodic, np.array([2 * np.pi, 1])
+        )
 
     def obs_from_state(self, states):
         """``(cos theta, sin theta, theta_dot)`` as float32 (N, 3)."""

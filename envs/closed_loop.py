@@ -80,7 +80,9 @@ class ClosedLoopMap:
             )
         n = float(tau) / period
         if tau <= 0 or abs(n - round(n)) > 1e-9:
-            raise ValueError(f"tau={tau} must be a positive multiple of the control period {period}")
+            raise ValueError(
+                f"tau={tau} must be a positive multiple of the control period {period}"
+            )
         self.tau = float(tau)
         self.control_period = period
         self.substeps = int(round(sub))

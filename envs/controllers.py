@@ -19,7 +19,6 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import scipy.linalg
-
 from rl_roa.envs.base import BenchmarkEnv
 
 __all__ = [

@@ -26,7 +26,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
 from rl_roa.envs.closed_loop import as_system
 
 __all__ = ["GroundTruth", "ground_truth_roa", "sample_points", "default_cache_dir"]
@@ -121,7 +120,10 @@ class GroundTruth:
         est = np.asarray(estimated, dtype=bool)
         sel = slice(None) if self.cells is None else self.cells
         tf = self.true_fraction[sel]
-        return {"roa_ratio": roa_ratio(est[sel], tf), "false_positive": false_positive(est[sel], tf)}
+        return {
+            "roa_ratio": roa_ratio(est[sel], tf),
+            "false_positive": false_positive(est[sel], tf),
+        }
 
 
 def _fingerprint(controller, system) -> str:

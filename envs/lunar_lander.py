@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-
 from rl_roa.envs.base import BenchmarkEnv
 
 __all__ = ["LunarLander1DEnv"]
@@ -19,9 +18,13 @@ class LunarLander1DEnv(BenchmarkEnv):
 
     * State ``(h, h_dot, m)`` in X = [0, 10] x [-6, 6] x [0.5, 1].
     * Action: ``Box(-1, 1, (1,))``, thrust ``u = max_thrust (a + 1) / 2``.
-    * Touchdown is final: a state with ``h <= 0`` and ``h_dot <= 0`` does not move any more
-      (it keeps its impact velocity, so a crash stays a crash); an integrator step that
-      crosses ``h = 0`` stops at ``h = 0`` with the velocity reached.
+    * Touchdown is final: an integrator step that crosses ``h = 0`` stops there with the
+      velocity reached, and a state with ``h <= 0`` and ``h_dot <= 0`` does not move any
+      more. A touchdown faster than ``crash_speed`` (0.5 m/s, the goal's tolerance) is a
+      crash: the state is put at ``h = CRASH_HEIGHT = -1``, outside X, so the episode
+      terminates, the engine sends it to its sink and the ground truth counts it as a
+      failure (without this, soft landings and crashes form one line of fixed points on the
+      ground that no box outer approximation can tell apart).
     * Goal (success): ``|h| <= 0.1`` and ``|h_dot| <= 0.5``, any mass. With touchdown final,
       a soft landing stays in the goal for ever.
     * Time: RK4, ``sim_dt = dt`` = 0.01 s. The step is as fine as for the other mechanical
@@ -45,6 +48,8 @@ class LunarLander1DEnv(BenchmarkEnv):
     DEFAULT_HORIZON = 20.0
     DEFAULT_HOLD = 0.5
     DEFAULT_TAU = 1.0
+    #: Height a crashed lander is put at (outside X).
+    CRASH_HEIGHT = -1.0
 
     def __init__(
         self,
@@ -53,6 +58,7 @@ class LunarLander1DEnv(BenchmarkEnv):
         k: float = 0.1,
         dry_mass: float = 0.5,
         max_thrust: float = 4.0,
+        crash_speed: float = 0.5,
         **kwargs,
     ) -> None:
         if not (g > 0 and k > 0 and dry_mass > 0 and max_thrust > 0):
@@ -61,6 +67,9 @@ class LunarLander1DEnv(BenchmarkEnv):
             )
         self.g, self.k = float(g), float(k)
         self.dry_mass, self.max_thrust = float(dry_mass), float(max_thrust)
+        if not crash_speed > 0:
+            raise ValueError(f"crash_speed must be > 0, got {crash_speed}")
+        self.crash_speed = float(crash_speed)
         super().__init__(**kwargs)
 
     def action_bounds(self):
@@ -69,7 +78,13 @@ class LunarLander1DEnv(BenchmarkEnv):
 
     def params(self):
         """Physical parameters."""
-        return {"g": self.g, "k": self.k, "dry_mass": self.dry_mass, "max_thrust": self.max_thrust}
+        return {
+            "g": self.g,
+            "k": self.k,
+            "dry_mass": self.dry_mass,
+            "max_thrust": self.max_thrust,
+            "crash_speed": self.crash_speed,
+        }
 
     def field(self, x, u):
         """Vector field, component-major (3, N); no thrust once the fuel is spent."""
@@ -82,10 +97,12 @@ class LunarLander1DEnv(BenchmarkEnv):
         return out
 
     def _substep_t(self, x, u):
-        """RK4 step with the touchdown event and the dry-mass floor, component-major."""
+        """RK4 step with touchdown, crash and the dry-mass floor, component-major."""
         nxt = super()._substep_t(x, u)
         landed = (x[0] <= 0.0) & (x[1] <= 0.0)
+        touch = ~landed & (nxt[0] <= 0.0)
+        nxt[0, touch] = 0.0
+        nxt[0, touch & (nxt[1] < -self.crash_speed)] = self.CRASH_HEIGHT
         nxt[:, landed] = x[:, landed]
-        np.maximum(nxt[0], 0.0, out=nxt[0])
         np.maximum(nxt[2], self.dry_mass, out=nxt[2])
         return nxt

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-
 from rl_roa.envs.base import BenchmarkEnv
 
 __all__ = ["MountainCarEnv", "mountain_car_update"]

@@ -13,8 +13,14 @@ import numpy as np
 
 from rl_roa.grid import Grid
 from rl_roa.maps import BoxImages, BoxMap, GPMap, TrueMap
-from rl_roa.morse import CellGraph, MorseDecomposition, cell_graph, morse_decomposition
-from rl_roa.roa import false_positive, roa_labels, roa_ratio
+from rl_roa.morse import (
+    ESCAPE_RULES,
+    CellGraph,
+    MorseDecomposition,
+    cell_graph,
+    morse_decomposition,
+)
+from rl_roa.roa import RULES, false_positive, roa_labels, roa_ratio
 
 __all__ = ["analyze", "AnalysisResult", "ShortTauWarning"]
 
@@ -234,6 +240,10 @@ def analyze(
     """
     if not isinstance(grid, Grid):
         raise TypeError(f"grid must be an rl_roa.Grid, got {type(grid).__name__}")
+    if rule not in RULES:
+        raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
+    if escape not in ESCAPE_RULES:
+        raise ValueError(f"escape must be one of {ESCAPE_RULES}, got {escape!r}")
     grid.check_memory(memory_limit)
     box_map = as_box_map(step, padding=padding, confidence=confidence)
     seconds: dict[str, float] = {}

@@ -4,8 +4,10 @@
 GP per output dimension, batched over the outputs (``batch_shape = [M]``):
 
 - **Targets** are displacements ``y - x`` (wrapped difference along periodic dimensions, see
-  :meth:`rl_roa.grid.Grid.wrap_difference`), standardised per output. Predictions are
-  returned *lifted relative to the query point*: ``mean = x + predicted displacement``.
+  :meth:`rl_roa.grid.Grid.wrap_difference`, unless the images come lifted — unwrapped —
+  in which case ``y - x`` is used as is; see ``periodic_targets`` in :meth:`GPSurrogate.fit`),
+  standardised per output (mean and standard deviation). Predictions are returned *lifted
+  relative to the query point*: ``mean = x + predicted displacement``.
 - **Inputs** are scaled to the unit box. A periodic dimension ``u in [0, 1)`` becomes the
   point ``(cos 2 pi u, sin 2 pi u) / (2 pi)`` on a circle of circumference 1 (the (cos, sin)
   embedding), so that distances across the seam are small and, locally, equal to the
@@ -92,9 +94,16 @@ def _matern_cross(a: torch.Tensor, b: torch.Tensor, nu: float) -> torch.Tensor:
     return poly.mul_(e)
 
 
-def _standardisation(grid: Grid, X: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and standard deviation of the (wrapped) displacements, per output."""
-    disp = grid.wrap_difference(Y - X)
+def _displacement(grid: Grid, X: np.ndarray, Y: np.ndarray, lifted: bool) -> np.ndarray:
+    """``Y - X``, wrapped along periodic dimensions unless the images are lifted."""
+    return Y - X if lifted else grid.wrap_difference(Y - X)
+
+
+def _standardisation(
+    grid: Grid, X: np.ndarray, Y: np.ndarray, lifted: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and standard deviation of the displacements, per output."""
+    disp = _displacement(grid, X, Y, lifted)
     mean = disp.mean(axis=0)
     std = disp.std(axis=0)
     return mean, np.where(std > 1e-12 * (1.0 + np.abs(mean)), std, 1.0)
@@ -115,7 +124,8 @@ class GPSurrogate:
         Matérn smoothness.
     info : dict
         ``n_pairs`` (pairs in the GP), ``n_input``, ``n_duplicates``, ``model``
-        (``"exact"`` or ``"subsample"``), ``hyperparameters`` (``lengthscale`` (M, M) in state
+        (``"exact"`` or ``"subsample"``), ``nu``, ``periodic_targets`` (``"wrap"`` or
+        ``"lifted"``), ``hyperparameters`` (``lengthscale`` (M, M) in state
         units, row = output, ``outputscale`` and ``noise`` (M,) in target units), ``jitter``,
         ``iterations``, ``evaluations``, ``converged``, ``loss``, ``fit_seconds``.
     warnings : list of str
@@ -133,6 +143,7 @@ class GPSurrogate:
         log_outputscale: np.ndarray,
         log_noise: np.ndarray,
         jitter: float,
+        lifted_targets: bool = False,
         info: dict | None = None,
         warnings_: list[str] | None = None,
     ) -> None:
@@ -140,7 +151,8 @@ class GPSurrogate:
         self.nu = float(nu)
         self.X = np.asarray(X, dtype=np.float64)
         self.Y = np.asarray(Y, dtype=np.float64)
-        self._y_mean, self._y_std = _standardisation(grid, self.X, self.Y)
+        self.lifted_targets = bool(lifted_targets)
+        self._y_mean, self._y_std = _standardisation(grid, self.X, self.Y, self.lifted_targets)
         self._log_lengthscale = torch.as_tensor(log_lengthscale, dtype=_DTYPE).clone()
         self._log_outputscale = torch.as_tensor(log_outputscale, dtype=_DTYPE).clone()
         self._log_noise = torch.as_tensor(log_noise, dtype=_DTYPE).clone()
@@ -176,7 +188,7 @@ class GPSurrogate:
         return torch.as_tensor(np.stack(cols, axis=1), dtype=_DTYPE)
 
     def _targets(self) -> torch.Tensor:
-        disp = self.grid.wrap_difference(self.Y - self.X)
+        disp = _displacement(self.grid, self.X, self.Y, self.lifted_targets)
         return torch.as_tensor(((disp - self._y_mean) / self._y_std).T.copy(), dtype=_DTYPE)
 
     # ------------------------------------------------------------------ cache
@@ -217,8 +229,9 @@ class GPSurrogate:
         inducing: int | None = None,
         inducing_threshold: int = 5000,
         min_noise: float = 1e-6,
-        warm_start: int | None = 400,
+        warm_start: int | None = 300,
         restarts: int = 2,
+        periodic_targets: str = "auto",
         verbose: bool = False,
     ) -> GPSurrogate:
         """Fit the GP to pairs ``(x_i, y_i = phi_tau(x_i))`` by ML-II.
@@ -256,6 +269,13 @@ class GPSurrogate:
         restarts : int, default 2
             Number of starting points of the optimiser (a short list of lengthscale / noise
             guesses); the lowest loss wins. With a warm start they run on the subset only.
+        periodic_targets : {"auto", "wrap", "lifted"}, default "auto"
+            Displacement along periodic dimensions: ``"wrap"`` takes the shortest wrapped
+            difference (right when the images are wrapped into X and move less than half a
+            period in ``tau``); ``"lifted"`` takes ``y - x`` as given (right when the map
+            returns unwrapped angles, which is the only way to learn motions of more than
+            half a turn: wrapping them makes the target jump by a period). ``"auto"``: lifted
+            if some periodic image coordinate lies outside ``[lower, upper]``, else wrap.
         verbose : bool, default False
             Print the result of each optimisation.
 
@@ -291,8 +311,18 @@ class GPSurrogate:
             raise ValueError(f"min_noise must be in (0, {_NOISE_MAX}), got {min_noise!r}")
         if int(max_iter) != max_iter or max_iter < 1:
             raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+        if periodic_targets == "auto":
+            per = grid.periodic
+            outside = (Y[:, per] < grid.lower[per]) | (Y[:, per] > grid.upper[per])
+            lifted = bool(np.any(outside))
+        elif periodic_targets in ("wrap", "lifted"):
+            lifted = periodic_targets == "lifted"
+        else:
+            raise ValueError(
+                f"periodic_targets must be 'auto', 'wrap' or 'lifted', got {periodic_targets!r}"
+            )
         n_input = len(X)
-        X, Y, n_dup = merge_duplicates(X, Y, grid)
+        X, Y, n_dup = merge_duplicates(X, Y, None if lifted else grid)
         if len(X) < m + 1:
             raise ValueError(
                 f"need at least M + 1 = {m + 1} distinct pairs to fit a GP in {m} dimensions, "
@@ -315,8 +345,8 @@ class GPSurrogate:
             X, Y = X[keep], Y[keep]
             kind = "subsample"
 
-        y_mean, y_std = _standardisation(grid, X, Y)
-        disp = (grid.wrap_difference(Y - X) - y_mean) / y_std
+        y_mean, y_std = _standardisation(grid, X, Y, lifted)
+        disp = (_displacement(grid, X, Y, lifted) - y_mean) / y_std
         F = cls._features(grid, X)
         y = torch.as_tensor(disp.T.copy(), dtype=_DTYPE)
         feat_dims = cls._feature_dims(grid)
@@ -368,6 +398,7 @@ class GPSurrogate:
                     log_outputscale=log_os,
                     log_noise=log_noise,
                     jitter=jitter,
+                    lifted_targets=lifted,
                 )
                 break
             except _CholeskyFailure:
@@ -385,6 +416,7 @@ class GPSurrogate:
             "n_duplicates": int(n_dup),
             "model": kind,
             "nu": float(nu),
+            "periodic_targets": "lifted" if lifted else "wrap",
             "hyperparameters": gp.hyperparameters(),
             "jitter": float(jitter),
             "jitter_events": int(events),
@@ -540,6 +572,7 @@ class GPSurrogate:
                 "log_outputscale": self._log_outputscale,
                 "log_noise": self._log_noise,
                 "jitter": self.jitter,
+                "lifted_targets": self.lifted_targets,
                 "info": self.info,
                 "warnings": self.warnings,
             },
@@ -563,6 +596,7 @@ class GPSurrogate:
             log_outputscale=state["log_outputscale"].numpy(),
             log_noise=state["log_noise"].numpy(),
             jitter=state["jitter"],
+            lifted_targets=state["lifted_targets"],
             info=state["info"],
             warnings_=state["warnings"],
         )

@@ -10,14 +10,8 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
-import torch
-from stable_baselines3 import SAC
-from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
 import rl_roa.envs  # noqa: F401  (registers rl_roa/... ids)
-from rl_roa import Grid, GridTooLargeError
+import torch
 from rl_roa.callbacks import (
     ClosedLoopMap,
     PolicyFunction,
@@ -25,8 +19,15 @@ from rl_roa.callbacks import (
     RoACallback,
     TransitionRecorder,
     resolve_system,
+    simulated_ground_truth,
 )
 from rl_roa.callbacks.training import TrainConfig, make_training_vec_env, run_name, train_sac
+from stable_baselines3 import SAC
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from rl_roa import Grid, GridTooLargeError
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,8 +37,14 @@ FAST = {"probe_budget": 2_000, "max_probe": 48, "n_holdout": 8, "max_recorded_pa
 
 def _sac(env, tmp_path, **kwargs):
     return SAC(
-        "MlpPolicy", env, policy_kwargs={"net_arch": [16]}, learning_starts=100,
-        batch_size=64, tensorboard_log=str(tmp_path / "tb"), seed=0, **kwargs,
+        "MlpPolicy",
+        env,
+        policy_kwargs={"net_arch": [16]},
+        learning_starts=100,
+        batch_size=64,
+        tensorboard_log=str(tmp_path / "tb"),
+        seed=0,
+        **kwargs,
     )
 
 
@@ -48,16 +55,48 @@ def _events(tmp_path) -> EventAccumulator:
     return ea
 
 
+def _plugin_tags(tmp_path, plugin: str) -> list[str]:
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+
+    (run,) = (tmp_path / "tb").iterdir()
+    return [
+        v.tag
+        for f in run.iterdir()
+        for ev in EventFileLoader(str(f)).Load()
+        for v in ev.summary.value
+        if v.metadata.plugin_data.plugin_name == plugin
+    ]
+
+
 @pytest.mark.parametrize("env_id", ["Pendulum-v1", "rl_roa/Pendulum-v0"])
 def test_training_logs_roa_metrics_figure_and_report(env_id, tmp_path):
     env = TransitionRecorder(gym.make(env_id))
-    cb = RoACallback(eval_freq=200, source="both", log_path=tmp_path / "roa", **FAST)
+    truth = simulated_ground_truth(1, horizon=4.0, hold=1.0)
+    # The default grid (2**12 cells) on one env, a coarser one on the other to save time.
+    grid = None if env_id.startswith("rl_roa/") else resolve_system(env_id).default_grid(32)
+    cb = RoACallback(
+        eval_freq=200,
+        source="both",
+        log_path=tmp_path / "roa",
+        ground_truth=truth,
+        grid=grid,
+        **FAST,
+    )
     _sac(env, tmp_path).learn(600, callback=cb)
 
     ea = _events(tmp_path)
     scalars = set(ea.Tags()["scalars"])
-    for key in ("coverage", "morse_nodes", "attractors", "confidence", "propagations",
-                "gp_rmse", "seconds", "failures", "goal_attractor_size"):
+    for key in (
+        "coverage",
+        "morse_nodes",
+        "attractors",
+        "confidence",
+        "propagations",
+        "gp_rmse",
+        "seconds",
+        "failures",
+        "goal_attractor_size",
+    ):
         assert f"roa/{key}" in scalars, key
     steps = [e.step for e in ea.Scalars("roa/coverage")]
     assert steps == [200, 400, 600]  # one point per evaluation, at its timestep
@@ -66,9 +105,15 @@ def test_training_logs_roa_metrics_figure_and_report(env_id, tmp_path):
     assert all(e.value > 0 for e in ea.Scalars("roa/propagations"))
     assert all(e.value >= 1 for e in ea.Scalars("roa/morse_nodes"))
     assert [e.value for e in ea.Scalars("roa/failures")] == [0, 0, 0]
+    fp = [e.value for e in ea.Scalars("roa/false_positive")]
+    ratio = [e.value for e in ea.Scalars("roa/roa_ratio")]
+    assert len(fp) == len(ratio) == 3
+    assert all(0.0 <= v <= 1.0 for v in fp)
+    assert all(np.isnan(v) or 0.0 <= v <= 1.0 for v in ratio)
     images = ea.Tags()["images"]
     assert "roa/map" in images and len(ea.Images("roa/map")) == 3
     assert {"roa/report/roa", "roa/report/coverage"} <= set(images)
+    assert _plugin_tags(tmp_path, "hparams").count("_hparams_/experiment") == 1
 
     hist = np.load(tmp_path / "roa" / "evaluations.npz")
     np.testing.assert_array_equal(hist["timesteps"], [200, 400, 600])
@@ -78,7 +123,7 @@ def test_training_logs_roa_metrics_figure_and_report(env_id, tmp_path):
     assert (report / "roa.png").exists() and (report / "coverage_over_training.png").exists()
     data = json.loads((report / "report.json").read_text())
     assert len(data["history"]) == 3 and len(data["result"]["labels"]) == cb.grid.n_cells
-    assert cb.grid.n_cells == 2**12
+    assert cb.grid.n_cells == (2**12 if grid is None else 2**10)
 
 
 def test_subproc_vec_env_callback_sees_both_envs(tmp_path):
@@ -190,8 +235,13 @@ def test_recorded_source_needs_the_recorder(tmp_path):
 
 def test_train_sac_saves_policy_and_report(tmp_path):
     config = TrainConfig(
-        total_timesteps=300, roa_every=300, learning_starts=100, net_arch=[16],
-        batch_size=64, callback_kwargs=FAST, out=str(tmp_path),
+        total_timesteps=300,
+        roa_every=300,
+        learning_starts=100,
+        net_arch=[16],
+        batch_size=64,
+        callback_kwargs=FAST,
+        out=str(tmp_path),
     )
     result = train_sac(config)
     assert result.model_path.exists() and result.report_path.exists()
@@ -203,12 +253,45 @@ def test_train_sac_saves_policy_and_report(tmp_path):
 
 def test_train_script_smoke(tmp_path):
     out = subprocess.run(
-        [sys.executable, str(ROOT / "train" / "sac.py"), "--env", "Pendulum-v1", "--steps",
-         "200", "--roa-every", "200", "--seed", "2", "--out", str(tmp_path),
-         "--learning-starts", "100", "--net-arch", "16", "--probe-budget", "600"],
-        capture_output=True, text=True, timeout=300, check=True,
+        [
+            sys.executable,
+            str(ROOT / "train" / "sac.py"),
+            "--env",
+            "Pendulum-v1",
+            "--steps",
+            "200",
+            "--roa-every",
+            "200",
+            "--seed",
+            "2",
+            "--out",
+            str(tmp_path),
+            "--learning-starts",
+            "100",
+            "--net-arch",
+            "16",
+            "--probe-budget",
+            "600",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=True,
     )
     assert "tensorboard --logdir" in out.stdout
     (run,) = tmp_path.iterdir()
     assert run.name.startswith("Pendulum-v1__sac__2__")
     assert (run / "model.zip").exists() and (run / "roa" / "report" / "index.html").exists()
+
+
+def test_refinement_rounds_add_pairs_and_probes_are_fixed(tmp_path):
+    model = _sac(gym.make("rl_roa/Pendulum-v0"), tmp_path)
+    grid = resolve_system("rl_roa/Pendulum-v0").default_grid(32)
+    cb = RoACallback(refine_rounds=1, refine_points=8, grid=grid, **FAST)
+    cb.init_callback(model)
+    first = cb.analyze_policy()
+    assert 0 < first["pairs"] <= 20 + 8  # 2000 // 100 probes, plus one round of 8
+    assert first["propagations"] <= (20 + 8 + 8) * 100  # probes, hold-out, round
+    probes = cb._probe_x.copy()
+    cb.init_callback(model)
+    np.testing.assert_array_equal(cb._probe_x, probes)  # the same seeded Sobol set

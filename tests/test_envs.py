@@ -5,9 +5,8 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
-
 import rl_roa.envs as E
+from gymnasium.utils.env_checker import check_env
 from rl_roa.envs import closed_loop_map, default_grid, get_controller, make_env
 from rl_roa.envs.controllers import linearize
 
@@ -61,10 +60,13 @@ def test_periodic_states_are_wrapped(env_id):
 def test_truncation_and_registration():
     env = gym.make("rl_roa/Pendulum-v0")
     env.reset(seed=0, options={"state": [0.0, 0.0]})
-    for t in range(200):
+    steps = 0
+    trunc = False
+    while not trunc:
         _, r, term, trunc, _ = env.step(np.zeros(1, dtype=np.float32))
         assert r == 0.0 and not term
-    assert trunc and t == 199
+        steps += 1
+    assert steps == 200
 
 
 def test_shaped_reward_is_below_sparse():
@@ -186,9 +188,10 @@ def test_lander_toc_lands_softly_from_nominal_start():
     assert y[0] == 0.0 and -0.5 <= y[1] <= 0.0, y
     assert y[2] >= phi.system.dry_mass
     assert phi.system.goal.contains(y[None])[0]
-    # and a crash stays a crash: no fuel, falling fast
+    # a crash (no fuel, falling fast) leaves X and stays out
     z = phi(np.array([[1.0, -5.0, 0.5]]))[0]
-    assert z[0] == 0.0 and z[1] < -5.0
+    assert z[0] == phi.system.CRASH_HEIGHT and z[1] < -5.0
+    assert not phi.system.in_state_space(z[None])[0]
 
 
 def test_lander_stopping_distance_matches_simulation():

@@ -6,7 +6,6 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
-
 from rl_roa.envs import adapter_for, closed_loop_map
 from rl_roa.envs.adapters import ObservationPolicy, StateAccessWrapper
 

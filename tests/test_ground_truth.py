@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from rl_roa.envs import default_grid, get_controller, ground_truth_roa
 from rl_roa.envs.ground_truth import default_cache_dir, sample_points
 
@@ -90,7 +89,11 @@ def test_bad_arguments():
 def test_lander_ground_truth_contains_nominal_start(tmp_path):
     grid = default_grid("rl_roa/LunarLander1D-v0", shape=(8, 8, 2))
     gt = ground_truth_roa(
-        "rl_roa/LunarLander1D-v0", "toc", grid, samples_per_cell=1, cache_dir=tmp_path,
+        "rl_roa/LunarLander1D-v0",
+        "toc",
+        grid,
+        samples_per_cell=1,
+        cache_dir=tmp_path,
         progress=False,
     )
     # the lander at rest at 5 m with full tank: cell centre (5.625, 0.75, 0.875)

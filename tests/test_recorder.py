@@ -7,13 +7,13 @@ import pickle
 import gymnasium as gym
 import numpy as np
 import pytest
+import rl_roa.envs  # noqa: F401  (registers rl_roa/... ids)
 from gymnasium import spaces
+from rl_roa.callbacks import TransitionRecorder, transitions_to_trajectories
 from stable_baselines3.common.env_checker import check_env
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-import rl_roa.envs  # noqa: F401  (registers rl_roa/... ids)
-from rl_roa.callbacks import TransitionRecorder, transitions_to_trajectories
 from rl_roa.data import segment_trajectories
 
 ENV_IDS = ["Pendulum-v1", "rl_roa/Pendulum-v0"]
@@ -174,8 +174,10 @@ def test_trajectories_and_segments_do_not_cross_episodes():
 def _make(env_id, order):
     def f():
         env = gym.make(env_id)
-        return TransitionRecorder(Monitor(env)) if order == "inner" else Monitor(
-            TransitionRecorder(env)
+        return (
+            TransitionRecorder(Monitor(env))
+            if order == "inner"
+            else Monitor(TransitionRecorder(env))
         )
 
     return f

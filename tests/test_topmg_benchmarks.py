@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
+from rl_roa.envs import closed_loop_map, default_grid, get_controller, ground_truth_roa
 
 from rl_roa import analyze
-from rl_roa.envs import closed_loop_map, default_grid, get_controller, ground_truth_roa
 
 PEND = "rl_roa/Pendulum-v0"
 

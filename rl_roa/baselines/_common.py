@@ -120,7 +120,9 @@ def as_closed_loop(
     if isinstance(system_or_map, ClosedLoop):
         return system_or_map
     if not callable(system_or_map):
-        raise TypeError(f"need a closed-loop map (callable (N, M) -> (N, M)), got {system_or_map!r}")
+        raise TypeError(
+            f"need a closed-loop map (callable (N, M) -> (N, M)), got {system_or_map!r}"
+        )
     system = getattr(system_or_map, "system", None)
     controller = getattr(system_or_map, "controller", None)
     if goal is None:
@@ -350,7 +352,7 @@ def cells_inside(
     level: float,
     points: np.ndarray | None = None,
     samples_per_cell: int = 1,
-) -> np.ndarray:
+) -> tuple[np.ndarray, np.ndarray | None]:
     """Cells whose ``2**M`` corners (and samples, if given) all have ``V <= level``.
 
     Parameters
@@ -363,6 +365,12 @@ def cells_inside(
     points : ndarray, shape (n_cells * samples_per_cell, M), optional
         Cell-major samples (see :func:`sample_points`).
     samples_per_cell : int
+
+    Returns
+    -------
+    inside : ndarray of bool, shape (n_cells,)
+    samples_inside : ndarray of bool, shape (len(points),) or None
+        Whether each sample lies in ``{V <= level}``.
     """
     verts = grid.vertices()
     ev = grid.wrap_difference(verts - goal)
@@ -377,7 +385,8 @@ def cells_inside(
         vv[rows] = np.maximum(vv[rows], _values(V, alt))
     corner_max = vv[grid.cell_vertices(np.arange(grid.n_cells))].max(axis=1)
     inside = corner_max <= level
+    samples_inside = None
     if points is not None:
-        vs = _values(V, grid.wrap_difference(points - goal))
-        inside &= vs.reshape(grid.n_cells, samples_per_cell).max(axis=1) <= level
-    return inside
+        samples_inside = _values(V, grid.wrap_difference(points - goal)) <= level
+        inside &= samples_inside.reshape(grid.n_cells, samples_per_cell).all(axis=1)
+    return inside, samples_inside

@@ -64,6 +64,11 @@ class RoAEstimate:
         integrator steps, so not counted as propagations.
     checked : int
         Sample states whose decrease was checked on the true closed loop.
+    samples_inside : ndarray of bool, shape (n_cells * samples_per_cell,), optional
+        Whether each check sample (sub-cell centres, cell-major, the layout of
+        ``rl_roa.envs.ground_truth``) lies in ``{V <= level}``: the set itself at sample
+        resolution, finer than the cell mask.
+    samples_per_cell : int
     """
 
     grid: Grid
@@ -76,6 +81,8 @@ class RoAEstimate:
     seconds: float = 0.0
     evaluations: int = 0
     checked: int = 0
+    samples_inside: np.ndarray | None = field(default=None, repr=False)
+    samples_per_cell: int = 0
 
     def __post_init__(self) -> None:
         inside = np.asarray(self.inside, dtype=bool).reshape(-1)
@@ -112,6 +119,30 @@ class RoAEstimate:
         return {
             "roa_ratio": roa_ratio(self.inside, true_fraction),
             "false_positive": false_positive(self.inside, true_fraction),
+        }
+
+    def compare_samples(self, true_inside) -> dict[str, float]:
+        """``roa_ratio`` and ``false_positive`` of the set ``{V <= level}`` at sample resolution.
+
+        Parameters
+        ----------
+        true_inside : ndarray of bool, shape (n_cells * samples_per_cell,)
+            Per-sample ground truth in the same layout (e.g. ``ground_truth_roa(...,
+            samples_per_cell=est.samples_per_cell).inside``).
+        """
+        if self.samples_inside is None:
+            raise ValueError(f"this {self.method} estimate carries no per-sample membership")
+        truth = np.asarray(true_inside, dtype=bool).reshape(-1)
+        if truth.shape != self.samples_inside.shape:
+            raise ValueError(
+                f"true_inside has {truth.size} samples, the estimate {self.samples_inside.size} "
+                f"({self.samples_per_cell} per cell)"
+            )
+        n_true = np.count_nonzero(truth)
+        both = np.count_nonzero(truth & self.samples_inside)
+        return {
+            "roa_ratio": float(both / n_true) if n_true else float("nan"),
+            "false_positive": float(np.count_nonzero(self.samples_inside & ~truth) / truth.size),
         }
 
     def summary(self) -> dict[str, Any]:

@@ -191,7 +191,7 @@ def llqr(
     c_box = quadratic_box_level(p, lo, hi)
     points = sample_points(grid, spc)
     level, info = verify_level(V, cl, grid, points, c_box, margin=margin, decrease=decrease)
-    inside = cells_inside(V, grid, cl.goal, level, points, spc)
+    inside, samples_in = cells_inside(V, grid, cl.goal, level, points, spc)
     goal_vec = cl.goal.copy()
 
     def V_states(x: np.ndarray) -> np.ndarray:
@@ -201,6 +201,8 @@ def llqr(
         grid=grid,
         inside=inside,
         level=level,
+        samples_inside=samples_in,
+        samples_per_cell=spc,
         method="llqr",
         V=V_states,
         description={

@@ -78,9 +78,7 @@ def lyapunov_network(ndim: int, hidden: Sequence[int] = (32, 32), eps: float = 1
             for a, b in zip(widths, widths[1:], strict=False):
                 std = 1.0 / np.sqrt(a)
                 self.g.append(
-                    torch.nn.Parameter(
-                        torch.randn(a, a, generator=gen, dtype=torch.float64) * std
-                    )
+                    torch.nn.Parameter(torch.randn(a, a, generator=gen, dtype=torch.float64) * std)
                 )
                 self.h.append(
                     torch.nn.Parameter(
@@ -212,7 +210,9 @@ def lnn(
             end[idx] = cl.map(end[idx])
             alive[idx] = grid.contains(end[idx])
         z = torch.as_tensor(grid.wrap_difference(x - cl.goal) / scale)
-        z1 = torch.as_tensor(np.where(ok1[:, None], grid.wrap_difference(y1 - cl.goal), 0.0) / scale)
+        z1 = torch.as_tensor(
+            np.where(ok1[:, None], grid.wrap_difference(y1 - cl.goal), 0.0) / scale
+        )
         zk = torch.as_tensor(
             np.where(alive[:, None], grid.wrap_difference(end - cl.goal), 0.0) / scale
         )
@@ -265,7 +265,7 @@ def lnn(
         points = sample_points(grid, spc)
         c_box = box_level(V, grid, cl.goal)
         level, vinfo = verify_level(V, cl, grid, points, c_box, margin=margin)
-        inside = cells_inside(V, grid, cl.goal, level, points, spc)
+        inside, samples_in = cells_inside(V, grid, cl.goal, level, points, spc)
     finally:
         if num_threads is not None:
             torch.set_num_threads(old_threads)
@@ -278,6 +278,8 @@ def lnn(
         grid=grid,
         inside=inside,
         level=level,
+        samples_inside=samples_in,
+        samples_per_cell=spc,
         method="lnn",
         V=V_states,
         description={

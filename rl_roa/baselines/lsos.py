@@ -1,21 +1,24 @@
-"""L-SoS: a polynomial Lyapunov function from a sum-of-squares program (cvxpy + SCS).
+r"""L-SoS: a polynomial Lyapunov function from a sum-of-squares program (cvxpy + SCS).
 
 In normalised differences ``z = (x - x*) / s`` (``s``: half extents of X), the closed-loop
 vector field is fitted by least squares with a polynomial ``F(z)`` of degree ``field_degree``
-(no constant term: the goal is an equilibrium) on a ball ``|z| <= r``. Then the SDP
+(no constant term: the goal is an equilibrium) on a small ball ``|z| <= fit_radius``: that is
+its Taylor polynomial at the goal, i.e. the unconstrained (unsaturated) dynamics, the model
+the paper's L-SoS uses. Then, rescaled to the unit ball (``w = z / r``), the SDP
 
 .. math::
 
-    \\max t \\quad\\text{s.t.}\\quad V = m(z)^T Q m(z),\\; Q \\succeq \\epsilon I,\\;
-    \\operatorname{tr} Q = 1,\\; -\\nabla V \\cdot F - t |z|^2 - s(z) (r^2 - |z|^2)
-    \\text{ is SOS},\\; s \\text{ SOS},\\; t \\ge t_{\\min}
+    \max t \quad\text{s.t.}\quad V = m(z)^T Q m(z),\; Q \succeq \epsilon I,\;
+    \operatorname{tr} Q = 1,\; -\nabla V \cdot F - t |z|^2 - s(z) (r^2 - |z|^2)
+    \text{ is SOS},\; s \text{ SOS},\; t \ge t_{\min}
 
 (``m``: the monomials of degrees 1..``degree``; an S-procedure restricts the decrease to the
-ball) is solved with SCS. ``r`` is enlarged by bisection while the program stays feasible. Any
-status other than ``optimal`` — infeasible, inaccurate — raises :class:`SolverFailure`, as
-does a solution that fails an a-posteriori check on the fitted model; no certificate is
-returned then. The estimate is finally the verified sublevel set of ``V`` on the *true*
-closed loop (:func:`rl_roa.baselines._common.verify_level`), like L-LQR.
+ball ``|z| <= r``) is solved with SCS; ``r`` is enlarged by bisection while the program stays
+feasible. Any status other than ``optimal`` — infeasible, inaccurate — raises
+:class:`SolverFailure`, as does a solution that fails an a-posteriori check on the fitted
+model; no certificate is returned then. The estimate is finally the verified sublevel set
+of ``V`` on the *true* closed loop (:func:`rl_roa.baselines._common.verify_level`), like
+L-LQR.
 
 cvxpy is an optional dependency (``pip install rl-roa[baselines]``); it is imported lazily.
 """
@@ -23,6 +26,7 @@ cvxpy is an optional dependency (``pip install rl-roa[baselines]``); it is impor
 from __future__ import annotations
 
 import time
+import warnings
 from itertools import combinations_with_replacement
 
 import numpy as np
@@ -129,10 +133,12 @@ def fit_polynomial_field(
     if np.count_nonzero(ok) < m:
         raise SolverFailure("the vector field is not finite near the goal", "nonfinite")
     exps = exponents(m, 1, int(degree))
-    phi = monomials(z[ok], exps)
-    coef, *_ = np.linalg.lstsq(phi, f[ok], rcond=None)
-    res = phi @ coef - f[ok]
+    # Fit in w = z / radius (unit ball) for conditioning, then rescale the coefficients.
+    phi = monomials(z[ok] / radius, exps)
+    coef_w, *_ = np.linalg.lstsq(phi, f[ok], rcond=None)
+    res = phi @ coef_w - f[ok]
     rel = float(np.linalg.norm(res) / max(np.linalg.norm(f[ok]), 1e-300))
+    coef = coef_w / float(radius) ** exps.sum(axis=1)[:, None]
     return exps, coef, rel
 
 
@@ -275,7 +281,10 @@ def sos_lyapunov(
     opts.update(solver_options or {})
     t0 = time.perf_counter()
     try:
-        prob.solve(solver="SCS", **opts)
+        with warnings.catch_warnings():
+            # An inaccurate solution raises SolverFailure below; cvxpy's warning is redundant.
+            warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+            prob.solve(solver="SCS", **opts)
     except cp.error.SolverError as exc:
         raise SolverFailure(f"SCS failed: {exc}", "solver_error") from exc
     info = {
@@ -289,8 +298,8 @@ def sos_lyapunov(
     }
     if prob.status != cp.OPTIMAL:
         raise SolverFailure(
-            f"SOS program not solved to optimality (status {prob.status!r}) at radius "
-            f"{radius:.4g}: no Lyapunov certificate",
+            f"SOS program not solved to optimality (status {prob.status!r}): no Lyapunov "
+            "certificate",
             str(prob.status),
         )
     qv = 0.5 * (q.value + q.value.T)
@@ -326,6 +335,7 @@ def lsos(
     degree: int = 1,
     field_degree: int = 3,
     radius: float | None = None,
+    fit_radius: float = 0.01,
     n_bisect: int = 4,
     min_radius: float = 1 / 32,
     n_fit: int = 2000,
@@ -352,6 +362,10 @@ def lsos(
         Ball radius in normalised units (1: the half-width of X). Default: the largest
         feasible one found by ``n_bisect`` bisection steps between ``min_radius`` times and
         1 times the largest ball inside X.
+    fit_radius : float
+        Radius (normalised) of the ball on which the field is fitted: small, so that the fit
+        is the Taylor polynomial of the field at the goal — the unconstrained (unsaturated)
+        dynamics, as in the paper — and not a compromise with saturation far away.
     n_bisect : int
     min_radius : float
         Smallest radius tried, as a fraction of the largest; if the SDP fails there,
@@ -395,18 +409,28 @@ def lsos(
     r_max = float(np.min(np.minimum(-lo, hi) / scale))
     log: list[dict] = []
 
+    if not 0 < fit_radius <= r_max:
+        raise ValueError(f"fit_radius must lie in (0, {r_max:.4g}], got {fit_radius}")
+    f_exps, coef_z, rel = fit_polynomial_field(
+        cl, grid, scale, fit_radius, field_degree, n_fit, seed
+    )
+    f_deg = f_exps.sum(axis=1)[:, None]
+
     def attempt(r: float):
-        f_exps, coef, rel = fit_polynomial_field(cl, grid, scale, r, field_degree, n_fit, seed)
+        # The SDP in w = z / r, on the unit ball: dw/dt = F(r w) / r.
+        coef = coef_z * r ** (f_deg - 1.0)
         try:
-            basis, qv, info = sos_lyapunov(
-                f_exps, coef, r, degree, solver_options=solver_options
-            )
+            basis, qv, info = sos_lyapunov(f_exps, coef, 1.0, degree, solver_options=solver_options)
         except SolverFailure as exc:
-            log.append({"radius": r, "status": exc.status, "fit_residual": rel})
-            raise
-        worst = _model_check(basis, qv, f_exps, coef, r, m)
-        info |= {"fit_residual": rel, "model_check": worst}
-        log.append({k: info[k] for k in ("radius", "status", "decrease", "fit_residual")})
+            log.append({"radius": r, "status": exc.status})
+            raise SolverFailure(
+                f"SOS program not solved to optimality (status {exc.status!r}) on the ball of "
+                f"normalised radius {r:.4g}: no Lyapunov certificate",
+                exc.status,
+            ) from exc
+        worst = _model_check(basis, qv, f_exps, coef, 1.0, m)
+        info |= {"radius": r, "model_check": worst}
+        log.append({k: info[k] for k in ("radius", "status", "decrease")})
         if worst >= 0:
             raise SolverFailure(
                 f"the SOS solution fails the a-posteriori decrease check on the model "
@@ -434,17 +458,18 @@ def lsos(
                     r_lo = mid
                 except SolverFailure:
                     r_hi = mid
-    basis, qv, f_exps, coef, info = best
+    basis, qv, _, _, info = best
+    w_scale = scale * info["radius"]
 
     def V(e: np.ndarray) -> np.ndarray:
-        mz = monomials(e / scale, basis)
+        mz = monomials(e / w_scale, basis)
         return np.sum((mz @ qv) * mz, axis=1)
 
     points = sample_points(grid, 2**m if samples_per_cell is None else int(samples_per_cell))
     spc = len(points) // grid.n_cells
     c_box = box_level(V, grid, cl.goal)
     level, vinfo = verify_level(V, cl, grid, points, c_box, margin=margin, decrease=decrease)
-    inside = cells_inside(V, grid, cl.goal, level, points, spc)
+    inside, samples_in = cells_inside(V, grid, cl.goal, level, points, spc)
     goal_vec = cl.goal.copy()
 
     def V_states(x: np.ndarray) -> np.ndarray:
@@ -454,6 +479,8 @@ def lsos(
         grid=grid,
         inside=inside,
         level=level,
+        samples_inside=samples_in,
+        samples_per_cell=spc,
         method="lsos",
         V=V_states,
         description={
@@ -461,11 +488,13 @@ def lsos(
             "field_degree": int(field_degree),
             "Q": qv.tolist(),
             "monomials": basis.tolist(),
-            "scale": scale.tolist(),
+            "scale": w_scale.tolist(),
             "goal": goal_vec.tolist(),
             "radius": info["radius"],
             "sdp_decrease": info["decrease"],
-            "fit_residual": info["fit_residual"],
+            "fit_radius": float(fit_radius),
+            "fit_residual": rel,
+            "field_coefficients": coef_z.tolist(),
             "sdp_log": log,
             "level_box": c_box,
             "limited_by": vinfo["limited_by"],
