@@ -36,6 +36,7 @@ from rl_roa import analyze
 
 PAPER = {  # (TopMG RoA ratio, TopMG propagations) from Tables II/III
     ("rl_roa/Pendulum-v0", "lqr"): ("0.97", "6.6M"),
+    ("rl_roa/Quadrotor1D-v0", "pd"): ("1.0 (GPMG, Learned)", "—"),
     ("rl_roa/MountainCar-v0", "energy"): ("1.0", "6.6M"),
     ("rl_roa/LunarLander1D-v0", "toc"): ("1.0", "1M"),
     ("rl_roa/Ackermann-v0", "corke"): ("1.0 (Learned)", "520M"),
@@ -186,6 +187,7 @@ def main(argv=None) -> int:
         # env, controller, subdiv, tau, GT samples per cell, GT cell subset, padding, escape
         ("rl_roa/Pendulum-v0", "lqr", 14, 1.0, 4, None, 1.0, "conservative"),
         ("rl_roa/Pendulum-v0", "lqr", 16, 1.0, 1, None, 1.0, "conservative"),
+        ("rl_roa/Quadrotor1D-v0", "pd", 14, 0.3, 4, None, 1.0, "conservative"),
         ("rl_roa/MountainCar-v0", "energy", 14 if q else 16, 1.0, 1, None, 1.0, "conservative"),
         ("rl_roa/MountainCar-v0", "energy", 14 if q else 16, 1.0, 1, None, 1.0, "ignore"),
         ("rl_roa/LunarLander1D-v0", "toc", big, 1.0, 1, sub_gt, 1.0, "conservative"),

@@ -21,7 +21,7 @@ class LunarLander1DEnv(BenchmarkEnv):
     * Touchdown is final: an integrator step that crosses ``h = 0`` stops there with the
       velocity reached, and a state with ``h <= 0`` and ``h_dot <= 0`` does not move any
       more. A touchdown faster than ``crash_speed`` (0.5 m/s, the goal's tolerance) is a
-      crash: the state is put at ``h = CRASH_HEIGHT = -1``, outside X, so the episode
+      crash (so is a state given on the ground with such a downward speed): the state is put at ``h = CRASH_HEIGHT = -1``, outside X, so the episode
       terminates, the engine sends it to its sink and the ground truth counts it as a
       failure (without this, soft landings and crashes form one line of fixed points on the
       ground that no box outer approximation can tell apart).
@@ -102,7 +102,9 @@ class LunarLander1DEnv(BenchmarkEnv):
         landed = (x[0] <= 0.0) & (x[1] <= 0.0)
         touch = ~landed & (nxt[0] <= 0.0)
         nxt[0, touch] = 0.0
-        nxt[0, touch & (nxt[1] < -self.crash_speed)] = self.CRASH_HEIGHT
         nxt[:, landed] = x[:, landed]
+        # on the ground at more than the crash speed (just now, or given so): crashed
+        crashed = (nxt[0] <= 0.0) & (nxt[1] < -self.crash_speed)
+        nxt[0, crashed] = self.CRASH_HEIGHT
         np.maximum(nxt[2], self.dry_mass, out=nxt[2])
         return nxt

@@ -241,34 +241,50 @@ def morse_decomposition(graph: CellGraph, grid: Grid) -> MorseDecomposition:
     return MorseDecomposition(comp, morse_comp, reach, node_bit, morse_graph)
 
 
-def _bits_of(row: np.ndarray, n_bits: int) -> np.ndarray:
-    """Indices of the set bits of one bitset row."""
-    flags = np.unpackbits(row.view(np.uint8), bitorder="little")[:n_bits]
-    return np.flatnonzero(flags)
+def _unpack(rows: np.ndarray, n_bits: int) -> np.ndarray:
+    """Bitset rows (n, W) as booleans (n, n_bits)."""
+    return np.unpackbits(rows.view(np.uint8), axis=1, bitorder="little")[:, :n_bits].astype(bool)
 
 
 def _morse_graph(grid, comp, morse_comp, reach, node_bit) -> nx.DiGraph:
+    """The Morse graph: node attributes from the cells, edges the transitive reduction.
+
+    With ``R[i, j]`` = "Morse set i reaches j" (i ≠ j), the edge i → j is kept iff no k
+    with ``R[i, k]`` has ``R[k, j]``: one boolean matrix product, no per-pair Python.
+    """
     g = len(morse_comp)
-    node_of_bit = np.argsort(node_bit)
-    cells_of = np.argsort(comp, kind="stable")
-    bounds = np.searchsorted(comp[cells_of], np.r_[morse_comp, morse_comp + 1])
     mg = nx.DiGraph()
-    for i, c in enumerate(morse_comp):
-        cells = np.sort(cells_of[bounds[i] : bounds[g + i]])
-        reached = node_of_bit[_bits_of(reach[c], g + 1)]
-        lo, hi = grid.cell_box(cells)
+    if g == 0:
+        return mg
+    # Reach among Morse sets (and the sink), in node order.
+    bits = _unpack(reach[morse_comp], g + 1)[:, node_bit]  # (g, g + 1)
+    reaches_sink = bits[:, g]
+    r = bits[:, :g].copy()
+    np.fill_diagonal(r, False)
+    ri = r.astype(np.float32)
+    covered = (ri @ ri) > 0  # i reaches j through some other Morse set
+    direct = r & ~covered
+    attractor = ~r.any(axis=1) & ~reaches_sink
+
+    node_of_comp = np.full(comp.max() + 1, -1, dtype=np.int64)
+    node_of_comp[morse_comp] = np.arange(g)
+    node = node_of_comp[comp]
+    cells = np.flatnonzero(node >= 0)
+    cells = cells[np.argsort(node[cells], kind="stable")]
+    starts = np.searchsorted(node[cells], np.arange(g))
+    lo, hi = grid.cell_box(cells)
+    lo_n = np.minimum.reduceat(lo, starts, axis=0)
+    hi_n = np.maximum.reduceat(hi, starts, axis=0)
+    sizes = np.diff(np.r_[starts, len(cells)])
+    for i in range(g):
         mg.add_node(
             i,
-            cells=cells,
-            size=len(cells),
-            reaches_sink=bool(g in reached),
-            attractor=bool(len(reached) == 1),  # only itself: no other set, no sink
-            lower=lo.min(axis=0).tolist(),
-            upper=hi.max(axis=0).tolist(),
+            cells=cells[starts[i] : starts[i] + sizes[i]],
+            size=int(sizes[i]),
+            reaches_sink=bool(reaches_sink[i]),
+            attractor=bool(attractor[i]),
+            lower=lo_n[i].tolist(),
+            upper=hi_n[i].tolist(),
         )
-        mg.add_edges_from((i, int(j)) for j in reached if j != i and j < g)
-    if g:
-        reduced = nx.transitive_reduction(mg)
-        reduced.add_nodes_from(mg.nodes(data=True))
-        mg = reduced
+    mg.add_edges_from((int(a), int(b)) for a, b in zip(*np.nonzero(direct), strict=True))
     return mg

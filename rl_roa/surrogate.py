@@ -123,11 +123,12 @@ class GPSurrogate:
     nu : float
         Matérn smoothness.
     info : dict
-        ``n_pairs`` (pairs in the GP), ``n_input``, ``n_duplicates``, ``model``
-        (``"exact"`` or ``"subsample"``), ``nu``, ``periodic_targets`` (``"wrap"`` or
-        ``"lifted"``), ``hyperparameters`` (``lengthscale`` (M, M) in state
-        units, row = output, ``outputscale`` and ``noise`` (M,) in target units), ``jitter``,
-        ``iterations``, ``evaluations``, ``converged``, ``loss``, ``fit_seconds``.
+        ``n_pairs`` (pairs in the GP), ``n_hyper_pairs`` (pairs of the ML-II fit),
+        ``n_input``, ``n_duplicates``, ``model`` (``"exact"`` or ``"subsample"``), ``nu``,
+        ``periodic_targets`` (``"wrap"`` or ``"lifted"``), ``hyperparameters``
+        (``lengthscale`` (M, M) in state units, row = output; ``outputscale`` and ``noise``
+        (M,) in target units), ``jitter``, ``jitter_events``, ``iterations``,
+        ``evaluations``, ``converged``, ``loss``, ``fit_seconds``.
     warnings : list of str
         Numerical events during the fit (jitter escalations, non-convergence, subsampling).
     """
@@ -212,7 +213,7 @@ class GPSurrogate:
                 raise _CholeskyFailure(f"posterior Cholesky failed with jitter {self.jitter:g}")
             self._alpha = torch.cholesky_solve(y[..., None], L)[..., 0]  # (M, N)
             self._L_inv = torch.linalg.solve_triangular(L, eye.expand_as(L), upper=False)
-            self._L = L
+            self._log_det = 2.0 * torch.log(L.diagonal(dim1=-2, dim2=-1)).sum(-1)
 
     # ------------------------------------------------------------------ fitting
     @classmethod
@@ -229,8 +230,9 @@ class GPSurrogate:
         inducing: int | None = None,
         inducing_threshold: int = 5000,
         min_noise: float = 1e-6,
-        warm_start: int | None = 300,
-        restarts: int = 2,
+        max_fit_pairs: int | None = 1000,
+        warm_start: int | None = None,
+        restarts: int = 1,
         periodic_targets: str = "auto",
         verbose: bool = False,
     ) -> GPSurrogate:
@@ -246,13 +248,13 @@ class GPSurrogate:
         nu : {2.5, 1.5}, default 2.5
             Matérn smoothness; must be > 1.
         max_iter : int, default 100
-            Maximum L-BFGS iterations on the full data.
+            Maximum L-BFGS-B iterations (per start).
         rtol : float, default 1e-6
             Stopping rule: L-BFGS-B stops when the loss (negative log marginal likelihood
             per pair, minus log priors) changes by less than ``rtol * max(1, |loss|)`` in
             one iteration (scipy's ``ftol``).
         seed : int, optional
-            Seed of the subsamples (warm start, large data).
+            Seed of the random subsets (ML-II subset, warm start, large data).
         inducing : int, optional
             Number of pairs kept when the data are subsampled (default
             ``inducing_threshold``). Setting it subsamples whenever ``N > inducing``.
@@ -263,12 +265,16 @@ class GPSurrogate:
             Lower bound of the noise variance, relative to the variance of the standardised
             targets. Smaller values track deterministic data more closely but make the
             kernel matrix harder to factor (jitter then steps in).
+        max_fit_pairs : int, optional
+            ML-II runs on a random subset of at most this many pairs (default 1,000); the
+            posterior then conditions on all pairs exactly. Each likelihood evaluation costs
+            ``O(M N^3)``, so this bounds the fit time (``None``: all pairs).
         warm_start : int, optional
-            With more pairs than this, first fit the hyperparameters on a random subset of
-            this size, then refine on all pairs (much cheaper; ``None`` disables).
-        restarts : int, default 2
+            With more pairs than this in the ML-II set, first optimise on a random subset of
+            this size, then refine (``None``, the default, disables it).
+        restarts : int, default 1
             Number of starting points of the optimiser (a short list of lengthscale / noise
-            guesses); the lowest loss wins. With a warm start they run on the subset only.
+            guesses); the lowest loss wins. With a warm start they run on its subset only.
         periodic_targets : {"auto", "wrap", "lifted"}, default "auto"
             Displacement along periodic dimensions: ``"wrap"`` takes the shortest wrapped
             difference (right when the images are wrapped into X and move less than half a
@@ -350,12 +356,18 @@ class GPSurrogate:
         F = cls._features(grid, X)
         y = torch.as_tensor(disp.T.copy(), dtype=_DTYPE)
         feat_dims = cls._feature_dims(grid)
+        n_hyper = len(X)
+        if max_fit_pairs is not None and len(X) > max_fit_pairs:
+            if max_fit_pairs < m + 1:
+                raise ValueError(f"max_fit_pairs must be >= M + 1 = {m + 1}, got {max_fit_pairs}")
+            hyper = np.sort(rng.choice(len(X), size=int(max_fit_pairs), replace=False))
+            F, y, n_hyper = F[hyper], y[:, hyper], int(max_fit_pairs)
         fitter = _Fitter(F, y, feat_dims, m, nu, min_noise)
         iterations = events = evaluations = 0
         starts = [fitter.initial(*_RESTARTS[k % len(_RESTARTS)]) for k in range(max(1, restarts))]
-        if warm_start is not None and len(X) > warm_start:
+        if warm_start is not None and n_hyper > warm_start:
             # Hyperparameters first on a subset (restarts are cheap there), then refined.
-            sub = np.sort(rng.choice(len(X), size=int(warm_start), replace=False))
+            sub = np.sort(rng.choice(n_hyper, size=int(warm_start), replace=False))
             warm = _Fitter(F[sub], y[:, sub], feat_dims, m, nu, min_noise)
             best = min(
                 (warm.optimise(t, max(max_iter, 100), rtol, verbose) for t in starts),
@@ -373,17 +385,6 @@ class GPSurrogate:
         evaluations += fitter.evaluations
         if not converged:
             notes.append(f"L-BFGS-B stopped after {max_iter} iterations without converging")
-        if events:
-            notes.append(
-                f"Cholesky failed {events} times; jitter raised to {fitter.jitter:g}"
-                " (relative to the standardised target variance)"
-            )
-            warnings.warn(
-                f"kernel matrix not positive definite {events} times; fitted with "
-                f"jitter {fitter.jitter:g} (standardised units)",
-                GPFitWarning,
-                stacklevel=2,
-            )
         log_ls, log_os, log_noise = fitter.split(theta)
         jitter = fitter.jitter
         # The posterior factor can still fail where the loss did not (rare): escalate.
@@ -409,9 +410,21 @@ class GPSurrogate:
                     raise np.linalg.LinAlgError(
                         f"kernel matrix not positive definite even with jitter {jitter:g}"
                     ) from None
+        if events:
+            notes.append(
+                f"Cholesky failed {events} times; jitter raised to {jitter:g}"
+                " (relative to the standardised target variance)"
+            )
+            warnings.warn(
+                f"kernel matrix not positive definite {events} times; fitted with "
+                f"jitter {jitter:g} (standardised units)",
+                GPFitWarning,
+                stacklevel=2,
+            )
         gp.warnings = notes
         gp.info = {
             "n_pairs": len(X),
+            "n_hyper_pairs": n_hyper,
             "n_input": n_input,
             "n_duplicates": int(n_dup),
             "model": kind,
@@ -452,8 +465,7 @@ class GPSurrogate:
         n = y.shape[-1]
         with torch.no_grad():
             quad = (y * self._alpha).sum(-1)
-            logdet = 2.0 * torch.log(self._L.diagonal(dim1=-2, dim2=-1)).sum(-1)
-            lml = -0.5 * (quad + logdet + n * math.log(2 * math.pi)) / n
+            lml = -0.5 * (quad + self._log_det + n * math.log(2 * math.pi)) / n
         return lml.numpy()
 
     # ------------------------------------------------------------------ prediction

@@ -6,12 +6,15 @@ or the Morse graph, not in the map. cmgdb drops the part of an image that leaves
 compare with ``escape="ignore"``; the sink only adds edges out of cells, so
 ``escape="conservative"`` must give the same Morse graph too (checked below).
 
-Known difference, tolerated and counted (``test_cell_graphs_agree_up_to_ties``): cmgdb
-counts a box edge within ~1e-15·(upper − lower) of a grid line as touching it, and places
-its grid lines at ``lower·(1 − i/n) + upper·i/n``, while ``rl_roa.Grid`` uses
-``lower + i·width`` and an exact comparison. A box whose edge lies on a grid line up to
-rounding (an equilibrium on a grid vertex with integer padding: the pendulum's upright
-state at 2^12) may then touch a cell in one and not in the other.
+Known difference, tolerated (``test_cell_graphs_agree_up_to_ties``): cmgdb counts a box
+face within ~1e-15·(upper − lower) of a grid line as touching it (and places its grid lines
+at ``lower·(1 − i/n) + upper·i/n``), while ``rl_roa.Grid.box_index_ranges`` compares
+exactly. A face that lies on a grid line up to rounding then touches the cell beyond it in
+cmgdb and not in rl-roa: an equilibrium on a grid vertex with integer padding, where lifting
+the corner images (``c + (v − c)``) moves the face off the line by an ulp. The
+"pendulum-local" case (the pendulum with the control re-evaluated at every RK4 stage, upright
+equilibrium on a vertex) has 4 such edges at 2^12. Once the engine counts near-touching
+faces as touching (``rl_roa.grid.TOUCH_TOL``), the cell graphs must agree exactly.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
+import rl_roa.grid
 from rl_roa import Grid, TrueMap, analyze
 from rl_roa.analysis import AnalysisResult
 from rl_roa.morse import cell_graph, morse_decomposition
@@ -33,7 +37,13 @@ CMGDB = pytest.importorskip("CMGDB")
 PADDING = 1.0  # cells
 TIE_TOL = 1e-9  # cell widths: closer than this to touching counts as a rounding tie
 
-CASES = [("bistable", 12), ("bistable", 13), ("pendulum", 12), ("pendulum", 14)]
+CASES = [
+    ("bistable", 12),
+    ("bistable", 13),
+    ("pendulum", 12),
+    ("pendulum", 14),
+    ("pendulum-local", 12),
+]
 
 
 @dataclass
@@ -52,6 +62,8 @@ def _system(name: str, subdiv: int):
     if name == "bistable":
         grid = Grid.from_subdiv(S.BISTABLE_LOWER, S.BISTABLE_UPPER, subdiv)
         return S.bistable_map(tau=1.5), grid
+    if name == "pendulum-local":
+        return S.local_pendulum_lqr_map(tau=1.0), S.pendulum_grid(subdiv)
     step, _source = S.pendulum_lqr_map(tau=1.0)
     return step, S.pendulum_grid(subdiv)
 
@@ -152,7 +164,7 @@ def test_attractors_are_cmgdb_minimal_nodes(run: Run):
     minimal = {n for n in theirs if theirs.out_degree(n) == 0}
     ours = {_key(d["cells"]) for _, d in run.ours.morse_graph.nodes(data=True) if d["attractor"]}
     assert ours == minimal
-    if run.name == "pendulum":
+    if run.name.startswith("pendulum"):
         assert len(ours) == 3  # upright and the two tilted equilibria (DESIGN §5)
 
 
@@ -189,3 +201,5 @@ def test_cell_graphs_agree_up_to_ties(run: Run):
     closest = gap.max(axis=1) if len(gap) else np.zeros(0)
     assert np.all(np.abs(closest) <= TIE_TOL), closest
     assert diff.nnz <= 1e-3 * ours.nnz
+    if hasattr(rl_roa.grid, "TOUCH_TOL"):  # the engine resolves ties like cmgdb
+        assert diff.nnz == 0

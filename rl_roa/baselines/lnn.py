@@ -110,6 +110,31 @@ def _train_level(v, v1, ok1, c_box):
     return float(v[order[first - 1]]) if first > 0 else 0.0
 
 
+def _pretrain_quadratic(net, cl, grid, z, scale, steps: int, lr: float) -> dict:
+    """Fit ``V`` to the L-LQR quadratic near the goal (its 20 % lowest training states)."""
+    import torch
+
+    from rl_roa.baselines.llqr import closed_loop_jacobian, lyapunov_matrix
+
+    a, kind = closed_loop_jacobian(cl, grid)
+    p = lyapunov_matrix(a, np.eye(grid.ndim), kind)
+    pz = torch.as_tensor(p * np.outer(scale, scale))
+    with torch.no_grad():
+        vq = torch.einsum("ni,ij,nj->n", z, pz, z)
+        near = vq <= torch.quantile(vq, 0.2)
+        zn, target = z[near], vq[near] / vq[near].max()
+        keep = target > 1e-9
+        zn, target = zn[keep], target[keep]
+    opt = torch.optim.Adam(net.parameters(), lr=5 * lr)
+    loss = torch.zeros(())
+    for _ in range(int(steps)):
+        opt.zero_grad()
+        loss = torch.mean((torch.log(net(zn)) - torch.log(target)) ** 2)
+        loss.backward()
+        opt.step()
+    return {"kind": kind, "P": p.tolist(), "log_mse": float(loss.detach())}
+
+
 def lnn(
     system_or_map,
     grid: Grid,
@@ -126,6 +151,8 @@ def lnn(
     initial_fraction: float = 0.01,
     samples_per_cell: int | None = None,
     margin: float = 0.0,
+    init: str = "lqr",
+    pretrain_steps: int = 300,
     seed: int = 0,
     num_threads: int | None = 1,
 ) -> RoAEstimate:
@@ -161,6 +188,13 @@ def lnn(
         Final decrease-check samples per cell (default ``2**M``).
     margin : float
         Required relative decrease in the final verification.
+    init : {"lqr", "random"}
+        ``"lqr"``: first fit V to the L-LQR quadratic (Lyapunov equation of the
+        linearisation, ``pretrain_steps`` Adam steps on the log of V near the goal), so that
+        training starts from a verified level where a random network has none (e.g. the
+        acrobot, whose nearest cell centres mostly leave the true RoA). ``"random"``: the
+        network's random initialisation.
+    pretrain_steps : int
     seed : int
     num_threads : int, optional
         torch threads while training (restored afterwards); None leaves them alone.
@@ -179,10 +213,12 @@ def lnn(
         raise ValueError(f"growth must be > 1, got {growth}")
     if int(rollout) < 1:
         raise ValueError(f"rollout must be >= 1, got {rollout}")
+    if init not in ("lqr", "random"):
+        raise ValueError(f"init must be 'lqr' or 'random', got {init!r}")
     if not 0 < initial_fraction < 1:
         raise ValueError(f"initial_fraction must lie in (0, 1), got {initial_fraction}")
     cl = as_closed_loop(system_or_map, grid, goal=goal)
-    p0 = cl.propagations
+    p0, e0 = cl.propagations, cl.evaluations
     m = grid.ndim
     lo, hi = difference_box(grid, cl.goal)
     scale = (hi - lo) / 2
@@ -216,6 +252,9 @@ def lnn(
         zk = torch.as_tensor(
             np.where(alive[:, None], grid.wrap_difference(end - cl.goal), 0.0) / scale
         )
+        pretrain = {}
+        if init == "lqr":
+            pretrain = _pretrain_quadratic(net, cl, grid, z, scale, pretrain_steps, lr)
         log: list[dict] = []
         best_state, best_cov = None, -1.0
         for it in range(int(n_iterations) + 1):
@@ -232,7 +271,9 @@ def lnn(
                 break
             target = growth * c if c > 0 else float(np.quantile(v, initial_fraction))
             target = min(target, c_box)
-            reached = alive & (vk <= c) if c > 0 else np.zeros_like(alive)
+            # Safe: the trajectory enters the verified set; before any level is verified,
+            # it ends closer to the goal (in V) than every training state.
+            reached = alive & (vk <= (c if c > 0 else float(np.min(v))))
             safe = (v <= c) | reached
             in_set = v <= target
             safe_t = torch.as_tensor(np.flatnonzero(safe))
@@ -290,6 +331,8 @@ def lnn(
             "steps_per_iteration": int(steps_per_iteration),
             "rollout": int(rollout),
             "growth": float(growth),
+            "init": init,
+            "pretrain": pretrain,
             "training_log": log,
             "level_box": c_box,
             "limited_by": vinfo["limited_by"],
@@ -298,6 +341,6 @@ def lnn(
         },
         propagations=cl.propagations - p0,
         seconds=time.perf_counter() - t0,
-        evaluations=cl.evaluations,
+        evaluations=cl.evaluations - e0,
         checked=vinfo["checked"],
     )

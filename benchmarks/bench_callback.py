@@ -1,0 +1,113 @@
+"""Overhead of RoACallback on SAC training, with vs without, in the same process.
+
+    python benchmarks/bench_callback.py --steps 20000 --eval-freq 5000
+
+Trains SAC on rl_roa/Pendulum-v0 twice from the same seed (without the callback, then with
+it at default settings except eval_freq), reports the wall times and the overhead
+(with - without) / without, then compares the data sources of the fit ("probe", "recorded",
+"both") on the final policy by the GP's hold-out RMSE. Writes benchmarks/results_callback.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+import warnings
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import rl_roa.envs  # noqa: F401
+import torch
+from rl_roa.callbacks import RoACallback, TransitionRecorder
+from rl_roa.callbacks.training import seed_everything
+from stable_baselines3 import SAC
+
+HERE = Path(__file__).resolve().parent
+
+
+def train(steps: int, seed: int, net_arch: list[int], callback: RoACallback | None):
+    seed_everything(seed)
+    env = TransitionRecorder(gym.make("rl_roa/Pendulum-v0", reward="shaped"))
+    model = SAC("MlpPolicy", env, policy_kwargs={"net_arch": net_arch}, seed=seed, verbose=0)
+    t = time.perf_counter()
+    model.learn(steps, callback=callback)
+    return model, time.perf_counter() - t
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--steps", type=int, default=20_000)
+    p.add_argument("--eval-freq", type=int, default=5_000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--net-arch", type=str, default="256,256")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", type=Path, default=HERE / "results_callback.md")
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    warnings.simplefilter("ignore")
+    arch = [int(n) for n in args.net_arch.split(",")]
+
+    _, t_plain = train(args.steps, args.seed, arch, None)
+    print(f"without callback: {t_plain:.1f} s")
+    cb = RoACallback(eval_freq=args.eval_freq)
+    model, t_cb = train(args.steps, args.seed, arch, cb)
+    overhead = (t_cb - t_plain) / t_plain
+    analysis = sum(h.get("seconds", 0.0) for h in cb.history)
+    print(
+        f"with callback:    {t_cb:.1f} s  ({len(cb.history)} evaluations, "
+        f"{analysis:.1f} s in analyses)  overhead {overhead:+.1%}"
+    )
+
+    rows = []
+    for source in ("probe", "recorded", "both"):
+        cb.source = source
+        e = cb.analyze_policy()
+        rows.append((source, e))
+        print(
+            f"source={source:8s} pairs={e['pairs']:4d} rmse={e.get('gp_rmse', np.nan):.4f} "
+            f"coverage={e['coverage']:.3f} seconds={e['seconds']:.1f}"
+        )
+
+    lines = [
+        "# RoACallback overhead on SAC (rl_roa/Pendulum-v0)",
+        "",
+        f"Machine: {platform.processor() or platform.machine()}, torch threads {args.threads}, "
+        "2 cores shared with other jobs (wall times are noisy).",
+        f"Command: `python benchmarks/bench_callback.py --steps {args.steps} "
+        f"--eval-freq {args.eval_freq} --net-arch {args.net_arch}`",
+        "",
+        "| run | steps | evaluations | wall time (s) | of which analyses (s) |",
+        "|---|---|---|---|---|",
+        f"| SAC without callback | {args.steps} | 0 | {t_plain:.1f} | 0 |",
+        f"| SAC with RoACallback (defaults, eval_freq={args.eval_freq}) | {args.steps} | "
+        f"{len(cb.history)} | {t_cb:.1f} | {analysis:.1f} |",
+        "",
+        f"**Overhead = (with - without) / without = {overhead:+.1%}** (target < 10 %).",
+        "",
+        "Per evaluation: "
+        + ", ".join(
+            f"{h['timesteps']}: {h.get('seconds', float('nan')):.1f} s, coverage "
+            f"{h.get('coverage', float('nan')):.3f}"
+            for h in cb.history
+        ),
+        "",
+        "## Data source of the fit, on the final policy",
+        "",
+        "Hold-out RMSE is on 32 fixed probe pairs of the current deterministic policy.",
+        "",
+        "| source | pairs | GP hold-out RMSE | coverage | morse nodes | seconds |",
+        "|---|---|---|---|---|---|",
+    ]
+    for source, e in rows:
+        lines.append(
+            f"| {source} | {e['pairs']} | {e.get('gp_rmse', float('nan')):.4f} | "
+            f"{e['coverage']:.3f} | {e['morse_nodes']} | {e['seconds']:.1f} |"
+        )
+    args.out.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

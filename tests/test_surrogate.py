@@ -1,0 +1,291 @@
+import warnings
+
+import gpytorch
+import numpy as np
+import pytest
+import torch
+
+from rl_roa.data import rollout_pairs, sample_states
+from rl_roa.grid import Grid
+from rl_roa.surrogate import GPFitWarning, GPSurrogate, _Fitter
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    # 2 shared cores: one torch thread avoids OpenMP barrier stalls under contention.
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def smooth_map(x):
+    """A contracting, rotating smooth map of the square, like a time-tau map."""
+    a, b = x[:, 0], x[:, 1]
+    return np.stack(
+        [0.8 * a + 0.3 * np.sin(2.0 * b), 0.7 * b - 0.4 * np.sin(1.5 * a) * np.cos(b)], axis=1
+    )
+
+
+@pytest.fixture(scope="module")
+def square():
+    return Grid([-2.0, -2.0], [2.0, 2.0], (16, 16))
+
+
+@pytest.fixture(scope="module")
+def fitted(square):
+    torch.set_num_threads(1)
+    X = sample_states(square, 200, seed=0)
+    return GPSurrogate.fit(X, smooth_map(X), square, seed=0)
+
+
+def test_recovers_smooth_map_and_is_calibrated(fitted, square):
+    Xt = sample_states(square, 2000, method="uniform", seed=11)
+    Yt = smooth_map(Xt)
+    mean, std = fitted.predict(Xt)
+    assert mean.shape == std.shape == (2000, 2)
+    rmse = fitted.rmse(Xt, Yt)
+    scale = np.std(Yt - Xt)
+    assert rmse < 0.01 * scale, (rmse, scale)
+    inside = np.abs(Yt - mean) <= 1.96 * std
+    share = inside.mean()
+    assert 0.85 <= share <= 1.0, share
+    assert np.all(inside.mean(axis=0) >= 0.85)
+    assert fitted.info["model"] == "exact" and fitted.info["n_pairs"] == 200
+    assert fitted.ndim == 2
+    assert fitted.rmse(Xt, Yt, per_dim=True).shape == (2,)
+    assert fitted.info["fit_seconds"] > 0 and fitted.warnings == []
+
+
+def test_fewer_points_is_calibrated_too(square):
+    # Sparse data: error is not negligible, and the sigma must cover it.
+    X = sample_states(square, 40, seed=2)
+    gp = GPSurrogate.fit(X, smooth_map(X), square, seed=0)
+    Xt = sample_states(square, 2000, method="uniform", seed=12)
+    mean, std = gp.predict(Xt)
+    err = np.abs(smooth_map(Xt) - mean)
+    assert err.max() > 1e-3  # a real test of calibration
+    share = np.mean(err <= 1.96 * std)
+    assert 0.85 <= share <= 1.0, share
+
+
+def test_predict_chunks_mean_only_and_noise(fitted, square):
+    P = sample_states(square, 300, method="uniform", seed=1)
+    m1, s1 = fitted.predict(P)
+    m2, s2 = fitted.predict(P, chunk_size=7)
+    np.testing.assert_allclose(m1, m2, rtol=0, atol=1e-12)
+    # var = k** - ||L^-1 k*||^2 cancels near the data: blocking changes the last digits
+    np.testing.assert_allclose(s1, s2, rtol=1e-4, atol=1e-12)
+    m3, s3 = fitted.predict(P, return_std=False)
+    assert s3 is None
+    np.testing.assert_allclose(m1, m3, atol=1e-12)
+    _, s4 = fitted.predict(P, include_noise=True)
+    assert np.all(s4 >= s1)
+    # at the training inputs the latent sigma is tiny against the prior's (far from data)
+    _, s_train = fitted.predict(fitted.X)
+    _, s_far = fitted.predict([[50.0, 50.0]])
+    prior_sd = np.sqrt(fitted.info["hyperparameters"]["outputscale"])
+    np.testing.assert_allclose(s_far[0], prior_sd, rtol=1e-3)
+    assert np.all(s_train < 0.05 * s_far)
+    with pytest.raises(ValueError, match="shape"):
+        fitted.predict(P[:, :1])
+    with pytest.raises(ValueError, match="non-finite"):
+        fitted.predict([[0.0, np.nan]])
+
+
+def test_matches_gpytorch_exact_mll_and_posterior(fitted):
+    """Our closed-form likelihood and posterior equal gpytorch's for the same hyperparameters."""
+    gp = fitted
+    m = gp.ndim
+    F = gp._features(gp.grid, gp.X)
+    y = gp._targets()
+    Fb = F.expand(m, *F.shape)
+    batch = torch.Size([m])
+
+    class BatchGP(gpytorch.models.ExactGP):
+        def __init__(self, x, t, likelihood):
+            super().__init__(x, t, likelihood)
+            self.mean_module = gpytorch.means.ZeroMean(batch_shape=batch)
+            self.covar_module = gpytorch.kernels.ScaleKernel(
+                gpytorch.kernels.MaternKernel(nu=gp.nu, ard_num_dims=F.shape[1], batch_shape=batch),
+                batch_shape=batch,
+            )
+
+        def forward(self, x):
+            return gpytorch.distributions.MultivariateNormal(
+                self.mean_module(x), self.covar_module(x)
+            )
+
+    lik = gpytorch.likelihoods.GaussianLikelihood(
+        batch_shape=batch, noise_constraint=gpytorch.constraints.GreaterThan(1e-12)
+    ).double()
+    model = BatchGP(Fb, y, lik).double()
+    model.covar_module.base_kernel.lengthscale = gp._ls_feat[:, None, :]
+    model.covar_module.outputscale = gp._outputscale
+    lik.noise = (gp._noise + gp.jitter)[:, None]
+    model.train()
+    lik.train()
+    mll = gpytorch.mlls.ExactMarginalLogLikelihood(lik, model)
+    with torch.no_grad(), gpytorch.settings.max_cholesky_size(10_000):
+        ref = mll(model(Fb), y).numpy()
+    np.testing.assert_allclose(gp.log_marginal_likelihood(), ref, rtol=1e-8, atol=1e-8)
+
+    # and the value inside the optimiser is the same likelihood (plus priors)
+    fitter = _Fitter(F, y, gp._feature_dims(gp.grid), m, gp.nu, 1e-6)
+    theta = np.concatenate(
+        [gp._log_lengthscale.numpy().ravel(), gp._log_outputscale.numpy(), gp._log_noise.numpy()]
+    )
+    fitter.jitter = gp.jitter
+    nll_with_priors, _ = fitter(theta)
+    # the optimiser's loss is -sum(lml) minus the log priors / N: a small difference
+    assert abs(nll_with_priors - (-ref.sum())) < 1.0
+
+    model.eval()
+    lik.eval()
+    P = np.random.default_rng(0).uniform(-2, 2, size=(50, 2))
+    Pf = gp._features(gp.grid, P)
+    exact = gpytorch.settings.max_cholesky_size(10_000)
+    with torch.no_grad(), gpytorch.settings.fast_pred_var(False), exact:
+        post = model(Pf.expand(m, *Pf.shape))
+        ref_mean, ref_var = post.mean.numpy(), post.variance.numpy()
+    mean, std = gp.predict(P)
+    ours_mean = ((mean - P - gp._y_mean) / gp._y_std).T
+    ours_var = ((std / gp._y_std) ** 2).T
+    np.testing.assert_allclose(ours_mean, ref_mean, rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(ours_var, ref_var, rtol=1e-4, atol=1e-9)
+
+
+def test_gradient_matches_finite_differences(square):
+    X = sample_states(square, 60, seed=5)
+    F = GPSurrogate._features(square, X)
+    y = torch.as_tensor(np.random.default_rng(0).normal(size=(2, 60)))
+    for nu in (1.5, 2.5):
+        f = _Fitter(F, y, GPSurrogate._feature_dims(square), 2, nu, 1e-6)
+        theta = f.initial() + np.random.default_rng(1).normal(0, 0.3, size=8)
+        _, grad = f(theta)
+        eye = np.eye(8) * 1e-6
+        fd = np.array([(f(theta + e)[0] - f(theta - e)[0]) / 2e-6 for e in eye])
+        np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-5)
+
+
+def test_save_load_identical(fitted, square, tmp_path):
+    path = tmp_path / "gp.pt"
+    fitted.save(path)
+    loaded = GPSurrogate.load(path)
+    P = sample_states(square, 500, method="uniform", seed=3)
+    m1, s1 = fitted.predict(P)
+    m2, s2 = loaded.predict(P)
+    np.testing.assert_array_equal(m1, m2)
+    np.testing.assert_array_equal(s1, s2)
+    assert loaded.info == fitted.info
+    assert loaded.grid == fitted.grid and loaded.nu == fitted.nu
+
+
+def test_singular_kernel_recovers_by_jitter(square):
+    X = sample_states(square, 150, seed=0)
+    # exact duplicates (merged) and near-duplicates 1e-11 apart (kept: K is singular)
+    Xd = np.concatenate([X, X[:50], X[:50] + 1e-11])
+    with pytest.warns(GPFitWarning, match="not positive definite"):
+        gp = GPSurrogate.fit(Xd, smooth_map(Xd), square, min_noise=1e-15)
+    assert gp.info["n_duplicates"] == 50 and gp.info["n_pairs"] == 200
+    assert gp.info["jitter_events"] > 0 and gp.info["jitter"] > 0
+    assert any("jitter" in w for w in gp.warnings)
+    Xt = sample_states(square, 500, method="uniform", seed=9)
+    mean, std = gp.predict(Xt)
+    assert np.all(np.isfinite(mean)) and np.all(np.isfinite(std))
+    assert gp.rmse(Xt, smooth_map(Xt)) < 0.01
+
+
+def test_fewer_pairs_than_m_plus_one_raises(square):
+    X = np.array([[0.0, 0.0], [1.0, 1.0], [1.0, 1.0]])  # 2 distinct pairs in 2-D
+    with pytest.raises(ValueError, match=r"M \+ 1 = 3"):
+        GPSurrogate.fit(X, smooth_map(X), square)
+
+
+def test_input_validation(square):
+    X = sample_states(square, 10, seed=0)
+    Y = smooth_map(X)
+    with pytest.raises(ValueError, match="nu"):
+        GPSurrogate.fit(X, Y, square, nu=0.5)
+    with pytest.raises(ValueError, match="shape"):
+        GPSurrogate.fit(X, Y[:5], square)
+    with pytest.raises(ValueError, match="shape"):
+        GPSurrogate.fit(X[:, :1], Y[:, :1], square)
+    Y[3, 1] = np.nan
+    with pytest.raises(ValueError, match="not finite"):
+        GPSurrogate.fit(X, Y, square)
+    with pytest.raises(TypeError, match="Grid"):
+        GPSurrogate.fit(X, smooth_map(X), (square.lower, square.upper))
+
+
+def test_periodic_wrap_across_the_seam():
+    grid = Grid([-np.pi, -1.0], [np.pi, 1.0], (16, 16), periodic=[True, False])
+
+    def rotate(x):  # turn the angle by 0.6 + 0.2 omega, returned wrapped into [-pi, pi)
+        y = np.stack([x[:, 0] + 0.6 + 0.2 * x[:, 1], 0.8 * x[:, 1]], axis=1)
+        return grid.wrap(y)
+
+    pairs = rollout_pairs(rotate, sample_states(grid, 120, seed=0), grid)
+    assert np.any(np.abs(pairs.Y[:, 0] - pairs.X[:, 0]) > np.pi)  # some images jumped the seam
+    gp = GPSurrogate.fit(pairs.X, pairs.Y, grid)
+    P = np.array([[3.0, 0.5], [-3.1, -0.5], [np.pi - 1e-9, 0.0], [-np.pi, 0.0]])
+    mean, std = gp.predict(P)
+    lifted = P[:, 0] + 0.6 + 0.2 * P[:, 1]
+    np.testing.assert_allclose(mean[:, 0], lifted, atol=1e-3)  # lifted, not wrapped
+    np.testing.assert_allclose(mean[:, 1], 0.8 * P[:, 1], atol=1e-3)
+    assert np.all(std < 1e-2)
+    # the embedding is continuous across the seam
+    np.testing.assert_allclose(mean[2] - P[2], mean[3] - P[3], atol=1e-6)
+    # a point given in another turn of the angle predicts the same displacement
+    m2, _ = gp.predict(P + [2 * np.pi, 0.0])
+    np.testing.assert_allclose(m2 - (P + [2 * np.pi, 0.0]), mean - P, atol=1e-9)
+
+
+def test_subsample_above_threshold(square):
+    X = sample_states(square, 150, seed=0)
+    with pytest.warns(GPFitWarning, match="subsample"):
+        gp = GPSurrogate.fit(X, smooth_map(X), square, inducing_threshold=100, inducing=80)
+    assert gp.info["model"] == "subsample" and gp.info["n_pairs"] == 80
+    assert gp.rmse(X, smooth_map(X)) < 0.05
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        gp = GPSurrogate.fit(X, smooth_map(X), square, inducing_threshold=1000)
+    assert gp.info["model"] == "exact"
+
+
+def test_warm_start_path(square):
+    X = sample_states(square, 300, seed=4)
+    gp = GPSurrogate.fit(X, smooth_map(X), square, warm_start=100, nu=1.5)
+    Xt = sample_states(square, 500, method="uniform", seed=8)
+    assert gp.rmse(Xt, smooth_map(Xt)) < 0.02
+    assert gp.info["nu"] == 1.5 and gp.info["converged"]
+
+
+def test_lifted_images_learn_fast_rotation():
+    """Turning more than half a period in tau: lifted images, not wrapped ones, are learnable."""
+    grid = Grid([-np.pi, 1.0], [np.pi, 2.0], (16, 16), periodic=[True, False])
+
+    def spin(x):  # angle advances by 2 to 4 rad: a wrapped difference would jump at pi
+        return np.stack([x[:, 0] + 2.0 * x[:, 1], x[:, 1]], axis=1)
+
+    X = sample_states(grid, 150, seed=1)
+    gp = GPSurrogate.fit(X, spin(X), grid)
+    assert gp.info["periodic_targets"] == "lifted"
+    Xt = sample_states(grid, 500, method="uniform", seed=2)
+    mean, _ = gp.predict(Xt)
+    np.testing.assert_allclose(mean, spin(Xt), atol=1e-3)
+    wrapped = GPSurrogate.fit(X, grid.wrap(spin(X)), grid)
+    assert wrapped.info["periodic_targets"] == "wrap"
+    assert wrapped.rmse(Xt, spin(Xt)) > 10 * gp.rmse(Xt, spin(Xt))
+    with pytest.raises(ValueError, match="periodic_targets"):
+        GPSurrogate.fit(X, spin(X), grid, periodic_targets="unwrap")
+
+
+def test_hyperparameters_on_a_subset_posterior_on_all(square):
+    X = sample_states(square, 300, seed=6)
+    gp = GPSurrogate.fit(X, smooth_map(X), square, max_fit_pairs=100)
+    assert gp.info["n_hyper_pairs"] == 100 and gp.info["n_pairs"] == 300
+    _, s_train = gp.predict(X)
+    assert np.all(s_train < 1e-2)  # all 300 pairs condition the posterior
+    Xt = sample_states(square, 500, method="uniform", seed=8)
+    assert gp.rmse(Xt, smooth_map(Xt)) < 0.01
