@@ -91,6 +91,8 @@ def method_kwargs(variant: str, controller) -> tuple[str, dict]:
         # Lyapunov weight Q + K^T R K: P is then the LQR's own Riccati solution S.
         c = controller
         return "llqr", {"q": c.q + c.k.T @ c.r @ c.k}
+    if variant == "lnn":
+        return "lnn", {"n_iterations": 20}
     return variant, {}
 
 
@@ -127,7 +129,7 @@ def run_system(name: str, cfg: dict, args) -> list[dict]:
             est = estimate_roa(method, phi, grid, samples_per_cell=cfg["spc"], **extra)
         except SolverFailure as exc:
             row |= {"failed": f"{exc.status}", "propagations": phi.propagations}
-            print(f"[{name}] {method}: SolverFailure {exc}", flush=True)
+            print(f"[{name}] {variant}: SolverFailure {exc}", flush=True)
             rows.append(row)
             continue
         cells = est.compare(truth.true_fraction)
@@ -143,7 +145,7 @@ def run_system(name: str, cfg: dict, args) -> list[dict]:
             "coverage": est.coverage,
             "limited_by": est.description["limited_by"],
         }
-        print(f"[{name}] {method}: {row}", flush=True)
+        print(f"[{name}] {variant}: {row}", flush=True)
         if args.plots:
             est.plot(
                 Path(args.plots) / f"{name}_{variant}.png",

@@ -27,13 +27,33 @@ from stable_baselines3 import SAC
 HERE = Path(__file__).resolve().parent
 
 
+class TimedRoACallback(RoACallback):
+    """RoACallback that measures the wall time spent inside its own hooks."""
+
+    inside = 0.0
+
+    def _on_step(self) -> bool:
+        t = time.perf_counter()
+        try:
+            return super()._on_step()
+        finally:
+            self.inside += time.perf_counter() - t
+
+    def _on_training_end(self) -> None:
+        t = time.perf_counter()
+        try:
+            super()._on_training_end()
+        finally:
+            self.inside += time.perf_counter() - t
+
+
 def train(steps: int, seed: int, net_arch: list[int], callback: RoACallback | None):
     seed_everything(seed)
     env = TransitionRecorder(gym.make("rl_roa/Pendulum-v0", reward="shaped"))
     model = SAC("MlpPolicy", env, policy_kwargs={"net_arch": net_arch}, seed=seed, verbose=0)
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     model.learn(steps, callback=callback)
-    return model, time.perf_counter() - t
+    return model, time.perf_counter() - t, time.process_time() - c
 
 
 def main() -> None:
@@ -44,20 +64,29 @@ def main() -> None:
     p.add_argument("--net-arch", type=str, default="256,256")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", type=Path, default=HERE / "results_callback.md")
+    p.add_argument("--log-path", type=Path, default=None, help="callback log_path (report)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     warnings.simplefilter("ignore")
     arch = [int(n) for n in args.net_arch.split(",")]
 
-    _, t_plain = train(args.steps, args.seed, arch, None)
-    print(f"without callback: {t_plain:.1f} s")
-    cb = RoACallback(eval_freq=args.eval_freq)
-    model, t_cb = train(args.steps, args.seed, arch, cb)
+    _, t_plain, c_plain = train(args.steps, args.seed, arch, None)
+    print(f"without callback: {t_plain:.1f} s wall, {c_plain:.1f} s CPU")
+    cb = TimedRoACallback(eval_freq=args.eval_freq, log_path=args.log_path)
+    model, t_cb, c_cb = train(args.steps, args.seed, arch, cb)
     overhead = (t_cb - t_plain) / t_plain
+    overhead_cpu = (c_cb - c_plain) / c_plain
+    # Within the same run: time inside the callback against the rest of that run. Robust to
+    # the load of other jobs drifting between the two runs.
+    overhead_inside = cb.inside / (t_cb - cb.inside)
     analysis = sum(h.get("seconds", 0.0) for h in cb.history)
     print(
-        f"with callback:    {t_cb:.1f} s  ({len(cb.history)} evaluations, "
-        f"{analysis:.1f} s in analyses)  overhead {overhead:+.1%}"
+        f"with callback:    {t_cb:.1f} s wall, {c_cb:.1f} s CPU ({len(cb.history)} evaluations, "
+        f"{analysis:.1f} s in analyses, {cb.inside:.1f} s inside the callback)"
+    )
+    print(
+        f"overhead: wall {overhead:+.1%}, CPU {overhead_cpu:+.1%}, "
+        f"inside/rest {overhead_inside:+.1%}"
     )
 
     rows = []
@@ -78,13 +107,20 @@ def main() -> None:
         f"Command: `python benchmarks/bench_callback.py --steps {args.steps} "
         f"--eval-freq {args.eval_freq} --net-arch {args.net_arch}`",
         "",
-        "| run | steps | evaluations | wall time (s) | of which analyses (s) |",
-        "|---|---|---|---|---|",
-        f"| SAC without callback | {args.steps} | 0 | {t_plain:.1f} | 0 |",
+        "| run | steps | evaluations | wall (s) | CPU (s) | inside the callback (s) |",
+        "|---|---|---|---|---|---|",
+        f"| SAC without callback | {args.steps} | 0 | {t_plain:.1f} | {c_plain:.1f} | 0 |",
         f"| SAC with RoACallback (defaults, eval_freq={args.eval_freq}) | {args.steps} | "
-        f"{len(cb.history)} | {t_cb:.1f} | {analysis:.1f} |",
+        f"{len(cb.history)} | {t_cb:.1f} | {c_cb:.1f} | {cb.inside:.1f} |",
         "",
-        f"**Overhead = (with - without) / without = {overhead:+.1%}** (target < 10 %).",
+        f"- Overhead, wall (with - without) / without: **{overhead:+.1%}** (target < 10 %)",
+        f"- Overhead, process CPU time: **{overhead_cpu:+.1%}**",
+        f"- Overhead within the same run, time inside the callback / rest of the run: "
+        f"**{overhead_inside:+.1%}** (analyses {analysis:.1f} s; the rest is figures, the "
+        "report and logging)",
+        "",
+        "The wall-clock difference between two runs is at the mercy of the other jobs on the "
+        "machine; the within-run share is the robust figure.",
         "",
         "Per evaluation: "
         + ", ".join(

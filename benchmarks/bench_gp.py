@@ -7,7 +7,9 @@ float64), 100 Adam steps (lr 0.1), prediction under ``fast_pred_var`` in chunks 
 the recipe of DESIGN §5. Where a gpytorch run would take minutes it is timed on a few steps /
 one chunk and extrapolated linearly (marked ``*``).
 
-The test map is a 2-D damped, forced pendulum (angle periodic), 40 Euler steps of 0.025 s.
+The test map is a 2-D damped pendulum under a saturated PD controller (angle periodic, images
+lifted, i.e. not wrapped), 40 Euler steps of 0.025 s. Both models get the same inputs (unit
+box, (cos, sin) embedding of the angle) and the same standardised lifted displacements.
 
 Usage::
 
@@ -61,7 +63,7 @@ class _BatchGP(gpytorch.models.ExactGP):
 
 def _gpytorch_data(X, Y):
     F = GPSurrogate._features(GRID, X)
-    disp = GRID.wrap_difference(Y - X)
+    disp = Y - X  # lifted angles, the same targets as ours (periodic_targets="auto")
     mu, sd = disp.mean(0), disp.std(0)
     y = torch.as_tensor(((disp - mu) / sd).T.copy())
     return F, y, mu, sd

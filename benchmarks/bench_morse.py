@@ -95,7 +95,9 @@ def run_ours(step, grid: Grid) -> tuple[rl_roa.AnalysisResult, Timers]:
     timed_step = timed(step, timers, "eval")
     with stage_timers(timers):
         t, c = time.perf_counter(), time.process_time()
-        res = analyze(TrueMap(timed_step, padding=PADDING), grid, escape="ignore")
+        res = analyze(
+            TrueMap(timed_step, padding=PADDING), grid, escape="ignore", **S.ANALYZE_AS_CMGDB
+        )
         timers["total"] = time.perf_counter() - t
         timers["cpu"] = time.process_time() - c
     return res, timers
@@ -142,14 +144,16 @@ def git_state() -> str:
             capture_output=True,
             text=True,
         ).stdout.strip()
+        engine = [f"rl_roa/{m}.py" for m in ("grid", "maps", "morse", "roa", "analysis")]
         dirty = subprocess.run(
-            ["git", "-C", str(ROOT), "status", "--porcelain", "--", "rl_roa"],
+            ["git", "-C", str(ROOT), "status", "--porcelain", "--", *engine],
             capture_output=True,
             text=True,
-        ).stdout.strip()
+        ).stdout.split()
     except OSError:
         return "unknown"
-    return f"{rev}{' (rl_roa/ modified)' if dirty else ''}"
+    changed = [f for f in dirty if f.startswith("rl_roa/")]
+    return f"{rev}" + (f" (uncommitted changes in {', '.join(changed)})" if changed else "")
 
 
 def uptime() -> str:
@@ -272,6 +276,15 @@ def main(argv=None) -> int:
         "cmgdb / ours in wall time (in CPU time in brackets: less sensitive to the load of "
         "other jobs); same = identical Morse sets (as cell sets) and transitively reduced "
         "Morse-graph edges against every cmgdb run.",
+        "",
+        "Notes. Both sides call the same Python dynamics, which dominate: rl-roa evaluates "
+        "it about 2 times a cell (vertices shared between cells, plus centres), cmgdb 5 "
+        "times (4 corners + centre), so on this 2-D map the ratio is bounded by about 2.5× "
+        "plus whatever cmgdb's C++ graph code saves over ours. cmgdb's default chunk "
+        "(65,536 rectangles = 327,680 states a call) is slow for a numpy map; with 2,048 "
+        "rectangles a call its per-state cost drops about 2× — compare against that column. "
+        "The machine is shared: wall times move by 2× between runs at a load of 5; the CPU "
+        "ratios are steadier.",
         "",
     ]
     text = "\n".join(meta + rows) + "\n"

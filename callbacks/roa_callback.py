@@ -510,7 +510,10 @@ class RoACallback(BaseCallback):
         t0 = time.perf_counter()
         grid = self.grid
         grid.check_memory(self.memory_limit)
-        controller = PolicyFunction(self.model.policy, self.system)
+        # Under VecNormalize the policy sees normalised observations: query it the same way.
+        vec_normalize = self.model.get_vec_normalize_env()
+        transform = None if vec_normalize is None else vec_normalize.normalize_obs
+        controller = PolicyFunction(self.model.policy, self.system, obs_transform=transform)
         phi = ClosedLoopMap(self.system, controller, self.tau)
         entry: dict[str, Any] = {"timesteps": int(self.num_timesteps)}
         pairs = Pairs(np.empty((0, grid.ndim)), np.empty((0, grid.ndim)))
@@ -755,8 +758,9 @@ class RoACallback(BaseCallback):
             extra=extra,
             title="rl-roa: regions of attraction of the policy",
         )
-        # Coverage over training against timesteps (the engine plots against propagations).
-        fig_hist = plot_history(ok, Path(folder) / "coverage_over_training.png", x="timesteps")
+        # Coverage over training against timesteps: replaces the engine's history.png, drawn
+        # against propagations (about the same at every evaluation, so meaningless here).
+        fig_hist = plot_history(ok, Path(folder) / "history.png", x="timesteps")
         self._log_figure("roa/report/roa", plot_roa(self.last_result, title=self._figure_title()))
         self._log_figure("roa/report/morse_graph", plot_morse_graph(self.last_result))
         self._log_figure("roa/report/coverage", fig_hist)

@@ -100,17 +100,35 @@ class AcrobotEnv(BenchmarkEnv):
         return h1, h2
 
     def field(self, x, u):
-        """Vector field, component-major (4, N)."""
-        m11, m12, m22 = self.mass_matrix(x[1])
-        h1, h2 = self.bias(x, component_major=True)
-        r1 = -h1
-        r2 = u[0] - h2
-        inv_det = 1.0 / (m11 * m22 - m12**2)
+        """Vector field, component-major (4, N) (the hot path: constants folded, few temps)."""
+        t1, t2, w1, w2 = x[0], x[1], x[2], x[3]
+        a = self.m2 * self.l1 * self.lc2
+        m22 = self.i2 + self.m2 * self.lc2**2
+        m11_0 = self.i1 + self.m1 * self.lc1**2 + self.m2 * self.l1**2 + m22
+        g1c = (self.m1 * self.lc1 + self.m2 * self.l1) * self.g
+        g2c = self.m2 * self.g * self.lc2
+        b = self.damping
+        c2 = np.cos(t2)
+        s2 = np.sin(t2)
+        as2 = a * s2
+        g2 = g2c * np.sin(t1 + t2)
+        # r1 = -h1, r2 = u - h2 (see bias)
+        r1 = as2 * (2.0 * w1 + w2) * w2
+        r1 -= b * w1
+        r1 -= g1c * np.sin(t1)
+        r1 -= g2
+        r2 = u[0] - as2 * w1 * w1
+        r2 -= b * w2
+        r2 -= g2
+        ac2 = a * c2
+        m12 = m22 + ac2
+        m11 = m11_0 + 2.0 * ac2
+        inv_det = 1.0 / (m11 * m22 - m12 * m12)
         out = np.empty_like(x)
-        out[0] = x[2]
-        out[1] = x[3]
-        out[2] = (m22 * r1 - m12 * r2) * inv_det
-        out[3] = (m11 * r2 - m12 * r1) * inv_det
+        out[0] = w1
+        out[1] = w2
+        np.multiply(m22 * r1 - m12 * r2, inv_det, out=out[2])
+        np.multiply(m11 * r2 - m12 * r1, inv_det, out=out[3])
         return out
 
     def energy(self, states) -> np.ndarray:

@@ -244,13 +244,15 @@ class LanderTimeOptimalController(Controller):
 
 
 class AcrobotHybridController(Controller):
-    """Swing-up away from the top, LQR near it (Spong 1995), switching on a fixed set.
+    """Energy-pumping swing-up away from the top, LQR near it, switching on a fixed set.
 
-    Swing-up: collocated partial feedback linearisation makes the elbow track
-    ``theta2_ref = alpha (2/pi) atan(theta1_dot) * clip((E* - E) / energy_scale, -1, 1)``
-    with ``theta2_ddot = kp (theta2_ref - theta2) - kd theta2_dot``; the torque producing it
-    is saturated at ``swing_torque``. The LQR (``lqr``) acts on the predetermined set
-    ``(x - x*)^T S (x - x*) <= switch_level`` (S: its Riccati solution).
+    Swing-up (bang-bang energy pumping at the elbow): while the energy is below the upright
+    energy ``E*``, ``tau = clip(pump sign(theta2_dot) - kp theta2, -swing_torque,
+    swing_torque)`` — the elbow torque is applied along the elbow's motion, so the power it
+    injects, ``tau theta2_dot``, is positive — and ``tau = -kp theta2`` once ``E >= E*``.
+    The LQR (``lqr``) acts on the predetermined set ``(x - x*)^T S (x - x*) <= switch_level``
+    (S: its Riccati solution). Spong's collocated-PFL swing-up was tried first and gains at
+    most 33 of the 39 J needed against the damping of this acrobot (b = 1 at both joints).
     """
 
     name = "hybrid"
@@ -259,18 +261,15 @@ class AcrobotHybridController(Controller):
         self,
         env,
         lqr: LQRController,
-        switch_level: float = 50.0,
-        alpha: float = 1.0,
-        kp: float = 50.0,
-        kd: float = 10.0,
-        energy_scale: float = 5.0,
+        switch_level: float = 400.0,
+        kp: float = 5.0,
+        pump: float = 30.0,
         swing_torque: float | None = None,
     ) -> None:
         super().__init__(env)
         self.lqr = lqr
         self.switch_level = float(switch_level)
-        self.alpha, self.kp, self.kd = float(alpha), float(kp), float(kd)
-        self.energy_scale = float(energy_scale)
+        self.kp, self.pump = float(kp), float(pump)
         self.swing_torque = env.max_torque if swing_torque is None else float(swing_torque)
         self.e_top = float(env.energy(env.goal.center[None])[0])
 
@@ -279,14 +278,9 @@ class AcrobotHybridController(Controller):
         env = self.env
         e = env.goal.difference(states)
         near = np.einsum("ni,ij,nj->n", e, self.lqr.s, e) <= self.switch_level
-        m11, m12, m22 = env.mass_matrix(states[:, 1])
-        h1, h2 = env.bias(states)
-        gain = np.clip((self.e_top - env.energy(states)) / self.energy_scale, -1.0, 1.0)
-        ref = self.alpha * (2 / np.pi) * np.arctan(states[:, 2]) * gain
-        v2 = self.kp * (ref - states[:, 1]) - self.kd * states[:, 3]
-        # theta1_ddot = -(m12 v2 + h1) / m11; tau = m12 theta1_ddot + m22 v2 + h2
-        tau = (m22 - m12**2 / m11) * v2 + h2 - m12 * h1 / m11
-        tau = np.clip(tau, -self.swing_torque, self.swing_torque)
+        low_energy = env.energy(states) < self.e_top
+        push = np.where(low_energy, self.pump * np.sign(states[:, 3]), 0.0)
+        tau = np.clip(push - self.kp * states[:, 1], -self.swing_torque, self.swing_torque)
         u = np.where(near, self.lqr.physical(states)[:, 0], tau)
         return u[:, None]
 
@@ -295,10 +289,8 @@ class AcrobotHybridController(Controller):
         return super().config() | {
             "lqr": self.lqr.config(),
             "switch_level": self.switch_level,
-            "alpha": self.alpha,
             "kp": self.kp,
-            "kd": self.kd,
-            "energy_scale": self.energy_scale,
+            "pump": self.pump,
             "swing_torque": self.swing_torque,
         }
 

@@ -140,6 +140,18 @@ def _fingerprint(controller, system) -> str:
     return h.hexdigest()
 
 
+def _in_box(system, x: np.ndarray) -> np.ndarray:
+    """Finite and inside X along the non-periodic dimensions, (N,)."""
+    check = getattr(system, "in_state_space", None)
+    if check is not None:
+        return check(x)
+    low, high = system.state_space.low, system.state_space.high
+    with np.errstate(invalid="ignore"):
+        ok = (x >= low) & (x <= high)
+    ok[:, np.asarray(system.periodic, dtype=bool)] = True
+    return np.all(ok & np.isfinite(x), axis=1)
+
+
 def _simulate(system, controller, x, n_periods, substeps, hold_periods):
     """Return per-sample success flags for one chunk of start states."""
     n = len(x)
@@ -160,7 +172,7 @@ def _simulate(system, controller, x, n_periods, substeps, hold_periods):
         in_goal = system.goal.contains(cur)
         streak = np.where(in_goal, streak + 1, 0)
         done = streak > hold_periods
-        alive = system.in_state_space(cur)
+        alive = _in_box(system, cur)
         success[idx[done]] = True
         keep = alive & ~done
         if not np.all(keep):
@@ -242,7 +254,7 @@ def ground_truth_roa(
         "format": _FORMAT,
         "system": type(sysobj).__name__,
         "env_id": getattr(sysobj, "ENV_ID", ""),
-        "system_params": sysobj.params(),
+        "system_params": sysobj.params() if hasattr(sysobj, "params") else {},
         "controller": _fingerprint(controller, sysobj),
         "grid": grid.to_dict(),
         "samples_per_cell": spc,

@@ -21,10 +21,11 @@ class LunarLander1DEnv(BenchmarkEnv):
     * Touchdown is final: an integrator step that crosses ``h = 0`` stops there with the
       velocity reached, and a state with ``h <= 0`` and ``h_dot <= 0`` does not move any
       more. A touchdown faster than ``crash_speed`` (0.5 m/s, the goal's tolerance) is a
-      crash (so is a state given on the ground with such a downward speed): the state is put at ``h = CRASH_HEIGHT = -1``, outside X, so the episode
-      terminates, the engine sends it to its sink and the ground truth counts it as a
-      failure (without this, soft landings and crashes form one line of fixed points on the
-      ground that no box outer approximation can tell apart).
+      crash, and so is a state given on the ground with such a downward speed: the state
+      is put at ``h = CRASH_HEIGHT = -1``, outside X, so the episode terminates, the engine
+      sends it to its sink and the ground truth counts it as a failure (without this, soft
+      landings and crashes form one line of fixed points on the ground that no box outer
+      approximation can tell apart).
     * Goal (success): ``|h| <= 0.1`` and ``|h_dot| <= 0.5``, any mass. With touchdown final,
       a soft landing stays in the goal for ever.
     * Time: RK4, ``sim_dt = dt`` = 0.01 s. The step is as fine as for the other mechanical

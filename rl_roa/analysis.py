@@ -15,6 +15,7 @@ from rl_roa.grid import Grid
 from rl_roa.maps import BoxImages, BoxMap, GPMap, TrueMap
 from rl_roa.morse import (
     ESCAPE_RULES,
+    MAX_IMAGE_CELLS,
     CellGraph,
     MorseDecomposition,
     cell_graph,
@@ -196,6 +197,7 @@ def analyze(
     rule: str = "downset",
     escape: str = "conservative",
     memory_limit: int | None = None,
+    max_image_cells: int | None = MAX_IMAGE_CELLS,
     show_progress: bool = False,
     keep: bool = True,
 ) -> AnalysisResult:
@@ -220,6 +222,9 @@ def analyze(
     memory_limit : int, optional
         Bytes; refuse grids whose estimate exceeds it (default
         :data:`rl_roa.grid.DEFAULT_MEMORY_LIMIT`).
+    max_image_cells : int or None, default 1024
+        Cells whose image box covers more cells go to the sink (see
+        :func:`rl_roa.morse.cell_graph`); their number is ``metadata["too_wide_cells"]``.
     show_progress : bool
         tqdm bars on the long stages.
     keep : bool, default True
@@ -263,7 +268,7 @@ def analyze(
         )
 
     t = time.perf_counter()
-    cells = cell_graph(grid, images, escape=escape)
+    cells = cell_graph(grid, images, escape=escape, max_image_cells=max_image_cells)
     seconds["graph"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -286,5 +291,9 @@ def analyze(
         images=images if keep else None,
         cells=cells if keep else None,
         decomposition=dec if keep else None,
-        metadata={"map": type(box_map).__name__, "median_displacement_cells": displacement},
+        metadata={
+            "map": type(box_map).__name__,
+            "median_displacement_cells": displacement,
+            "too_wide_cells": int(np.count_nonzero(cells.too_wide)),
+        },
     )

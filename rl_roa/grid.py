@@ -295,7 +295,7 @@ class Grid:
         count[~finite] = 0
         return first_c, count, escapes
 
-    def boxes_to_cells(self, lo, hi, *, max_pairs: int = 2**26):
+    def boxes_to_cells(self, lo, hi, *, max_pairs: int = 2**26, max_cells: int | None = None):
         """The cells meeting each box, in CSR form, and the escape flags of the boxes.
 
         Parameters
@@ -304,6 +304,9 @@ class Grid:
             Box corners in lifted coordinates (periodic dimensions need not be wrapped).
         max_pairs : int
             Refuse (``GridTooLargeError``) to produce more box-cell pairs than this.
+        max_cells : int, optional
+            Boxes meeting more cells than this get no cells; they are flagged in ``escapes``
+            and ``too_wide`` (an image that uncertain says nothing).
 
         Returns
         -------
@@ -312,11 +315,18 @@ class Grid:
         cells : ndarray of int64, shape (P,)
             Flat indices of the covered cells, each once per box.
         escapes : ndarray of bool, shape (N,)
+        too_wide : ndarray of bool, shape (N,)
         """
         first, count, escapes = self.box_index_ranges(lo, hi)
         n = np.asarray(self.shape, dtype=np.int64)
         first = np.where(self.periodic, np.mod(first, n), first)
         per_box = np.prod(count, axis=1)
+        too_wide = np.zeros(len(per_box), dtype=bool)
+        if max_cells is not None:
+            too_wide = per_box > max_cells
+            count[too_wide] = 0
+            per_box[too_wide] = 0
+            escapes = escapes | too_wide
         indptr = np.zeros(len(per_box) + 1, dtype=np.int64)
         np.cumsum(per_box, out=indptr[1:])
         total = int(indptr[-1])
@@ -350,7 +360,7 @@ class Grid:
                     flat += col * self.strides[d]
                 pos = indptr[boxes, None] + np.arange(n_pat)
                 cells[pos] = flat
-        return indptr, cells, escapes
+        return indptr, cells, escapes, too_wide
 
     # ------------------------------------------------------------------ memory
     def memory_estimate(self, edges_per_cell: float | None = None) -> int:

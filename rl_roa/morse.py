@@ -41,11 +41,14 @@ class CellGraph:
     adjacency : scipy.sparse.csr_matrix, shape (n_cells, n_cells)
         ``adjacency[i, j] != 0`` iff cell j meets the image of cell i.
     escaping : ndarray of bool, shape (n_cells,)
-        Cells with an edge to the sink ("escapes X", or a non-finite image).
+        Cells with an edge to the sink ("escapes X", a non-finite or a too wide image).
+    too_wide : ndarray of bool, shape (n_cells,)
+        Cells sent to the sink because their image covered too many cells.
     """
 
     adjacency: sp.csr_matrix
     escaping: np.ndarray
+    too_wide: np.ndarray
 
     @property
     def n_edges(self) -> int:
@@ -60,7 +63,17 @@ class CellGraph:
         return sp.vstack([top, sp.csr_matrix((1, n + 1), dtype=np.int8)]).tocsr()
 
 
-def cell_graph(grid: Grid, images: BoxImages, *, escape: str = "conservative") -> CellGraph:
+#: Default cap on the cells one image box may cover; wider images go to the sink.
+MAX_IMAGE_CELLS = 1024
+
+
+def cell_graph(
+    grid: Grid,
+    images: BoxImages,
+    *,
+    escape: str = "conservative",
+    max_image_cells: int | None = MAX_IMAGE_CELLS,
+) -> CellGraph:
     """Build the cell graph from image boxes.
 
     Parameters
@@ -72,6 +85,10 @@ def cell_graph(grid: Grid, images: BoxImages, *, escape: str = "conservative") -
         ``"conservative"``: a cell whose image reaches outside X (non-periodic dimensions)
         also maps to the sink. ``"ignore"``: the part outside X is dropped, as CMGDB does.
         Non-finite images map to the sink under both rules.
+    max_image_cells : int or None, default 1024
+        A cell whose image box covers more cells than this (a GP too uncertain there, or a
+        map that spreads a cell over much of X) maps to the sink instead under both rules:
+        sound, since such a cell is then undecided, and it bounds the number of edges.
     """
     if escape not in ESCAPE_RULES:
         raise ValueError(f"escape must be one of {ESCAPE_RULES}, got {escape!r}")
@@ -81,8 +98,11 @@ def cell_graph(grid: Grid, images: BoxImages, *, escape: str = "conservative") -
     k = images.lo.shape[1]
     lo = images.lo.reshape(-1, grid.ndim)
     hi = images.hi.reshape(-1, grid.ndim)
-    box_ptr, box_cells, escapes = grid.boxes_to_cells(lo, hi, max_pairs=_max_pairs(n))
-    to_sink = images.invalid.copy()
+    box_ptr, box_cells, escapes, too_wide = grid.boxes_to_cells(
+        lo, hi, max_pairs=_max_pairs(n), max_cells=max_image_cells
+    )
+    wide = too_wide.reshape(n, k).any(axis=1)
+    to_sink = images.invalid | wide
     if escape == "conservative":
         to_sink |= escapes.reshape(n, k).any(axis=1)
     if k == 1:
@@ -95,7 +115,7 @@ def cell_graph(grid: Grid, images: BoxImages, *, escape: str = "conservative") -
         adj = sp.csr_matrix((data, (rows, box_cells)), shape=(n, n))
         adj.sum_duplicates()
         adj.data[:] = 1
-    return CellGraph(adj, to_sink)
+    return CellGraph(adj, to_sink, wide)
 
 
 def _max_pairs(n_cells: int) -> int:

@@ -11,8 +11,8 @@ GP per output dimension, batched over the outputs (``batch_shape = [M]``):
 - **Inputs** are scaled to the unit box. A periodic dimension ``u in [0, 1)`` becomes the
   point ``(cos 2 pi u, sin 2 pi u) / (2 pi)`` on a circle of circumference 1 (the (cos, sin)
   embedding), so that distances across the seam are small and, locally, equal to the
-  unit-box distance. Both coordinates of an angle share one ARD lengthscale, which keeps the
-  kernel invariant under rotations of the angle.
+  unit-box distance. Every feature has its own ARD lengthscale (``tie_periodic=True`` ties
+  cos and sin of an angle: a rotation-invariant kernel, which fitted a pendulum worse).
 - **Kernel**: zero mean, ``outputscale * Matern_nu`` with ARD lengthscales (``nu`` 1.5 or
   2.5, DESIGN requires ``nu > 1``), plus Gaussian noise, all in float64.
 - **ML-II**: the exact marginal likelihood is written directly with a batched
@@ -60,8 +60,9 @@ _RESTARTS = ((0.3, 1e-3), (0.1, 1e-5), (1.0, 1e-2))
 #: Jitter escalation, relative to the mean kernel diagonal.
 _JITTER_START = 1e-10
 _JITTER_MAX = 1e-1
-#: Elements of one (M, N, chunk) block in :meth:`GPSurrogate.predict`.
-_CHUNK_ELEMENTS = 2**23
+#: Elements of one (M, N, chunk) block in :meth:`GPSurrogate.predict` (4 MiB: small
+#: blocks stay in cache; measured faster than larger ones).
+_CHUNK_ELEMENTS = 2**19
 
 
 class GPFitWarning(UserWarning):
@@ -73,18 +74,25 @@ class _CholeskyFailure(RuntimeError):
 
 
 # ---------------------------------------------------------------------------- kernel maths
-def _matern_cross(a: torch.Tensor, b: torch.Tensor, nu: float) -> torch.Tensor:
+def _matern_cross(a: torch.Tensor, b: torch.Tensor, nu: float, exact: bool = True) -> torch.Tensor:
     """Matérn correlation between scaled point sets ``(M, N, D)`` and ``(M, P, D)``.
 
-    Distances are summed from per-feature differences (exact, no ``|a|^2 + |b|^2 - 2ab``
-    cancellation); the polynomial and the exponential are formed in place.
+    With ``exact``, distances are summed from per-feature differences (no
+    ``|a|^2 + |b|^2 - 2ab`` cancellation; used for the training matrix); otherwise
+    ``torch.cdist`` is used (faster; its error near zero distance does not matter for the
+    Matérn kernels with nu > 1, whose derivative vanishes at 0). The polynomial and the
+    exponential are formed in place.
     """
-    r2 = torch.zeros((a.shape[0], a.shape[1], b.shape[1]), dtype=a.dtype)
-    for f in range(a.shape[-1]):
-        diff = a[:, :, None, f] - b[:, None, :, f]
-        r2.addcmul_(diff, diff)
+    if exact:
+        r2 = torch.zeros((a.shape[0], a.shape[1], b.shape[1]), dtype=a.dtype)
+        for f in range(a.shape[-1]):
+            diff = a[:, :, None, f] - b[:, None, :, f]
+            r2.addcmul_(diff, diff)
+        r = r2.sqrt_()
+    else:
+        r = torch.cdist(a, b)
     c = math.sqrt(2.0 * nu)
-    s = r2.sqrt_().mul_(c)  # c r, in place
+    s = r.mul_(c)  # c r, in place
     e = torch.exp(-s)
     if nu == 2.5:
         poly = s * s
@@ -126,11 +134,22 @@ class GPSurrogate:
         ``n_pairs`` (pairs in the GP), ``n_hyper_pairs`` (pairs of the ML-II fit),
         ``n_input``, ``n_duplicates``, ``model`` (``"exact"`` or ``"subsample"``), ``nu``,
         ``periodic_targets`` (``"wrap"`` or ``"lifted"``), ``hyperparameters``
-        (``lengthscale`` (M, M) in state units, row = output; ``outputscale`` and ``noise``
-        (M,) in target units), ``jitter``, ``jitter_events``, ``iterations``,
-        ``evaluations``, ``converged``, ``loss``, ``fit_seconds``.
+        (``features``, ``lengthscale`` (M, n_features) in state units, row = output;
+        ``outputscale`` and ``noise`` (M,) in target units), ``jitter``,
+        ``jitter_events``, ``iterations``, ``evaluations``, ``converged``, ``loss``,
+        ``fit_seconds``.
     warnings : list of str
         Numerical events during the fit (jitter escalations, non-convergence, subsampling).
+
+    Examples
+    --------
+    >>> from rl_roa.data import sample_states
+    >>> g = Grid([-1.0], [1.0], (8,))
+    >>> X = sample_states(g, 32, seed=0)
+    >>> gp = GPSurrogate.fit(X, 0.5 * X, g)
+    >>> mean, std = gp.predict([[0.2]])
+    >>> bool(abs(mean[0, 0] - 0.1) < 1e-3), bool(std[0, 0] < 1e-2), gp.info["model"]
+    (True, True, 'exact')
     """
 
     def __init__(
@@ -145,6 +164,7 @@ class GPSurrogate:
         log_noise: np.ndarray,
         jitter: float,
         lifted_targets: bool = False,
+        tie_periodic: bool = False,
         info: dict | None = None,
         warnings_: list[str] | None = None,
     ) -> None:
@@ -153,6 +173,7 @@ class GPSurrogate:
         self.X = np.asarray(X, dtype=np.float64)
         self.Y = np.asarray(Y, dtype=np.float64)
         self.lifted_targets = bool(lifted_targets)
+        self.tie_periodic = bool(tie_periodic)
         self._y_mean, self._y_std = _standardisation(grid, self.X, self.Y, self.lifted_targets)
         self._log_lengthscale = torch.as_tensor(log_lengthscale, dtype=_DTYPE).clone()
         self._log_outputscale = torch.as_tensor(log_outputscale, dtype=_DTYPE).clone()
@@ -175,6 +196,19 @@ class GPSurrogate:
             np.int64
         )
 
+    @classmethod
+    def _groups(cls, grid: Grid, tie_periodic: bool) -> np.ndarray:
+        """Lengthscale index of each input feature."""
+        dims = cls._feature_dims(grid)
+        return dims if tie_periodic else np.arange(len(dims))
+
+    @staticmethod
+    def _feature_names(grid: Grid) -> list[str]:
+        names = []
+        for d, p in enumerate(grid.periodic):
+            names += [f"cos x{d}", f"sin x{d}"] if p else [f"x{d}"]
+        return names
+
     @staticmethod
     def _features(grid: Grid, points: np.ndarray) -> torch.Tensor:
         """Unit-box features, centred; periodic dims as a circle of circumference 1."""
@@ -194,10 +228,10 @@ class GPSurrogate:
 
     # ------------------------------------------------------------------ cache
     def _build_cache(self) -> None:
-        feat_dims = torch.as_tensor(self._feature_dims(self.grid))
+        groups = torch.as_tensor(self._groups(self.grid, self.tie_periodic))
         with torch.no_grad():
             F = self._features(self.grid, self.X)
-            ls = torch.exp(self._log_lengthscale)[:, feat_dims]  # (M, Df)
+            ls = torch.exp(self._log_lengthscale)[:, groups]  # (M, Df)
             self._train_scaled = F[None, :, :] / ls[:, None, :]  # (M, N, Df)
             self._ls_feat = ls
             self._outputscale = torch.exp(self._log_outputscale)
@@ -234,6 +268,7 @@ class GPSurrogate:
         warm_start: int | None = None,
         restarts: int = 1,
         periodic_targets: str = "auto",
+        tie_periodic: bool = False,
         verbose: bool = False,
     ) -> GPSurrogate:
         """Fit the GP to pairs ``(x_i, y_i = phi_tau(x_i))`` by ML-II.
@@ -282,6 +317,13 @@ class GPSurrogate:
             returns unwrapped angles, which is the only way to learn motions of more than
             half a turn: wrapping them makes the target jump by a period). ``"auto"``: lifted
             if some periodic image coordinate lies outside ``[lower, upper]``, else wrap.
+        tie_periodic : bool, default False
+            Give the cos and sin features of an angle one shared lengthscale (a stationary
+            kernel on the circle). By default every input feature has its own ARD
+            lengthscale, as gpytorch's ``MaternKernel(ard_num_dims=D)`` on the embedded
+            inputs; measured on a pendulum map this fits markedly better (higher marginal
+            likelihood, lower held-out error), because the dynamics are not rotation
+            invariant in the angle.
         verbose : bool, default False
             Print the result of each optimisation.
 
@@ -355,20 +397,20 @@ class GPSurrogate:
         disp = (_displacement(grid, X, Y, lifted) - y_mean) / y_std
         F = cls._features(grid, X)
         y = torch.as_tensor(disp.T.copy(), dtype=_DTYPE)
-        feat_dims = cls._feature_dims(grid)
+        groups = cls._groups(grid, tie_periodic)
         n_hyper = len(X)
         if max_fit_pairs is not None and len(X) > max_fit_pairs:
             if max_fit_pairs < m + 1:
                 raise ValueError(f"max_fit_pairs must be >= M + 1 = {m + 1}, got {max_fit_pairs}")
             hyper = np.sort(rng.choice(len(X), size=int(max_fit_pairs), replace=False))
             F, y, n_hyper = F[hyper], y[:, hyper], int(max_fit_pairs)
-        fitter = _Fitter(F, y, feat_dims, m, nu, min_noise)
+        fitter = _Fitter(F, y, groups, m, nu, min_noise)
         iterations = events = evaluations = 0
         starts = [fitter.initial(*_RESTARTS[k % len(_RESTARTS)]) for k in range(max(1, restarts))]
         if warm_start is not None and n_hyper > warm_start:
             # Hyperparameters first on a subset (restarts are cheap there), then refined.
             sub = np.sort(rng.choice(n_hyper, size=int(warm_start), replace=False))
-            warm = _Fitter(F[sub], y[:, sub], feat_dims, m, nu, min_noise)
+            warm = _Fitter(F[sub], y[:, sub], groups, m, nu, min_noise)
             best = min(
                 (warm.optimise(t, max(max_iter, 100), rtol, verbose) for t in starts),
                 key=lambda res: res[1],
@@ -400,6 +442,7 @@ class GPSurrogate:
                     log_noise=log_noise,
                     jitter=jitter,
                     lifted_targets=lifted,
+                    tie_periodic=tie_periodic,
                 )
                 break
             except _CholeskyFailure:
@@ -445,12 +488,16 @@ class GPSurrogate:
     def hyperparameters(self) -> dict:
         """Fitted hyperparameters in state / target units (JSON-ready lists).
 
-        ``lengthscale[l][d]`` is output ``l``'s lengthscale along state dimension ``d`` (for
-        a periodic dimension: in the same units, measured along the circle's chord).
+        ``lengthscale[l][f]`` is output ``l``'s lengthscale of input feature ``f`` (names in
+        ``features``: ``"x<d>"``, or ``"cos x<d>"`` / ``"sin x<d>"`` for an angle), in the
+        units of state dimension ``d`` (for an angle: along the chord, about radians-like
+        units for short distances).
         """
-        ls = torch.exp(self._log_lengthscale).numpy() * self.grid.period[None, :]
+        period = self.grid.period[self._feature_dims(self.grid)]
+        ls = self._ls_feat.numpy() * period[None, :]
         var = self._y_std**2
         return {
+            "features": self._feature_names(self.grid),
             "lengthscale": ls.tolist(),
             "outputscale": (torch.exp(self._log_outputscale).numpy() * var).tolist(),
             "noise": (torch.exp(self._log_noise).numpy() * var).tolist(),
@@ -494,7 +541,7 @@ class GPSurrogate:
         points : array_like, shape (P, M)
             Query states (finite; periodic coordinates need not be wrapped).
         chunk_size : int, optional
-            Points per block; default keeps each ``(M, N, chunk)`` block near 64 MiB.
+            Points per block; default keeps each ``(M, N, chunk)`` block near 4 MiB.
         include_noise : bool, default False
             Add the fitted observation noise to the variance (predictive σ of a new
             observation rather than of the latent map).
@@ -515,7 +562,7 @@ class GPSurrogate:
         p = len(pts)
         m, n = self._alpha.shape
         if chunk_size is None:
-            chunk_size = max(64, _CHUNK_ELEMENTS // (m * n)) if return_std else 2**14
+            chunk_size = max(64, _CHUNK_ELEMENTS // (m * n))
         if int(chunk_size) != chunk_size or chunk_size < 1:
             raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
         chunk_size = int(chunk_size)
@@ -533,7 +580,8 @@ class GPSurrogate:
         with torch.no_grad():
             for i in starts:
                 b = feats[None, i : i + chunk_size, :] / self._ls_feat[:, None, :]
-                ks = _matern_cross(self._train_scaled, b, self.nu).mul_(s2[:, None, None])
+                ks = _matern_cross(self._train_scaled, b, self.nu, exact=False)
+                ks.mul_(s2[:, None, None])
                 disp[:, i : i + chunk_size] = (self._alpha[:, None, :] @ ks)[:, 0, :]
                 if var is not None:
                     v = self._L_inv @ ks
@@ -585,6 +633,7 @@ class GPSurrogate:
                 "log_noise": self._log_noise,
                 "jitter": self.jitter,
                 "lifted_targets": self.lifted_targets,
+                "tie_periodic": self.tie_periodic,
                 "info": self.info,
                 "warnings": self.warnings,
             },
@@ -609,6 +658,7 @@ class GPSurrogate:
             log_noise=state["log_noise"].numpy(),
             jitter=state["jitter"],
             lifted_targets=state["lifted_targets"],
+            tie_periodic=state["tie_periodic"],
             info=state["info"],
             warnings_=state["warnings"],
         )
@@ -629,16 +679,18 @@ class _Fitter:
     through the Cholesky factor.
     """
 
-    def __init__(self, F: torch.Tensor, y: torch.Tensor, feat_dims, m: int, nu, min_noise):
+    def __init__(self, F: torch.Tensor, y: torch.Tensor, groups, m: int, nu, min_noise):
         self.nu = nu
         self.m = m
+        groups = np.asarray(groups)
+        self.k = int(groups.max()) + 1  # lengthscales per output
         self.min_noise = min_noise
         self.y = y  # (M, N)
         self.n = y.shape[-1]
         # Squared unscaled distance along each state dimension, (M_state, N, N); exact
         # differences, no |a|^2 + |b|^2 - 2ab cancellation.
-        d2 = torch.zeros((m, self.n, self.n), dtype=_DTYPE)
-        for f, d in enumerate(np.asarray(feat_dims)):
+        d2 = torch.zeros((self.k, self.n, self.n), dtype=_DTYPE)
+        for f, d in enumerate(groups):
             diff = F[:, f, None] - F[None, :, f]
             d2[d] += diff * diff
         self.d2 = d2
@@ -649,7 +701,7 @@ class _Fitter:
 
     def bounds(self) -> list[tuple[float, float]]:
         m = self.m
-        ls = [tuple(np.log(_LENGTHSCALE_BOUNDS))] * (m * m)
+        ls = [tuple(np.log(_LENGTHSCALE_BOUNDS))] * (m * self.k)
         os_ = [tuple(np.log(_OUTPUTSCALE_BOUNDS))] * m
         noise = [(math.log(self.min_noise), math.log(_NOISE_MAX))] * m
         return ls + os_ + noise
@@ -658,15 +710,15 @@ class _Fitter:
         m = self.m
         return np.concatenate(
             [
-                np.full(m * m, math.log(lengthscale)),
+                np.full(m * self.k, math.log(lengthscale)),
                 np.zeros(m),
                 np.full(m, math.log(max(noise, 10 * self.min_noise))),
             ]
         )
 
     def split(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        m = self.m
-        return theta[: m * m].reshape(m, m), theta[m * m : m * m + m], theta[m * m + m :]
+        m, q = self.m, self.m * self.k
+        return theta[:q].reshape(m, self.k), theta[q : q + m], theta[q + m :]
 
     def factor(self, K0: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         """Cholesky factor of ``K0 + (noise + jitter) I``, escalating the jitter on failure."""
@@ -712,14 +764,14 @@ class _Fitter:
         g_os = 0.5 * s2 * (flat_w @ corr.reshape(m, -1, 1))[:, 0, 0]
         g_noise = 0.5 * noise * W.diagonal(dim1=-2, dim2=-1).sum(-1)
         wg = g.mul_(W).reshape(m, -1)
-        g_ls = 0.5 * s2[:, None] * inv_ls2 * (wg @ self.d2.reshape(m, -1).T)
+        g_ls = 0.5 * s2[:, None] * inv_ls2 * (wg @ self.d2.reshape(self.k, -1).T)
         value = float(nll.sum())
         grad = np.concatenate([g_ls.reshape(-1).numpy(), g_os.numpy(), g_noise.numpy()])
         # Log-normal priors on the hyperparameters (densities in theta, hence the -log theta).
         prior, dprior = 0.0, np.zeros_like(theta)
         offset = 0
         for (median, sd), size in (
-            (_LENGTHSCALE_PRIOR, self.m * self.m),
+            (_LENGTHSCALE_PRIOR, self.m * self.k),
             (_OUTPUTSCALE_PRIOR, self.m),
             (_NOISE_PRIOR, self.m),
         ):

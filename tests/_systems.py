@@ -9,10 +9,29 @@ depend on the envs package.
 
 from __future__ import annotations
 
+import inspect
+
 import numpy as np
 import scipy.linalg
 
-from rl_roa import Grid
+from rl_roa import Grid, analyze
+from rl_roa.morse import cell_graph
+
+
+def _uncapped(fn) -> dict:
+    """Keyword switching off the engine's cap on image-box sizes, if ``fn`` has one.
+
+    cmgdb covers every image box in full, so a cross-check must not send wide images to the
+    sink (``max_image_cells``).
+    """
+    has_cap = "max_image_cells" in inspect.signature(fn).parameters
+    return {"max_image_cells": None} if has_cap else {}
+
+
+#: Extra keywords for :func:`rl_roa.analyze` / :func:`rl_roa.morse.cell_graph` in a
+#: comparison with cmgdb.
+ANALYZE_AS_CMGDB = _uncapped(analyze)
+CELL_GRAPH_AS_CMGDB = _uncapped(cell_graph)
 
 # ---------------------------------------------------------------------- integration
 

@@ -19,7 +19,7 @@ from rl_roa.baselines import (
     llqr,
     lsos,
 )
-from rl_roa.baselines._common import as_closed_loop, sample_points, verify_level
+from rl_roa.baselines._common import as_closed_loop, verify_level
 from rl_roa.baselines.llqr import quadratic_box_level
 from rl_roa.baselines.lsos import exponents, monomials, sos_lyapunov
 
@@ -107,7 +107,7 @@ def test_verify_level_is_first_violation():
         return np.where(r < 0.5, 0.5 * x, 1.5 * x)
 
     cl = as_closed_loop(step, grid, goal=[0, 0])
-    pts = sample_points(grid, 1)
+    pts = grid.sub_cell_points(1)
 
     def V(e):
         return np.sum(e**2, axis=1)
@@ -207,8 +207,14 @@ PEND = "rl_roa/Pendulum-v0"
 FAST = {
     "llqr": {},
     "lsos": {"n_bisect": 2},
-    "lnn": {"n_iterations": 4, "steps_per_iteration": 30, "hidden": (16, 16)},
+    "lnn": {
+        "n_iterations": 4,
+        "steps_per_iteration": 30,
+        "hidden": (16, 16),
+        "pretrain_steps": 100,
+    },
 }
+FAST_ACRO = FAST | {"lsos": {"n_bisect": 1}, "lnn": FAST["lnn"] | {"rollout": 2}}
 
 
 @pytest.fixture(scope="module")
@@ -246,3 +252,41 @@ def test_pendulum_field_decrease_is_also_sound(pendulum):
     est = llqr(phi, grid, decrease="field")
     assert est.propagations == 0 and est.evaluations > 0
     assert est.compare(truth.true_fraction)["false_positive"] <= 1e-3
+
+
+def test_compare_samples_checks_layout(pendulum):
+    grid, truth = pendulum
+    est = llqr(envs.closed_loop_map(PEND, "lqr", tau=1.0), grid)
+    assert est.samples_per_cell == truth.samples_per_cell == 4
+    fine = est.compare_samples(truth.inside)
+    assert (
+        fine["false_positive"] == 0.0
+        and fine["roa_ratio"] >= est.compare(truth.true_fraction)["roa_ratio"] - 0.05
+    )
+    with pytest.raises(ValueError, match="samples"):
+        est.compare_samples(truth.inside[:-1])
+
+
+# ---------------------------------------------------------------------- acrobot (LQR)
+
+ACRO = "rl_roa/Acrobot-v0"
+
+
+@pytest.fixture(scope="module")
+def acrobot():
+    grid = envs.default_grid(ACRO, subdiv=12)
+    truth = envs.ground_truth_roa(ACRO, "lqr", grid, samples_per_cell=1, progress=False)
+    return grid, truth
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", METHODS)
+def test_acrobot_estimates_have_no_false_positives(acrobot, method):
+    """Coarse 4-D grid (8^4): the cell mask is empty, so check the set at the cell centres."""
+    grid, truth = acrobot
+    phi = envs.closed_loop_map(ACRO, "lqr", tau=1.0)
+    est = estimate_roa(method, phi, grid, samples_per_cell=1, **FAST_ACRO[method])
+    assert est.compare(truth.true_fraction)["false_positive"] <= 1e-3
+    fine = est.compare_samples(truth.inside)
+    assert fine["false_positive"] == 0.0
+    assert np.count_nonzero(est.samples_inside) >= 1  # at least the centres next to the goal

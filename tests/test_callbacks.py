@@ -120,7 +120,7 @@ def test_training_logs_roa_metrics_figure_and_report(env_id, tmp_path):
     assert np.all((hist["coverage"] >= 0) & (hist["coverage"] <= 1))
     report = tmp_path / "roa" / "report"
     assert cb.report_path == report / "index.html" and cb.report_path.exists()
-    assert (report / "roa.png").exists() and (report / "coverage_over_training.png").exists()
+    assert (report / "roa.png").exists() and (report / "history.png").exists()
     data = json.loads((report / "report.json").read_text())
     assert len(data["history"]) == 3 and len(data["result"]["labels"]) == cb.grid.n_cells
     assert cb.grid.n_cells == (2**12 if grid is None else 2**10)
@@ -170,11 +170,12 @@ def test_strict_reraises(tmp_path):
 
 def test_eval_freq_counts_calls_and_warns_with_several_envs(tmp_path):
     venv = make_vec_env("rl_roa/Pendulum-v0", n_envs=2, seed=0, vec_env_cls=DummyVecEnv)
-    cb = RoACallback(eval_freq=100, final_analysis=False, **FAST)
+    grid = resolve_system("rl_roa/Pendulum-v0").default_grid(16)
+    cb = RoACallback(eval_freq=100, final_analysis=False, grid=grid, **FAST)
     with pytest.warns(UserWarning, match="eval_every_timesteps"):
         _sac(venv, tmp_path).learn(400, callback=cb)
     assert [h["timesteps"] for h in cb.history] == [200, 400]  # a call is 2 timesteps
-    cb = RoACallback(eval_every_timesteps=150, final_analysis=False, **FAST)
+    cb = RoACallback(eval_every_timesteps=150, final_analysis=False, grid=grid, **FAST)
     _sac(venv, tmp_path).learn(400, callback=cb)
     assert [h["timesteps"] for h in cb.history] == [150, 300]
 
@@ -295,3 +296,30 @@ def test_refinement_rounds_add_pairs_and_probes_are_fixed(tmp_path):
     probes = cb._probe_x.copy()
     cb.init_callback(model)
     np.testing.assert_array_equal(cb._probe_x, probes)  # the same seeded Sobol set
+
+
+def test_policy_is_queried_through_vec_normalize(tmp_path):
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    venv = VecNormalize(make_vec_env("rl_roa/Pendulum-v0", n_envs=1, seed=0))
+    model = _sac(venv, tmp_path)
+    model.learn(150)  # updates obs_rms
+    grid = resolve_system("rl_roa/Pendulum-v0").default_grid(16)
+    cb = RoACallback(grid=grid, **FAST)
+    cb.init_callback(model)
+    system = cb.system
+    states = np.array([[0.3, -1.0], [-2.5, 2.0]])
+    want, _ = model.predict(venv.normalize_obs(system.obs_from_state(states)), deterministic=True)
+    seen = []
+    original = model.policy.predict
+
+    def spy(obs, *args, **kwargs):
+        seen.append(obs)
+        return original(obs, *args, **kwargs)
+
+    model.policy.predict = spy
+    cb.analyze_policy()
+    controller = PolicyFunction(model.policy, system, obs_transform=venv.normalize_obs)
+    np.testing.assert_allclose(controller(states), want, rtol=1e-6)
+    first = venv.normalize_obs(system.obs_from_state(cb._probe_x))
+    np.testing.assert_allclose(seen[0], first, rtol=1e-6)  # first control step of the probes

@@ -72,7 +72,7 @@ def _system(name: str, subdiv: int):
 def run(request) -> Run:
     name, subdiv = request.param
     step, grid = _system(name, subdiv)
-    ours = analyze(TrueMap(step, padding=PADDING), grid, escape="ignore")
+    ours = analyze(TrueMap(step, padding=PADDING), grid, escape="ignore", **S.ANALYZE_AS_CMGDB)
 
     rect_map = S.corner_centre_rects(step, grid, PADDING, snap=True)
     seen_rects, seen_images = [], []
@@ -169,7 +169,7 @@ def test_attractors_are_cmgdb_minimal_nodes(run: Run):
 
 
 def test_conservative_escape_gives_the_same_morse_graph(run: Run):
-    cells = cell_graph(run.grid, run.ours.images, escape="conservative")
+    cells = cell_graph(run.grid, run.ours.images, escape="conservative", **S.CELL_GRAPH_AS_CMGDB)
     dec = morse_decomposition(cells, run.grid)
     a = nx.relabel_nodes(dec.graph, {n: _key(c) for n, c in dec.graph.nodes(data="cells")})
     b = _our_morse_graph(run)

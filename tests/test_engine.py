@@ -173,3 +173,23 @@ def test_short_tau_warns_with_the_displacement():
     with pytest.warns(UserWarning, match="cells"):
         res = analyze(lambda x: 0.99 * x, grid)
     assert res.metadata["median_displacement_cells"] < 2
+
+
+def test_too_wide_images_go_to_the_sink_and_stay_undecided():
+    grid = Grid([-2, -2], [2, 2], (32, 32))
+
+    class Blurry:
+        """Contracts to the origin, but the image of cells with x > 1 spans half of X."""
+
+        def cell_images(self, grid, *, show_progress=False):
+            c = grid.cell_centers()
+            lo, hi = 0.5 * c - 0.01, 0.5 * c + 0.01
+            wide = c[:, 0] > 1
+            lo[wide], hi[wide] = [-2, -2], [0, 0]
+            return BoxImages(lo[:, None], hi[:, None], np.zeros(grid.n_cells, bool), 0)
+
+    res = analyze(Blurry(), grid, max_image_cells=100)
+    centers = grid.cell_centers()
+    assert res.metadata["too_wide_cells"] == np.count_nonzero(centers[:, 0] > 1)
+    assert np.all(res.labels[centers[:, 0] > 1] == -1)
+    assert np.all(res.labels[np.abs(centers).max(axis=1) < 0.9] >= 0)

@@ -212,10 +212,12 @@ def test_lander_stopping_distance_matches_simulation():
         ("rl_roa/MountainCar-v0", "energy", [-0.5, 0.0]),
         ("rl_roa/Ackermann-v0", "corke", [5.0, 5.0, 0.0]),
         ("rl_roa/Pendulum-v0", "lqr", [0.5, 0.0]),
+        ("rl_roa/Acrobot-v0", "lqr", [np.pi - 0.05, 0.03, 0.0, 0.0]),
+        ("rl_roa/Acrobot-v0", "hybrid", [0.1, 0.0, 0.0, 0.0]),  # swing-up from hanging
     ],
 )
 def test_reference_controllers_reach_goal(env_id, name, x0):
-    phi = closed_loop_map(env_id, name, tau=40.0 if "Mountain" in env_id else 20.0)
+    phi = closed_loop_map(env_id, name, tau=40.0 if "Mountain" in env_id else 25.0)
     y = phi(np.array([x0]))
     assert phi.system.goal.contains(y)[0], y
 

@@ -83,7 +83,7 @@ def test_box_to_cells_is_exactly_the_cells_the_box_meets(grid, data):
         lo_u = np.round(lo_u * np.asarray(grid.shape)) / np.asarray(grid.shape)
     lo = grid.lower + lo_u * grid.period
     hi = lo + ext * grid.period
-    indptr, cells, escapes = grid.boxes_to_cells(lo[None], hi[None])
+    indptr, cells, escapes, _ = grid.boxes_to_cells(lo[None], hi[None])
     assert indptr.tolist() == [0, len(cells)]
     got = set(cells.tolist())
     assert len(got) == len(cells)  # no duplicates
@@ -99,7 +99,7 @@ def test_box_to_cells_handles_many_boxes_at_once():
     rng = np.random.default_rng(0)
     lo = rng.uniform(-0.2, 1.0, (50, 3))
     hi = lo + rng.uniform(0, 0.5, (50, 3))
-    indptr, cells, _ = grid.boxes_to_cells(lo, hi)
+    indptr, cells, _, _ = grid.boxes_to_cells(lo, hi)
     rows = np.repeat(np.arange(50), np.diff(indptr))
     for i in range(50):
         got = set(cells[rows == i].tolist())

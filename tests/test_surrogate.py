@@ -131,7 +131,7 @@ def test_matches_gpytorch_exact_mll_and_posterior(fitted):
     np.testing.assert_allclose(gp.log_marginal_likelihood(), ref, rtol=1e-8, atol=1e-8)
 
     # and the value inside the optimiser is the same likelihood (plus priors)
-    fitter = _Fitter(F, y, gp._feature_dims(gp.grid), m, gp.nu, 1e-6)
+    fitter = _Fitter(F, y, gp._groups(gp.grid, gp.tie_periodic), m, gp.nu, 1e-6)
     theta = np.concatenate(
         [gp._log_lengthscale.numpy().ravel(), gp._log_outputscale.numpy(), gp._log_noise.numpy()]
     )
@@ -155,17 +155,20 @@ def test_matches_gpytorch_exact_mll_and_posterior(fitted):
     np.testing.assert_allclose(ours_var, ref_var, rtol=1e-4, atol=1e-9)
 
 
-def test_gradient_matches_finite_differences(square):
-    X = sample_states(square, 60, seed=5)
-    F = GPSurrogate._features(square, X)
+@pytest.mark.parametrize("nu", [1.5, 2.5])
+@pytest.mark.parametrize("tie", [False, True])
+def test_gradient_matches_finite_differences(nu, tie):
+    grid = Grid([-np.pi, -1.0], [np.pi, 1.0], (4, 4), periodic=[True, False])
+    X = sample_states(grid, 60, seed=5)
+    F = GPSurrogate._features(grid, X)
     y = torch.as_tensor(np.random.default_rng(0).normal(size=(2, 60)))
-    for nu in (1.5, 2.5):
-        f = _Fitter(F, y, GPSurrogate._feature_dims(square), 2, nu, 1e-6)
-        theta = f.initial() + np.random.default_rng(1).normal(0, 0.3, size=8)
-        _, grad = f(theta)
-        eye = np.eye(8) * 1e-6
-        fd = np.array([(f(theta + e)[0] - f(theta - e)[0]) / 2e-6 for e in eye])
-        np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-5)
+    f = _Fitter(F, y, GPSurrogate._groups(grid, tie), 2, nu, 1e-6)
+    k = 2 * (2 if tie else 3) + 4
+    theta = f.initial() + np.random.default_rng(1).normal(0, 0.3, size=k)
+    _, grad = f(theta)
+    eye = np.eye(k) * 1e-6
+    fd = np.array([(f(theta + e)[0] - f(theta - e)[0]) / 2e-6 for e in eye])
+    np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-5)
 
 
 def test_save_load_identical(fitted, square, tmp_path):
@@ -228,6 +231,8 @@ def test_periodic_wrap_across_the_seam():
     pairs = rollout_pairs(rotate, sample_states(grid, 120, seed=0), grid)
     assert np.any(np.abs(pairs.Y[:, 0] - pairs.X[:, 0]) > np.pi)  # some images jumped the seam
     gp = GPSurrogate.fit(pairs.X, pairs.Y, grid)
+    assert gp.info["periodic_targets"] == "wrap"
+    assert gp.info["hyperparameters"]["features"] == ["cos x0", "sin x0", "x1"]
     P = np.array([[3.0, 0.5], [-3.1, -0.5], [np.pi - 1e-9, 0.0], [-np.pi, 0.0]])
     mean, std = gp.predict(P)
     lifted = P[:, 0] + 0.6 + 0.2 * P[:, 1]
@@ -239,6 +244,11 @@ def test_periodic_wrap_across_the_seam():
     # a point given in another turn of the angle predicts the same displacement
     m2, _ = gp.predict(P + [2 * np.pi, 0.0])
     np.testing.assert_allclose(m2 - (P + [2 * np.pi, 0.0]), mean - P, atol=1e-9)
+    tied = GPSurrogate.fit(pairs.X, pairs.Y, grid, tie_periodic=True)
+    assert np.shape(tied.info["hyperparameters"]["lengthscale"]) == (2, 3)
+    ls = np.asarray(tied.info["hyperparameters"]["lengthscale"])
+    np.testing.assert_array_equal(ls[:, 0], ls[:, 1])
+    np.testing.assert_allclose(tied.predict(P)[0], mean, atol=2e-3)
 
 
 def test_subsample_above_threshold(square):

@@ -30,3 +30,23 @@ def test_topmg_pendulum_lqr_matches_ground_truth(tmp_path):
     assert all(t is not None and t != node for t in tilted)
     assert phi.propagations == res.evaluations * 100
     assert np.isclose(res.coverage(node), (res.labels == node).mean())
+
+
+def test_topmg_mountain_car_energy_controller(tmp_path):
+    # The stock dynamics clip the speed to |x_dot| <= 0.07 = the bound of X, so the
+    # attractor (the car pressed against the wall at x = 0.6) sits on the boundary of X and a
+    # padded image box pokes out of X: with escape="conservative" that is an escape. The
+    # dynamics keep X invariant, so escape="ignore" is the right reading here.
+    car = "rl_roa/MountainCar-v0"
+    grid = default_grid(car, subdiv=12)
+    phi = closed_loop_map(car, "energy", tau=1.0)
+    res = analyze(phi, grid, padding=1.0, escape="ignore")
+    assert len(res.attractors) == 1
+    node = res.attractors[0]
+    lo = res.morse_graph.nodes[node]["lower"]
+    assert lo[0] >= 0.45  # the attractor lies in the goal
+    gt = ground_truth_roa(
+        car, "energy", grid, samples_per_cell=1, cache_dir=tmp_path, progress=False
+    )
+    scores = res.compare(node, gt.true_fraction)
+    assert scores["roa_ratio"] >= 0.99 and scores["false_positive"] <= 0.005, scores

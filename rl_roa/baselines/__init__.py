@@ -9,6 +9,8 @@ alike::
     from rl_roa.baselines import estimate_roa
     est = estimate_roa("llqr", phi, grid)      # "llqr" | "lsos" | "lnn"
     est.compare(truth.true_fraction)           # {"roa_ratio": ..., "false_positive": ...}
+    est.compare_samples(truth.inside)          # the same at the ground truth's samples
+    est.plot("llqr.png", true_fraction=truth.true_fraction)
 
 * :func:`llqr` — ``V = e^T P e`` from the Lyapunov equation of the linearisation.
 * :func:`lsos` — ``V = m(e)^T Q m(e)`` from a sum-of-squares program (cvxpy + SCS, the
@@ -66,6 +68,19 @@ def estimate_roa(method: str, system_or_map, grid, **kwargs) -> RoAEstimate:
     SolverFailure
         When no Lyapunov function could be certified (unstable linearisation, SDP
         infeasible or solved inaccurately).
+
+    Examples
+    --------
+    A contraction ``x -> x / 2`` on ``[-1, 1]^2``: ``P = 4/3 I`` solves the discrete Lyapunov
+    equation, and the largest sublevel set in the box is ``{V <= 4/3}``, the unit disc.
+
+    >>> from rl_roa import Grid
+    >>> grid = Grid([-1, -1], [1, 1], (16, 16))
+    >>> est = estimate_roa("llqr", lambda x: 0.5 * x, grid, goal=[0, 0])
+    >>> round(est.level, 6), est.description["limited_by"], est.description["jacobian"]
+    (1.333333, 'box', 'map')
+    >>> est.propagations == est.checked + 4  # decrease checks + the Jacobian's 2 M states
+    True
     """
     if not isinstance(method, str):
         raise TypeError(f"method must be a string, got {method!r}")

@@ -28,7 +28,6 @@ __all__ = [
     "ClosedLoop",
     "as_closed_loop",
     "difference_box",
-    "sample_points",
     "verify_level",
     "box_level",
     "cells_inside",
@@ -177,31 +176,6 @@ def difference_box(grid: Grid, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray
     lo = np.where(grid.periodic, -half, lo)
     hi = np.where(grid.periodic, half, hi)
     return lo, hi
-
-
-def sample_points(grid: Grid, samples_per_cell: int, cells=None) -> np.ndarray:
-    """Centres of the ``s**M`` sub-cells of each cell, cell-major, shape (n * s**M, M).
-
-    Parameters
-    ----------
-    grid : Grid
-    samples_per_cell : int
-        ``s**M`` for an integer ``s >= 1`` (1: the cell centres).
-    cells : array_like of int, optional
-        Flat cell indices (default all, in order).
-    """
-    m = grid.ndim
-    s = int(round(samples_per_cell ** (1.0 / m)))
-    if s < 1 or s**m != samples_per_cell:
-        raise ValueError(
-            f"samples_per_cell must be s**{m} for an integer s >= 1, got {samples_per_cell}"
-        )
-    if cells is None:
-        cells = np.arange(grid.n_cells)
-    lo, _ = grid.cell_box(cells)
-    sub = np.stack(np.meshgrid(*[np.arange(s)] * m, indexing="ij"), axis=-1).reshape(-1, m)
-    offsets = (sub + 0.5) / s * grid.width
-    return (lo[:, None, :] + offsets[None, :, :]).reshape(-1, m)
 
 
 def _values(V: Callable, e: np.ndarray, chunk: int = 2**16) -> np.ndarray:
@@ -363,7 +337,7 @@ def cells_inside(
     goal : ndarray, shape (M,)
     level : float
     points : ndarray, shape (n_cells * samples_per_cell, M), optional
-        Cell-major samples (see :func:`sample_points`).
+        Cell-major samples (see :meth:`rl_roa.Grid.sub_cell_points`).
     samples_per_cell : int
 
     Returns

@@ -22,7 +22,6 @@ from rl_roa.baselines._common import (
     cells_inside,
     check_grid,
     difference_box,
-    sample_points,
     verify_level,
 )
 from rl_roa.baselines.estimate import RoAEstimate, SolverFailure
@@ -189,7 +188,7 @@ def llqr(
 
     lo, hi = difference_box(grid, cl.goal)
     c_box = quadratic_box_level(p, lo, hi)
-    points = sample_points(grid, spc)
+    points = grid.sub_cell_points(spc)
     level, info = verify_level(V, cl, grid, points, c_box, margin=margin, decrease=decrease)
     inside, samples_in = cells_inside(V, grid, cl.goal, level, points, spc)
     goal_vec = cl.goal.copy()

@@ -6,7 +6,8 @@ positive-definite network of the paper: bias-free layers ``h -> tanh(W h)`` whos
 injective with ``phi(0) = 0`` and ``V`` is positive definite by construction.
 
 Training follows the paper's growing level set, on the cell centres of the grid and the
-true time-τ map (images computed once, so training spends no further propagations):
+true time-τ map (images computed once, so training spends no further propagations), after
+an optional pretraining of ``V`` towards the L-LQR quadratic (``init="lqr"``, the default):
 
 1. the current level ``c`` is the largest verified one on the training states (``V``
    decreases along the map at every training state of ``{V <= c}``, and the set fits in X);
@@ -34,7 +35,6 @@ from rl_roa.baselines._common import (
     cells_inside,
     check_grid,
     difference_box,
-    sample_points,
     verify_level,
 )
 from rl_roa.baselines.estimate import RoAEstimate
@@ -143,11 +143,11 @@ def lnn(
     hidden: Sequence[int] = (32, 32),
     n_iterations: int = 12,
     steps_per_iteration: int = 60,
-    lr: float = 2e-3,
+    lr: float = 1e-3,
     growth: float = 2.0,
     rollout: int = 5,
     decrease_margin: float = 0.05,
-    decrease_weight: float = 1.0,
+    decrease_weight: float = 10.0,
     initial_fraction: float = 0.01,
     samples_per_cell: int | None = None,
     margin: float = 0.0,
@@ -303,7 +303,7 @@ def lnn(
         net.load_state_dict(best_state)
 
         spc = 2**m if samples_per_cell is None else int(samples_per_cell)
-        points = sample_points(grid, spc)
+        points = grid.sub_cell_points(spc)
         c_box = box_level(V, grid, cl.goal)
         level, vinfo = verify_level(V, cl, grid, points, c_box, margin=margin)
         inside, samples_in = cells_inside(V, grid, cl.goal, level, points, spc)

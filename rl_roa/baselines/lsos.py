@@ -39,7 +39,6 @@ from rl_roa.baselines._common import (
     cells_inside,
     check_grid,
     difference_box,
-    sample_points,
     verify_level,
 )
 from rl_roa.baselines.estimate import RoAEstimate, SolverFailure
@@ -465,7 +464,7 @@ def lsos(
         mz = monomials(e / w_scale, basis)
         return np.sum((mz @ qv) * mz, axis=1)
 
-    points = sample_points(grid, 2**m if samples_per_cell is None else int(samples_per_cell))
+    points = grid.sub_cell_points(2**m if samples_per_cell is None else int(samples_per_cell))
     spc = len(points) // grid.n_cells
     c_box = box_level(V, grid, cl.goal)
     level, vinfo = verify_level(V, cl, grid, points, c_box, margin=margin, decrease=decrease)
