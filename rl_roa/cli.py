@@ -96,6 +96,9 @@ def _analyze(args: argparse.Namespace) -> int:
         truth = ground_truth_roa(args.env, controller, grid, progress=True)
     t_truth = time.perf_counter() - t0
 
+    if args.method in ("llqr", "lsos", "lnn"):
+        return _baseline(args, phi, grid, truth, out)
+
     t0 = time.perf_counter()
     history: list[dict] = []
     sigma = None
@@ -156,12 +159,41 @@ def _analyze(args: argparse.Namespace) -> int:
     (out / "result.json").write_text(
         json.dumps({"summary": summary, "history": history}, default=str, indent=1)
     )
+    _print_summary(summary, out)
+    return 0
+
+
+def _print_summary(summary: dict, out: Path) -> None:
     width = max(len(k) for k in summary)
     for k, v in summary.items():
         if isinstance(v, float):
             v = f"{v:.4f}"
         print(f"{k:<{width}}  {v}")
     print(f"wrote {out}/result.json and figures")
+
+
+def _baseline(args: argparse.Namespace, phi, grid, truth, out: Path) -> int:
+    """``--method llqr|lsos|lnn``: a Lyapunov baseline, scored like GPMG and TopMG."""
+    from rl_roa.baselines import estimate_roa
+
+    estimate = estimate_roa(args.method, phi, grid)
+    summary = {
+        "env": args.env,
+        "controller": args.controller,
+        "method": args.method,
+        "grid": list(grid.shape),
+        "cells": grid.n_cells,
+        "level": estimate.level,
+        "coverage": float(estimate.inside.mean()),
+        "propagations": int(estimate.propagations),
+        "seconds": round(estimate.seconds, 3),
+    }
+    if truth is not None:
+        summary.update(estimate.compare(truth.true_fraction))
+    estimate.plot(out / "roa.png", true_fraction=None if truth is None else truth.true_fraction)
+    estimate.to_json(out / "analysis.json")
+    (out / "result.json").write_text(json.dumps({"summary": summary}, default=str, indent=1))
+    _print_summary(summary, out)
     return 0
 
 
@@ -200,7 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
         default="lqr",
         help="built-in name, module:callable, or a saved SB3 policy (.zip)",
     )
-    a.add_argument("--method", choices=("gpmg", "topmg"), default="gpmg")
+    a.add_argument("--method", choices=("gpmg", "topmg", "llqr", "lsos", "lnn"), default="gpmg")
     a.add_argument("--confidence", type=float, default=0.95)
     a.add_argument("--samples", type=int, default=300)
     a.add_argument("--rounds", type=int, default=0)
