@@ -4,8 +4,9 @@ Run: ``.venv/bin/python benchmarks/bench_envs.py [--quick] [--out benchmarks/res
 
 1. Propagations per second of ``step_batch`` per system (2**16 random states, one process).
 2. Ground-truth time at 2**16 sample points per system (reference controller).
-3. TopMG (``rl_roa.analyze`` on the true closed-loop map, corners + centre, padding 1 cell)
-   against simulated ground truth, beside the paper's TopMG column (Table II / III).
+3. TopMG (``rl_roa.analyze`` on the true closed-loop map, corners + centre, padding 1 cell,
+   no cap on image boxes) against simulated ground truth, beside the paper's TopMG column
+   (Table II / III).
 
 The RoA estimate of the goal is the union of the RoAs of the attractors whose Morse set meets
 the goal region (the lander's goal is a line of fixed points, not one attractor). For the
@@ -75,7 +76,9 @@ def topmg_row(
     t0 = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        res = analyze(phi, grid, padding=padding, escape=escape, keep=False)
+        # TopMG proper: no cap on the image boxes (the engine's default cap sends cells whose
+        # image box covers more than 1024 cells to the sink, a guard meant for GP maps).
+        res = analyze(phi, grid, padding=padding, escape=escape, keep=False, max_image_cells=None)
     notes = sorted({type(w.message).__name__ for w in caught})
     t_mg = time.perf_counter() - t0
     in_goal = goal_cells(grid, env.goal)
@@ -90,6 +93,16 @@ def topmg_row(
         env_id, ctrl, grid, samples_per_cell=gt_spc, cache_dir=cache, progress=False, cells=cells
     )
     t_gt = time.perf_counter() - t0
+    loose = ground_truth_roa(
+        env_id,
+        ctrl,
+        grid,
+        samples_per_cell=gt_spc,
+        cache_dir=cache,
+        progress=False,
+        cells=cells,
+        exits_fail=False,
+    )
     sc = gt.scores(est)
     attr_sizes = [int(res.morse_graph.nodes[n]["size"]) for n in goal_attr]
     return {
@@ -103,6 +116,7 @@ def topmg_row(
         "goal_attr": f"{len(goal_attr)} ({sum(attr_sizes)} cells)",
         "coverage": float(est.mean()),
         "true_vol": gt.volume_fraction,
+        "loose_vol": loose.volume_fraction,
         "ratio": sc["roa_ratio"],
         "fp": sc["false_positive"],
         "props": phi.propagations,
@@ -200,11 +214,12 @@ def main(argv=None) -> int:
         ("rl_roa/Acrobot-v0", "hybrid", 12, 1.0, 1, 4096, 1.0, "conservative"),
     ]
     emit(
-        "| system | ctrl | cells | τ | escape | Morse sets | attractors | goal attractors | est. "
-        "RoA (of X) | true RoA (of X) | RoA ratio | FP (of X) | propagations | TopMG s | ground "
-        "truth (cells x samples) | GT s | paper TopMG ratio | paper TopMG props |"
+        "| system | ctrl | cells | τ | escape | Morse sets | attractors | goal attractors "
+        "| est. RoA (of X) | true RoA (of X) | true RoA, exits allowed | RoA ratio | FP (of X) "
+        "| propagations | TopMG s | ground truth (cells x samples) | GT s | paper TopMG ratio "
+        "| paper TopMG props |"
     )
-    emit("|" + "---|" * 18)
+    emit("|" + "---|" * 19)
     for spec in rows_spec:
         try:
             r = topmg_row(*spec[:6], cache=args.cache, padding=spec[6], escape=spec[7])
@@ -217,7 +232,8 @@ def main(argv=None) -> int:
         emit(
             f"| {r['system']} | {r['ctrl']} | {r['cells']} | {r['tau']:g} | {r['escape']} | "
             f"{r['morse']} | {r['attractors']} | {r['goal_attr']} | {r['coverage']:.3f} | "
-            f"{r['true_vol']:.3f} | {r['ratio']:.3f} | {r['fp']:.4f} | {human(r['props'])} | "
+            f"{r['true_vol']:.3f} | {r['loose_vol']:.3f} | {r['ratio']:.3f} | {r['fp']:.4f} | "
+            f"{human(r['props'])} | "
             f"{r['t_mg']:.1f} | {r['gt']} | {r['t_gt']:.1f} | {r['paper']} | {r['paper_props']} |"
         )
     emit()

@@ -198,7 +198,8 @@ def table(fit_rows, pred_rows, n_pairs, threads, wall):
         f"Run time {wall:.0f} s. `*` = gpytorch timed on a few steps / 2 chunks and "
         "extrapolated linearly.",
         "",
-        "Test map: 2-D forced damped pendulum, angle periodic, 1 s; held-out RMSE on 2,000 "
+        "Test map: 2-D damped pendulum under saturated PD control, angle periodic and lifted, "
+        "1 s; held-out RMSE on 2,000 "
         "uniform states; *cover* = share of held-out true values within mean ± 1.96 σ.",
         "",
         "## Fit time vs pairs",
@@ -229,6 +230,16 @@ def table(fit_rows, pred_rows, n_pairs, threads, wall):
             f"| {r['points']:,} | {r['ours']:.2f} | {r['ours_mean']:.2f} | {r['gpy']:.1f}{star} | "
             f"{r['gpy'] / r['ours']:.1f}× |"
         )
+    lines += [
+        "",
+        "Notes: both columns of a row come from the same run, so the ratios are comparable even",
+        "when the shared machine is loaded (absolute times then grow 2-4x). One torch thread:",
+        "on a loaded 2-core machine two threads were 2-4x *slower* (OpenMP barrier stalls).",
+        "Above 1,000 pairs ML-II runs on a random subset of 1,000 (`max_fit_pairs`) and the",
+        "posterior conditions on all pairs; `max_fit_pairs=500` cuts the 1,000-pair fit about",
+        "3x for a few per cent of RMSE. The mean alone costs O(N) per point against O(N^2)",
+        "with sigma: predict grid vertices with `return_std=False`.",
+    ]
     return "\n".join(lines) + "\n"
 
 

@@ -67,7 +67,7 @@ def run_demo(
                 f"final certified coverage of the goal attractor: {final[-1]['coverage']:.3f} "
                 f"({len(cb.history)} evaluations, {cb.failures} failures)"
             )
-        print(f"SAC policy: {result.model_path}")
+        print(f"SAC: {steps} steps in {result.seconds:.0f} s; policy: {result.model_path}")
         if result.report_path is not None:
             print(f"RoA report: {result.report_path}")
         print(f"TensorBoard: tensorboard --logdir {result.run_dir / 'tb'}")

@@ -2,7 +2,8 @@
 
 A sample state is in the true RoA of the goal iff its closed-loop trajectory reaches the goal
 region and then stays in it for ``hold`` seconds in a row, within ``horizon`` seconds.
-Trajectories that leave X (along a non-periodic dimension) or become non-finite fail. Samples
+Trajectories that become non-finite fail, and by default (``exits_fail=True``, the engine's
+reading) so do those that leave X along a non-periodic dimension. Samples
 are the centres of the ``s**M`` sub-cells of every grid cell (``samples_per_cell = s**M``,
 default ``2**M``), in cell-major order, so ``inside.reshape(n_cells, samples_per_cell)``
 groups them by cell and ``true_fraction`` is the per-cell mean — the form
@@ -152,7 +153,7 @@ def _in_box(system, x: np.ndarray) -> np.ndarray:
     return np.all(ok & np.isfinite(x), axis=1)
 
 
-def _simulate(system, controller, x, n_periods, substeps, hold_periods):
+def _simulate(system, controller, x, n_periods, substeps, hold_periods, exits_fail=True):
     """Return per-sample success flags for one chunk of start states."""
     n = len(x)
     success = np.zeros(n, dtype=bool)
@@ -172,7 +173,7 @@ def _simulate(system, controller, x, n_periods, substeps, hold_periods):
         in_goal = system.goal.contains(cur)
         streak = np.where(in_goal, streak + 1, 0)
         done = streak > hold_periods
-        alive = _in_box(system, cur)
+        alive = _in_box(system, cur) if exits_fail else np.all(np.isfinite(cur), axis=1)
         success[idx[done]] = True
         keep = alive & ~done
         if not np.all(keep):
@@ -194,6 +195,7 @@ def ground_truth_roa(
     chunk_size: int = 2**16,
     progress: bool = True,
     cells=None,
+    exits_fail: bool = True,
 ) -> GroundTruth:
     """Ground-truth RoA of the goal region by simulating the closed loop from sub-cell samples.
 
@@ -221,6 +223,10 @@ def ground_truth_roa(
     cells : array_like of int, optional
         Simulate only these cells (e.g. a random subset of a large 4-D grid); see
         :attr:`GroundTruth.cells` and :meth:`GroundTruth.scores`.
+    exits_fail : bool, default True
+        A trajectory that leaves X (along a non-periodic dimension) fails — the reading that
+        matches the engine, which sends such images to its sink. False follows trajectories
+        outside X (only non-finite states fail): the physical basin.
 
     Returns
     -------
@@ -264,6 +270,7 @@ def ground_truth_roa(
         "sim_dt": sysobj.sim_dt,
         "goal": [sysobj.goal.center.tolist(), sysobj.goal.halfwidth.tolist()],
         "cells": None if cells is None else hashlib.sha256(cells.tobytes()).hexdigest(),
+        "exits_fail": bool(exits_fail),
     }
     key = hashlib.sha256(json.dumps(params, sort_keys=True, default=str).encode()).hexdigest()
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
@@ -303,7 +310,7 @@ def ground_truth_roa(
     for c0 in starts:
         chunk = todo[c0 : c0 + cells_per_chunk]
         x = sample_points(grid, spc, chunk)
-        ok, steps = _simulate(sysobj, controller, x, n_periods, substeps, hold_periods)
+        ok, steps = _simulate(sysobj, controller, x, n_periods, substeps, hold_periods, exits_fail)
         inside[c0 * spc : c0 * spc + len(x)] = ok
         total_steps += steps
     seconds = time.perf_counter() - t0

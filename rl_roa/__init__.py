@@ -8,9 +8,7 @@ from rl_roa.analysis import AnalysisResult, ShortTauWarning, analyze
 from rl_roa.data import Pairs, rollout_pairs, sample_states, segment_trajectories
 from rl_roa.grid import Grid, GridTooLargeError
 from rl_roa.maps import BoxImages, GPMap, TrueMap, confidence_z
-from rl_roa.refine import GPMGResult, gpmg
 from rl_roa.roa import false_positive, roa_ratio
-from rl_roa.surrogate import GPSurrogate
 
 __all__ = [
     "AnalysisResult",
@@ -33,3 +31,14 @@ __all__ = [
     "segment_trajectories",
 ]
 __version__ = "0.1.0"
+
+# The GP parts import torch and gpytorch (a second or two): load them on first use.
+_LAZY = {"GPSurrogate": "rl_roa.surrogate", "GPMGResult": "rl_roa.refine", "gpmg": "rl_roa.refine"}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'rl_roa' has no attribute {name!r}")

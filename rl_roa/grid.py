@@ -15,6 +15,10 @@ import numpy as np
 
 __all__ = ["Grid", "GridTooLargeError", "DEFAULT_MEMORY_LIMIT"]
 
+#: Box faces closer than this to a grid line (in cell widths) touch it: see
+#: :meth:`Grid.box_index_ranges`.
+TOUCH_TOL = 1e-9
+
 #: Bytes a grid may need before :meth:`Grid.check_memory` refuses it. ``RL_ROA_MEMORY_LIMIT``
 #: (bytes) overrides it.
 DEFAULT_MEMORY_LIMIT = int(os.environ.get("RL_ROA_MEMORY_LIMIT", 8 * 2**30))
@@ -258,10 +262,14 @@ class Grid:
     def box_index_ranges(self, lo, hi) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per box and dimension, the first covered cell index, the count, and escape flags.
 
-        A closed box covers every cell it meets, touching included (CMGDB's rule). Along a
-        periodic dimension the index range is lifted (not yet wrapped) and capped at one full
-        turn. Along the others the box is clipped to X; ``escapes`` marks boxes that reach
-        outside X (or are not finite).
+        A closed box covers every cell it meets, touching included (CMGDB's rule). A box
+        face within ``TOUCH_TOL`` cell widths of a grid line counts as touching it: a face
+        that lies on a grid line up to rounding (an equilibrium on a grid vertex with an
+        integer padding) then covers the cells on both sides, as in CMGDB, instead of
+        depending on the last bit of ``lower + i * width``. Along a periodic dimension the
+        index range is lifted (not yet wrapped) and capped at one full turn. Along the others
+        the box is clipped to X; ``escapes`` marks boxes that reach outside X (or are not
+        finite).
 
         Returns
         -------
@@ -276,11 +284,10 @@ class Grid:
         lo = np.where(finite[:, None], lo, self.lower)
         hi = np.where(finite[:, None], hi, self.lower)
         n = np.asarray(self.shape, dtype=np.int64)
-        t_lo = (lo - self.lower) / self.width
-        t_hi = (hi - self.lower) / self.width
+        t_lo = (lo - self.lower) / self.width - TOUCH_TOL
+        t_hi = (hi - self.lower) / self.width + TOUCH_TOL
+        # Cell j = [j, j + 1] (in cell units) meets [t_lo, t_hi] iff j + 1 >= t_lo and j <= t_hi.
         first = (np.ceil(t_lo) - 1).astype(np.int64)
-        # A box that starts strictly inside a cell starts in that cell.
-        first = np.where(np.ceil(t_lo) == t_lo, first, np.floor(t_lo).astype(np.int64))
         last = np.floor(t_hi).astype(np.int64)
         per = self.periodic
         out = (~per) & ((lo < self.lower) | (hi > self.upper))
@@ -288,7 +295,7 @@ class Grid:
         first_c = np.where(per, first, np.clip(first, 0, n - 1))
         last_c = np.where(per, last, np.clip(last, 0, n - 1))
         count = last_c - first_c + 1
-        empty = (~per) & ((hi < self.lower) | (lo > self.upper))
+        empty = (~per) & ((t_hi < 0) | (t_lo > n))
         count = np.where(empty | (count < 0), 0, count)
         count = np.where(per, np.minimum(count, n), count)
         first_c = np.where(per & (count == n), 0, first_c)

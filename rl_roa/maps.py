@@ -120,11 +120,11 @@ class TrueMap:
     padding : float, default 0.0
         Grow each image box by this many cell widths on every side (covers the error of a
         corner-and-centre bound for maps that are not monotone over a cell).
-    chunk_size : int, default 65536
+    chunk_size : int, default 16384
         States per call of ``step``.
     """
 
-    def __init__(self, step, padding: float = 0.0, chunk_size: int = 65536) -> None:
+    def __init__(self, step, padding: float = 0.0, chunk_size: int = 16384) -> None:
         if not callable(step):
             raise TypeError(f"step must be callable, got {type(step).__name__}")
         if padding < 0:

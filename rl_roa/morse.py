@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import networkx as nx
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
+from scipy.sparse.csgraph import breadth_first_order, connected_components
 
 from rl_roa.grid import Grid
 from rl_roa.maps import BoxImages
@@ -190,6 +190,44 @@ def _unique_unsorted(values: np.ndarray, last: np.ndarray) -> np.ndarray:
     return values[last[values] == np.arange(len(values))]
 
 
+#: Up to this many Morse sets (+ the sink), reachability is found by one breadth-first
+#: search per set (C code, cost ~ the part of the graph that reaches the set); beyond it,
+#: by the Kahn pass over the condensation (one pass, but numpy per level).
+MAX_SEARCHES = 64
+
+
+def _reach_by_search(
+    adjacency: sp.csr_matrix,
+    escaping: np.ndarray,
+    comp: np.ndarray,
+    n_comp: int,
+    morse_comp: np.ndarray,
+) -> np.ndarray:
+    """Reach bitsets (bit i: Morse set ``morse_comp[i]``, bit G: the sink) by graph search.
+
+    One breadth-first search per Morse set on the transposed cell graph, started from any
+    one of its cells: a Morse set is strongly connected, so the cells that reach that cell
+    are exactly the cells that reach the set. The sink is a virtual last node whose
+    predecessors are the escaping cells. Same result as :func:`_reverse_topological_reach`.
+    """
+    n = adjacency.shape[0]
+    g = len(morse_comp)
+    pred = adjacency.T.tocsr()
+    esc = np.flatnonzero(escaping).astype(pred.indices.dtype)
+    indptr = np.r_[pred.indptr, pred.indptr[-1] + len(esc)]
+    indices = np.r_[pred.indices, esc]
+    # float64 data, as csgraph wants it: otherwise it copies the matrix on every search.
+    pred = sp.csr_matrix((np.ones(len(indices)), indices, indptr), shape=(n + 1, n + 1))
+    one_cell = np.empty(n_comp, dtype=np.int64)
+    one_cell[comp] = np.arange(n)
+    reach = np.zeros((n_comp, (g + 1 + 63) // 64), dtype=np.uint64)
+    for bit, start in enumerate([*one_cell[morse_comp].tolist(), n]):
+        cells = breadth_first_order(pred, start, directed=True, return_predecessors=False)
+        cells = cells[cells < n]
+        reach[comp[cells], bit // 64] |= np.uint64(1) << np.uint64(bit % 64)
+    return reach
+
+
 def _reverse_topological_reach(
     adjacency: sp.csr_matrix, comp: np.ndarray, n_comp: int, seeds: np.ndarray
 ) -> np.ndarray:
@@ -249,7 +287,10 @@ def morse_decomposition(graph: CellGraph, grid: Grid) -> MorseDecomposition:
     np.bitwise_or.at(seeds, (morse_comp, bits // 64), np.uint64(1) << (bits % 64).astype(np.uint64))
     sink_word, sink_mask = g // 64, np.uint64(1) << np.uint64(g % 64)
     seeds[np.unique(comp[graph.escaping]), sink_word] |= sink_mask
-    reach = _reverse_topological_reach(adj, comp, n_comp, seeds)
+    if g + 1 <= MAX_SEARCHES:
+        reach = _reach_by_search(adj, graph.escaping, comp, n_comp, morse_comp)
+    else:
+        reach = _reverse_topological_reach(adj, comp, n_comp, seeds)
 
     # Number Morse sets topologically: a set reaches strictly more sets than any it reaches.
     n_reached = np.unpackbits(reach[morse_comp].view(np.uint8), axis=1).sum(axis=1)

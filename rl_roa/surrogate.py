@@ -16,15 +16,23 @@ GP per output dimension, batched over the outputs (``batch_shape = [M]``):
 - **Kernel**: zero mean, ``outputscale * Matern_nu`` with ARD lengthscales (``nu`` 1.5 or
   2.5, DESIGN requires ``nu > 1``), plus Gaussian noise, all in float64.
 - **ML-II**: the exact marginal likelihood is written directly with a batched
-  ``torch.linalg.cholesky_ex`` and minimised with L-BFGS (strong Wolfe line search), with
-  log-normal hyperparameter priors and box constraints. The value equals gpytorch's
-  ``ExactMarginalLogLikelihood`` for a batch ``ScaleKernel(MaternKernel)`` model with a
-  ``GaussianLikelihood`` (checked in ``tests/test_surrogate.py``); writing it out avoids
-  gpytorch's per-step overhead (DESIGN §5: 8.7 s for 100 Adam steps at N = 1,000).
-- **Numerics**: a failed Cholesky is retried with escalating diagonal jitter; each escalation
-  is counted in :attr:`GPSurrogate.warnings` and reported once as a :class:`GPFitWarning`.
+  ``torch.linalg.cholesky_ex``, its gradient in closed form
+  (``1/2 tr((K^-1 - alpha alpha^T) dK/dtheta)``), and minimised with scipy's L-BFGS-B in
+  log-parameters with box constraints and weak log-normal priors (stopping rule: relative
+  change of the loss, ``rtol``). The value equals gpytorch's ``ExactMarginalLogLikelihood``
+  for a batch ``ScaleKernel(MaternKernel(ard_num_dims=D))`` model with a batch
+  ``GaussianLikelihood`` and the same hyperparameters, and so do the posterior mean and
+  variance (checked in ``tests/test_surrogate.py``); writing it out avoids gpytorch's
+  per-step overhead (DESIGN §5: 8.7 s for 100 Adam steps at N = 1,000). Above
+  ``max_fit_pairs`` (1,000) pairs, ML-II runs on a random subset; the posterior always
+  conditions on all pairs.
+- **Numerics**: exact duplicate inputs are merged; a failed Cholesky is retried with
+  escalating diagonal jitter (from 1e-10, x10, up to 0.1 in standardised units); the
+  escalations are counted in ``info["jitter_events"]``, noted in :attr:`GPSurrogate.warnings`
+  and reported once as a :class:`GPFitWarning`.
 - **Prediction** uses the cached factor ``L`` and ``alpha = K^-1 y``:
-  ``mean = K_*^T alpha``, ``var = k_** - ||L^-1 K_*||^2``, in chunks under ``torch.no_grad()``.
+  ``mean = K_*^T alpha``, ``var = k_** - ||L^-1 K_*||^2`` (a batched triangular solve), in
+  small chunks under ``torch.no_grad()``; ``return_std=False`` skips the O(N^2) part.
 - **Large data**: above ``inducing_threshold`` pairs the fit uses a random subsample of the
   pairs (``info["model"] == "subsample"``); an inducing-point (SVGP) model is not used.
 """
@@ -57,7 +65,7 @@ _OUTPUTSCALE_PRIOR = (1.0, 2.0)
 _NOISE_PRIOR = (1e-4, 3.0)
 #: Starting points of the optimiser: (lengthscale in the unit box, noise variance).
 _RESTARTS = ((0.3, 1e-3), (0.1, 1e-5), (1.0, 1e-2))
-#: Jitter escalation, relative to the mean kernel diagonal.
+#: Jitter escalation (added to the noise variance, standardised units; x10 per failure).
 _JITTER_START = 1e-10
 _JITTER_MAX = 1e-1
 #: Elements of one (M, N, chunk) block in :meth:`GPSurrogate.predict` (4 MiB: small
@@ -239,14 +247,12 @@ class GPSurrogate:
             y = self._targets()
             K = _matern_cross(self._train_scaled, self._train_scaled, self.nu)
             K.mul_(self._outputscale[:, None, None])
-            n = K.shape[-1]
-            eye = torch.eye(n, dtype=_DTYPE)
-            K += (self._noise + self.jitter)[:, None, None] * eye
+            K.diagonal(dim1=-2, dim2=-1).add_((self._noise + self.jitter)[:, None])
             L, info = torch.linalg.cholesky_ex(K)
             if int(info.max()) > 0:
                 raise _CholeskyFailure(f"posterior Cholesky failed with jitter {self.jitter:g}")
             self._alpha = torch.cholesky_solve(y[..., None], L)[..., 0]  # (M, N)
-            self._L_inv = torch.linalg.solve_triangular(L, eye.expand_as(L), upper=False)
+            self._L = L
             self._log_det = 2.0 * torch.log(L.diagonal(dim1=-2, dim2=-1)).sum(-1)
 
     # ------------------------------------------------------------------ fitting
@@ -584,7 +590,7 @@ class GPSurrogate:
                 ks.mul_(s2[:, None, None])
                 disp[:, i : i + chunk_size] = (self._alpha[:, None, :] @ ks)[:, 0, :]
                 if var is not None:
-                    v = self._L_inv @ ks
+                    v = torch.linalg.solve_triangular(self._L, ks, upper=False)
                     var[:, i : i + chunk_size] = (s2[:, None] - (v * v).sum(-2)).clamp_min(0.0)
         mean = pts + disp.numpy().T * self._y_std + self._y_mean
         if var is None:

@@ -2,9 +2,11 @@
 
 Nothing here belongs to the engine. :func:`pendulum_lqr_map` is the official closed loop
 ``rl_roa.envs.closed_loop_map("rl_roa/Pendulum-v0", "lqr", tau)`` when ``rl_roa.envs`` imports,
-and otherwise the same system written out from DESIGN §3 (:func:`local_pendulum_lqr_map`;
-the two agree to ~1e-15 away from separatrices), so that the engine cross-check does not
-depend on the envs package.
+and otherwise the same system written out from DESIGN §3 (:func:`local_pendulum_lqr_map`),
+so that the engine cross-check does not depend on the envs package. The two are not the
+same map: the env holds the control for its 0.05 s period, the local copy re-evaluates it
+at every RK4 stage (same gain, same attractors; images differ where the torque is not
+saturated).
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ or the Morse graph, not in the map. cmgdb drops the part of an image that leaves
 compare with ``escape="ignore"``; the sink only adds edges out of cells, so
 ``escape="conservative"`` must give the same Morse graph too (checked below).
 
-Known difference, tolerated (``test_cell_graphs_agree_up_to_ties``): cmgdb counts a box
+Known difference, tolerated (``check_cell_graphs_agree_up_to_ties``): cmgdb counts a box
 face within ~1e-15·(upper − lower) of a grid line as touching it (and places its grid lines
 at ``lower·(1 − i/n) + upper·i/n``), while ``rl_roa.Grid.box_index_ranges`` compares
 exactly. A face that lies on a grid line up to rounding then touches the cell beyond it in
@@ -68,20 +68,23 @@ def _system(name: str, subdiv: int):
     return step, S.pendulum_grid(subdiv)
 
 
-@pytest.fixture(scope="module", params=CASES, ids=[f"{n}-2^{k}" for n, k in CASES])
-def run(request) -> Run:
-    name, subdiv = request.param
+def _run(name: str, subdiv: int) -> Run:
     step, grid = _system(name, subdiv)
     ours = analyze(TrueMap(step, padding=PADDING), grid, escape="ignore", **S.ANALYZE_AS_CMGDB)
 
     rect_map = S.corner_centre_rects(step, grid, PADDING, snap=True)
-    seen_rects, seen_images = [], []
+    seen_rects, seen_images, memo = [], [], {}
 
     def recording(rects):
-        out = rect_map(rects)
-        seen_rects.append(np.array(rects, dtype=np.float64))
-        seen_images.append(out)
-        return out
+        # cache_map_graph=True makes cmgdb ask for the same rectangles twice: answer the
+        # second time from memory (same boxes, half the test time).
+        rects = np.ascontiguousarray(rects, dtype=np.float64)
+        key = rects.tobytes()
+        if key not in memo:
+            memo[key] = rect_map(rects)
+            seen_rects.append(rects.copy())
+            seen_images.append(memo[key])
+        return memo[key]
 
     model = S.cmgdb_model(grid, subdiv, recording)
     morse_graph, map_graph = CMGDB.ComputeMorseGraph(model, cache_map_graph=True)
@@ -123,7 +126,7 @@ def _cmgdb_morse_graph(run: Run) -> nx.DiGraph:
     return g
 
 
-def test_same_uniform_grid(run: Run):
+def check_same_uniform_grid(run: Run):
     # cmgdb's Model(k, k, k, ...) is uniform and bisects like Grid.from_subdiv.
     m = run.grid.ndim
     widths = run.rects[:, m:] - run.rects[:, :m]
@@ -133,7 +136,7 @@ def test_same_uniform_grid(run: Run):
     assert np.array_equal(np.unique(cells), np.arange(run.grid.n_cells))
 
 
-def test_same_box_map(run: Run):
+def check_same_box_map(run: Run):
     # Our rect function for cmgdb reproduces TrueMap's boxes bit for bit.
     m = run.grid.ndim
     cells = run.grid.point_to_cell(0.5 * (run.rects[:, :m] + run.rects[:, m:]))
@@ -141,7 +144,7 @@ def test_same_box_map(run: Run):
     assert np.array_equal(run.images[:, m:], run.ours.images.hi[cells, 0])
 
 
-def test_same_morse_sets(run: Run):
+def check_same_morse_sets(run: Run):
     theirs = S.cmgdb_morse_sets(run.grid, run.morse_graph)
     ours = [c for _, c in run.ours.morse_graph.nodes(data="cells")]
     assert len(ours) == len(theirs) == run.morse_graph.num_vertices()
@@ -151,14 +154,14 @@ def test_same_morse_sets(run: Run):
         assert len(ours) == 3
 
 
-def test_same_morse_graph_edges(run: Run):
+def check_same_morse_graph_edges(run: Run):
     ours = nx.transitive_reduction(_our_morse_graph(run))
     theirs = nx.transitive_reduction(_cmgdb_morse_graph(run))
     assert set(ours.nodes) == set(theirs.nodes)
     assert set(ours.edges) == set(theirs.edges)
 
 
-def test_attractors_are_cmgdb_minimal_nodes(run: Run):
+def check_attractors_are_cmgdb_minimal_nodes(run: Run):
     # Without the sink an attractor is a Morse set with no edge out in cmgdb's graph.
     theirs = _cmgdb_morse_graph(run)
     minimal = {n for n in theirs if theirs.out_degree(n) == 0}
@@ -168,7 +171,7 @@ def test_attractors_are_cmgdb_minimal_nodes(run: Run):
         assert len(ours) == 3  # upright and the two tilted equilibria (DESIGN §5)
 
 
-def test_conservative_escape_gives_the_same_morse_graph(run: Run):
+def check_conservative_escape_gives_the_same_morse_graph(run: Run):
     cells = cell_graph(run.grid, run.ours.images, escape="conservative", **S.CELL_GRAPH_AS_CMGDB)
     dec = morse_decomposition(cells, run.grid)
     a = nx.relabel_nodes(dec.graph, {n: _key(c) for n, c in dec.graph.nodes(data="cells")})
@@ -177,7 +180,7 @@ def test_conservative_escape_gives_the_same_morse_graph(run: Run):
     assert set(a.edges) == set(b.edges)
 
 
-def test_cell_graphs_agree_up_to_ties(run: Run):
+def check_cell_graphs_agree_up_to_ties(run: Run):
     grid = run.grid
     cell_of = _cmgdb_cell_of_vertex(run)
     rows, cols = [], []
@@ -199,7 +202,36 @@ def test_cell_graphs_agree_up_to_ties(run: Run):
     c_lo, c_hi = c_lo + shift * grid.period, c_hi + shift * grid.period
     gap = np.maximum(c_lo - hi, lo - c_hi) / grid.width  # > 0 apart, < 0 overlapping
     closest = gap.max(axis=1) if len(gap) else np.zeros(0)
-    assert np.all(np.abs(closest) <= TIE_TOL), closest
+    worst = float(np.abs(closest).max()) if len(closest) else 0.0
+    assert worst <= TIE_TOL, (
+        f"{diff.nnz} cell edges differ, not only rounding ties (box-cell gap up to {worst:.3g} "
+        "cell widths)"
+    )
     assert diff.nnz <= 1e-3 * ours.nnz
     if hasattr(rl_roa.grid, "TOUCH_TOL"):  # the engine resolves ties like cmgdb
         assert diff.nnz == 0
+
+
+CHECKS = [
+    check_same_uniform_grid,
+    check_same_box_map,
+    check_same_morse_sets,
+    check_same_morse_graph_edges,
+    check_attractors_are_cmgdb_minimal_nodes,
+    check_conservative_escape_gives_the_same_morse_graph,
+    check_cell_graphs_agree_up_to_ties,
+]
+
+
+@pytest.mark.parametrize(("name", "subdiv"), CASES, ids=[f"{n}-2^{k}" for n, k in CASES])
+def test_agrees_with_cmgdb(name: str, subdiv: int):
+    # One test item per case, so that each case's maps are computed once (also under xdist);
+    # every check runs and all failures are reported together.
+    run = _run(name, subdiv)
+    failures = []
+    for check in CHECKS:
+        try:
+            check(run)
+        except AssertionError as exc:
+            failures.append(f"{check.__name__}: {exc}")
+    assert not failures, "\n".join(failures)

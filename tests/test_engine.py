@@ -193,3 +193,33 @@ def test_too_wide_images_go_to_the_sink_and_stay_undecided():
     assert res.metadata["too_wide_cells"] == np.count_nonzero(centers[:, 0] > 1)
     assert np.all(res.labels[centers[:, 0] > 1] == -1)
     assert np.all(res.labels[np.abs(centers).max(axis=1) < 0.9] >= 0)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_both_reach_algorithms_agree_on_random_graphs(seed):
+    """The per-set graph search and the Kahn pass give identical reach bitsets."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    from rl_roa.morse import _reach_by_search, _reverse_topological_reach
+
+    rng = np.random.default_rng(seed)
+    n = 400
+    rows = rng.integers(0, n, 900)
+    cols = np.clip(rows + rng.integers(-3, 8, 900), 0, n - 1)  # mostly forward, some cycles
+    adj = sp.csr_matrix((np.ones(900, dtype=np.int8), (rows, cols)), shape=(n, n))
+    escaping = rng.random(n) < 0.02
+    n_comp, comp = connected_components(adj, directed=True, connection="strong")
+    comp = comp.astype(np.int64)
+    sizes = np.bincount(comp, minlength=n_comp)
+    loops = np.bincount(comp, weights=adj.diagonal() > 0, minlength=n_comp) > 0
+    morse = np.flatnonzero((sizes > 1) | loops)
+    g = len(morse)
+    assert g > 3
+    seeds = np.zeros((n_comp, (g + 64) // 64), dtype=np.uint64)
+    for bit, c in enumerate(morse):
+        seeds[c, bit // 64] |= np.uint64(1) << np.uint64(bit % 64)
+    seeds[np.unique(comp[escaping]), g // 64] |= np.uint64(1) << np.uint64(g % 64)
+    a = _reverse_topological_reach(adj, comp, n_comp, seeds)
+    b = _reach_by_search(adj, escaping, comp, n_comp, morse)
+    assert np.array_equal(a, b)

@@ -88,7 +88,8 @@ def test_box_to_cells_is_exactly_the_cells_the_box_meets(grid, data):
     got = set(cells.tolist())
     assert len(got) == len(cells)  # no duplicates
     # Touching within rounding may go either way; beyond it the cover must be exact.
-    eps = 1e-9 * float(np.max(np.abs(grid.upper)) + 1)
+    # (the engine's tie tolerance is 1e-9 cell widths)
+    eps = 2e-9 * float(np.max(grid.width)) + 1e-9 * float(np.max(np.abs(grid.upper)) + 1)
     assert _brute_force_cover(grid, lo, hi, -eps) <= got <= _brute_force_cover(grid, lo, hi, eps)
     outside = (~grid.periodic) & ((lo < grid.lower) | (hi > grid.upper))
     assert escapes[0] == bool(outside.any())

@@ -116,3 +116,18 @@ def test_cell_subset_matches_full_run(pend_gt):
     s = sub.scores(est)
     assert 0 <= s["roa_ratio"] <= 1 and 0 <= s["false_positive"] <= 1
     assert full.scores(full.true_fraction == 1.0)["false_positive"] == 0.0
+
+
+def test_exits_fail_option(tmp_path):
+    # Corke's controller swings wide: some states leave the square on their way to the goal
+    ack = "rl_roa/Ackermann-v0"
+    grid = default_grid(ack, shape=(8, 8, 4))
+    strict = ground_truth_roa(
+        ack, "corke", grid, samples_per_cell=1, cache_dir=tmp_path, progress=False
+    )
+    loose = ground_truth_roa(
+        ack, "corke", grid, samples_per_cell=1, cache_dir=tmp_path, progress=False, exits_fail=False
+    )
+    assert not loose.from_cache
+    assert np.all(loose.inside >= strict.inside)
+    assert loose.volume_fraction > strict.volume_fraction

@@ -16,45 +16,57 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from rl_roa.callbacks.training import TrainConfig, run_name, train_sac
 
 
 @dataclass
 class Args:
-    env: str = "rl_roa/Pendulum-v0"
-    """Gymnasium id (rl_roa/... ids or stock ones with an adapter, e.g. Pendulum-v1)"""
-    steps: int = 20_000
-    """total SAC timesteps"""
-    roa_every: int = 5_000
-    """timesteps between RoA evaluations (0: none)"""
-    seed: int = 1
-    """seed of random, numpy, torch, the envs and the RoA probes"""
-    out: str = "runs"
-    """parent folder of the run folder"""
-    exp_name: str = "sac"
-    """experiment name (part of the run name)"""
-    reward: str | None = None
-    """'sparse' (paper) or 'shaped' for rl_roa/... envs"""
-    n_envs: int = 1
-    """parallel envs"""
-    vec_env: str = "dummy"
-    """'dummy' or 'subproc'"""
-    net_arch: str = "256,256"
-    """hidden layer sizes of actor and critics"""
-    learning_starts: int = 1_000
-    """random-action steps before learning"""
-    source: str = "probe"
-    """RoA data: 'probe', 'recorded' or 'both'"""
-    probe_budget: int = 40_000
-    """propagations per RoA evaluation for the probe rollouts"""
-    confidence: float = 0.95
-    """pointwise confidence of the GP map"""
-    tau: float | None = None
-    """time-tau of the closed-loop map, seconds (default: the env's)"""
-    verbose: int = 1
-    """0 quiet, 1 one line per RoA evaluation"""
+    env: str = field(
+        default="rl_roa/Pendulum-v0",
+        metadata={
+            "help": "Gymnasium id (rl_roa/... ids or stock ones with an adapter, e.g. Pendulum-v1)"
+        },
+    )
+    steps: int = field(default=20_000, metadata={"help": "total SAC timesteps"})
+    roa_every: int = field(
+        default=5_000, metadata={"help": "timesteps between RoA evaluations (0: none)"}
+    )
+    seed: int = field(
+        default=1, metadata={"help": "seed of random, numpy, torch, the envs and the RoA probes"}
+    )
+    out: str = field(default="runs", metadata={"help": "parent folder of the run folder"})
+    exp_name: str = field(
+        default="sac", metadata={"help": "experiment name (part of the run name)"}
+    )
+    termination_penalty: float = field(
+        default=0.0,
+        metadata={"help": "added to the reward when the state leaves X (rl_roa envs: try -100)"},
+    )
+    reward: str | None = field(
+        default=None, metadata={"help": "'sparse' (paper) or 'shaped' for rl_roa/... envs"}
+    )
+    n_envs: int = field(default=1, metadata={"help": "parallel envs"})
+    vec_env: str = field(default="dummy", metadata={"help": "'dummy' or 'subproc'"})
+    net_arch: str = field(
+        default="256,256", metadata={"help": "hidden layer sizes of actor and critics"}
+    )
+    learning_starts: int = field(
+        default=1_000, metadata={"help": "random-action steps before learning"}
+    )
+    source: str = field(
+        default="probe", metadata={"help": "RoA data: 'probe', 'recorded' or 'both'"}
+    )
+    probe_budget: int = field(
+        default=40_000, metadata={"help": "propagations per RoA evaluation for the probe rollouts"}
+    )
+    confidence: float = field(default=0.95, metadata={"help": "pointwise confidence of the GP map"})
+    tau: float | None = field(
+        default=None,
+        metadata={"help": "time-tau of the closed-loop map, seconds (default: the env's)"},
+    )
+    verbose: int = field(default=1, metadata={"help": "0 quiet, 1 one line per RoA evaluation"})
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -62,7 +74,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
     for f in dataclasses.fields(Args):
         flag = "--" + f.name.replace("_", "-")
         kind = {"int": int, "float": float, "str": str}.get(str(f.type).split(" ")[0], str)
-        parser.add_argument(flag, type=kind, default=f.default)
+        parser.add_argument(flag, type=kind, default=f.default, help=f.metadata.get("help"))
     return Args(**vars(parser.parse_args(argv)))
 
 
@@ -79,6 +91,7 @@ def main(argv: list[str] | None = None) -> None:
         n_envs=args.n_envs,
         vec_env=args.vec_env,
         reward=args.reward,
+        termination_penalty=args.termination_penalty,
         net_arch=[int(n) for n in args.net_arch.split(",") if n],
         learning_starts=args.learning_starts,
         source=args.source,
