@@ -106,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run the demo; ``--no-sac`` skips the training part."""
     parser = argparse.ArgumentParser(prog="python -m rl_roa.demo", description=__doc__)
     parser.add_argument("--out", default="runs/demo")
-    parser.add_argument("--sac-steps", type=int, default=6000)
+    parser.add_argument("--sac-steps", type=int, default=8000)
     parser.add_argument("--no-sac", action="store_true")
     args = parser.parse_args(argv)
     out = Path(args.out)

@@ -65,17 +65,16 @@ class GPMGResult:
 
 
 def goal_attractor(result: AnalysisResult, goal_point) -> int | None:
-    """The attractor of interest: the one whose set or RoA holds ``goal_point``.
+    """The attractor of interest: the attractor whose Morse set holds ``goal_point``.
 
-    Falls back to the attractor nearest ``goal_point`` (by its box) when the goal's cell is
-    undecided, and None when there are no attractors or no goal point.
+    Falls back to the attractor whose set comes nearest the goal (within 5 % of X's extent
+    per dimension), and None when there is none: an attractor elsewhere whose *region*
+    holds the goal is not the goal's (a hanging pendulum's basin may hold the upright
+    state when the policy cannot balance).
     """
     if goal_point is None or not result.attractors:
         return None
     goal_point = np.asarray(goal_point, dtype=float)
-    node = result.attractor_of(goal_point)
-    if node is not None:
-        return node
     node = result.node_containing(goal_point)
     if node is not None and node in result.attractors:
         return node
@@ -85,7 +84,7 @@ def goal_attractor(result: AnalysisResult, goal_point) -> int | None:
         lo = np.asarray(result.morse_graph.nodes[a]["lower"])
         hi = np.asarray(result.morse_graph.nodes[a]["upper"])
         gap = grid.wrap_difference(np.clip(goal_point, lo, hi) - goal_point)
-        return float(np.linalg.norm(gap / grid.period))
+        return float(np.max(np.abs(gap) / grid.period))
 
     best = min(result.attractors, key=dist)
     return best if dist(best) < 0.05 else None
