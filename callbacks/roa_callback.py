@@ -484,20 +484,15 @@ class RoACallback(BaseCallback):
 
     # ------------------------------------------------------------------ analysis
     def _goal_node(self, result: AnalysisResult) -> int | None:
-        """The attractor whose Morse set holds the goal centre, else None.
+        """The attractor holding the goal centre (:func:`rl_roa.refine.goal_attractor`).
 
-        Deliberately not :func:`rl_roa.refine.goal_attractor`: that one also accepts the
-        attractor whose *RoA* holds the goal, which credits a policy that drives everything
-        away from an unstable goal (e.g. the hanging pendulum) with the coverage of the goal.
+        Without a goal: the attractor of largest coverage.
         """
+        from rl_roa.refine import goal_attractor
+
         if self.goal is None:
-            if not result.attractors:
-                return None
-            return max(result.attractors, key=result.coverage)
-        node = result.node_containing(self.goal)
-        if node is not None and result.morse_graph.nodes[node]["attractor"]:
-            return node
-        return None
+            return max(result.attractors, key=result.coverage) if result.attractors else None
+        return goal_attractor(result, self.goal)
 
     def analyze_policy(self) -> dict[str, Any]:
         """Run one analysis of the current policy and return its history entry.

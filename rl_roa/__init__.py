@@ -5,7 +5,13 @@ environments. Entry point: :func:`analyze`.
 """
 
 from rl_roa.analysis import AnalysisResult, ShortTauWarning, analyze
-from rl_roa.data import Pairs, rollout_pairs, sample_states, segment_trajectories
+from rl_roa.data import (
+    Pairs,
+    merge_duplicates,
+    rollout_pairs,
+    sample_states,
+    segment_trajectories,
+)
 from rl_roa.grid import Grid, GridTooLargeError
 from rl_roa.maps import BoxImages, GPMap, TrueMap, confidence_z
 from rl_roa.roa import false_positive, roa_ratio
@@ -14,6 +20,7 @@ __all__ = [
     "AnalysisResult",
     "BoxImages",
     "GPMGResult",
+    "GPFitWarning",
     "GPMap",
     "GPSurrogate",
     "Pairs",
@@ -25,6 +32,7 @@ __all__ = [
     "confidence_z",
     "false_positive",
     "gpmg",
+    "merge_duplicates",
     "roa_ratio",
     "rollout_pairs",
     "sample_states",
@@ -33,7 +41,12 @@ __all__ = [
 __version__ = "0.1.0"
 
 # The GP parts import torch and gpytorch (a second or two): load them on first use.
-_LAZY = {"GPSurrogate": "rl_roa.surrogate", "GPMGResult": "rl_roa.refine", "gpmg": "rl_roa.refine"}
+_LAZY = {
+    "GPSurrogate": "rl_roa.surrogate",
+    "GPFitWarning": "rl_roa.surrogate",
+    "GPMGResult": "rl_roa.refine",
+    "gpmg": "rl_roa.refine",
+}
 
 
 def __getattr__(name: str):

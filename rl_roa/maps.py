@@ -197,7 +197,10 @@ class GPMap:
         self.center_sigma: np.ndarray | None = None  # σ at the cell centres, kept for plots
 
     def _mean(self, points):
-        return self.surrogate.predict(points)[0]
+        try:  # the vertices need no σ: skipping it is ~4x cheaper for GPSurrogate
+            return self.surrogate.predict(points, return_std=False)[0]
+        except TypeError:
+            return self.surrogate.predict(points)[0]
 
     def cell_images(self, grid: Grid, *, show_progress: bool = False) -> BoxImages:
         """R(ξ) and B(ξ) for every cell: two boxes per cell."""
