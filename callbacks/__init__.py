@@ -16,6 +16,7 @@ from rl_roa.callbacks.closed_loop import (
     resolve_system,
     system_grid,
 )
+from rl_roa.callbacks.policy import policy_controller
 from rl_roa.callbacks.recorder import TransitionRecorder, transitions_to_trajectories
 from rl_roa.callbacks.roa_callback import (
     RoAAnalysisWarning,
@@ -29,6 +30,7 @@ __all__ = [
     "RoAAnalysisWarning",
     "RoACallback",
     "TransitionRecorder",
+    "policy_controller",
     "resolve_system",
     "simulated_ground_truth",
     "system_grid",

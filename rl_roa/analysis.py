@@ -223,8 +223,9 @@ def analyze(
         Bytes; refuse grids whose estimate exceeds it (default
         :data:`rl_roa.grid.DEFAULT_MEMORY_LIMIT`).
     max_image_cells : int or None, default 1024
-        Cells whose image box covers more cells go to the sink (see
-        :func:`rl_roa.morse.cell_graph`); their number is ``metadata["too_wide_cells"]``.
+        Cells whose (GP) image box covers more cells go to the sink (see
+        :func:`rl_roa.morse.cell_graph`; the true map is never capped); their number is
+        ``metadata["too_wide_cells"]``.
     show_progress : bool
         tqdm bars on the long stages.
     keep : bool, default True

@@ -39,6 +39,13 @@ class BoxImages:
         Points at which the underlying function was evaluated.
     center_images : ndarray, shape (n_cells, M), optional
         The (mean) image of each cell centre, for the displacement diagnostic.
+    padding : ndarray, shape (M,), optional
+        Padding already added to every box; whether an image escapes X is decided on the
+        unpadded box, so padding never sends an attractor on the boundary of X (a car at
+        its speed limit, a landed lander) to the sink.
+    exact : bool
+        True for boxes that bound the true map (TopMG): they are never capped by
+        ``max_image_cells``.
     """
 
     lo: np.ndarray
@@ -46,6 +53,8 @@ class BoxImages:
     invalid: np.ndarray
     evaluations: int
     center_images: np.ndarray | None = None
+    padding: np.ndarray | None = None
+    exact: bool = False
 
     def median_displacement(self, grid: Grid) -> float:
         """Median over cells of the centre's displacement, in cell widths (max norm).
@@ -149,7 +158,9 @@ class TrueMap:
         hi = np.maximum(hi, cent)
         invalid |= ~np.all(np.isfinite(cent), axis=1)
         pad = self.padding * grid.width
-        return BoxImages((lo - pad)[:, None], (hi + pad)[:, None], invalid, n_eval, cent)
+        return BoxImages(
+            (lo - pad)[:, None], (hi + pad)[:, None], invalid, n_eval, cent, pad, exact=True
+        )
 
 
 def confidence_z(confidence: float, ndim: int) -> float:
@@ -223,4 +234,4 @@ class GPMap:
         pad = self.padding * grid.width
         lo = np.stack([lo_r, mu - z * sigma], axis=1) - pad
         hi = np.stack([hi_r, mu + z * sigma], axis=1) + pad
-        return BoxImages(lo, hi, invalid, len(vert) + len(centers), mu)
+        return BoxImages(lo, hi, invalid, len(vert) + len(centers), mu, pad)

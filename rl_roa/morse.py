@@ -86,9 +86,10 @@ def cell_graph(
         also maps to the sink. ``"ignore"``: the part outside X is dropped, as CMGDB does.
         Non-finite images map to the sink under both rules.
     max_image_cells : int or None, default 1024
-        A cell whose image box covers more cells than this (a GP too uncertain there, or a
-        map that spreads a cell over much of X) maps to the sink instead under both rules:
-        sound, since such a cell is then undecided, and it bounds the number of edges.
+        A cell whose image box covers more cells than this (a GP too uncertain there) maps
+        to the sink instead under both rules: sound, since such a cell is then undecided,
+        and it bounds the number of edges. Not applied to exact boxes (``images.exact``,
+        the true map), whose size is the dynamics' own spread.
     """
     if escape not in ESCAPE_RULES:
         raise ValueError(f"escape must be one of {ESCAPE_RULES}, got {escape!r}")
@@ -98,9 +99,16 @@ def cell_graph(
     k = images.lo.shape[1]
     lo = images.lo.reshape(-1, grid.ndim)
     hi = images.hi.reshape(-1, grid.ndim)
+    cap = None if images.exact else max_image_cells
     box_ptr, box_cells, escapes, too_wide = grid.boxes_to_cells(
-        lo, hi, max_pairs=_max_pairs(n), max_cells=max_image_cells
+        lo, hi, max_pairs=_max_pairs(n), max_cells=cap
     )
+    if images.padding is not None:
+        # Escaping is decided on the unpadded boxes (see BoxImages.padding).
+        pad = np.asarray(images.padding)
+        out = ~grid.periodic & ((lo + pad < grid.lower) | (hi - pad > grid.upper))
+        finite = np.all(np.isfinite(lo) & np.isfinite(hi), axis=1)
+        escapes = np.any(out, axis=1) | ~finite | too_wide
     wide = too_wide.reshape(n, k).any(axis=1)
     to_sink = images.invalid | wide
     if escape == "conservative":

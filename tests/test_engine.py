@@ -223,3 +223,17 @@ def test_both_reach_algorithms_agree_on_random_graphs(seed):
     a = _reverse_topological_reach(adj, comp, n_comp, seeds)
     b = _reach_by_search(adj, escaping, comp, n_comp, morse)
     assert np.array_equal(a, b)
+
+
+def test_padding_does_not_push_a_boundary_attractor_out_of_x():
+    # Everything flows to the right edge x = 1 (a speed limit, say) and stays there.
+    grid = Grid([0, -1], [1, 1], (16, 16))
+
+    def step(x):
+        return np.stack([np.minimum(1.0, x[:, 0] + 0.5), 0.3 * x[:, 1]], axis=1)
+
+    res = analyze(step, grid, padding=1.0)
+    assert len(res.attractors) == 1
+    (a,) = res.attractors
+    assert res.morse_graph.nodes[a]["upper"][0] == 1.0
+    assert res.coverage(a) == 1.0
