@@ -161,6 +161,7 @@ def gpmg(
     rule: str = "downset",
     escape: str = "conservative",
     fit_kwargs: dict | None = None,
+    refit_every: int = 10,
     show_progress: bool = False,
     callback: Callable[[dict[str, Any]], None] | None = None,
 ) -> GPMGResult:
@@ -194,6 +195,10 @@ def gpmg(
         Passed to :func:`rl_roa.analyze`.
     fit_kwargs : dict, optional
         Passed to :meth:`GPSurrogate.fit`.
+    refit_every : int, default 10
+        Hyperparameters are re-fitted (ML-II) every this many rounds; in between the GP is
+        only conditioned on the new pairs (:meth:`GPSurrogate.condition`), which costs one
+        Cholesky factor instead of an optimisation.
     callback : callable, optional
         Called with each round's history entry.
     """
@@ -219,7 +224,10 @@ def gpmg(
                 entry["gp_rmse"] = float(gp.rmse(new.X, new.Y))
             pairs = pairs + new
         t = time.perf_counter()
-        gp = GPSurrogate.fit(pairs.X, pairs.Y, grid, **fit_kwargs)
+        if gp is None or r % max(1, refit_every) == 0:
+            gp = GPSurrogate.fit(pairs.X, pairs.Y, grid, **fit_kwargs)
+        else:
+            gp = gp.condition(pairs.X, pairs.Y)
         t_fit = time.perf_counter() - t
         gmap = GPMap(gp, confidence=confidence)
         result = analyze(gmap, grid, rule=rule, escape=escape, show_progress=show_progress)

@@ -175,6 +175,7 @@ class GPSurrogate:
         tie_periodic: bool = False,
         info: dict | None = None,
         warnings_: list[str] | None = None,
+        standardisation: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
         self.grid = grid
         self.nu = float(nu)
@@ -182,7 +183,9 @@ class GPSurrogate:
         self.Y = np.asarray(Y, dtype=np.float64)
         self.lifted_targets = bool(lifted_targets)
         self.tie_periodic = bool(tie_periodic)
-        self._y_mean, self._y_std = _standardisation(grid, self.X, self.Y, self.lifted_targets)
+        if standardisation is None:
+            standardisation = _standardisation(grid, self.X, self.Y, self.lifted_targets)
+        self._y_mean, self._y_std = standardisation
         self._log_lengthscale = torch.as_tensor(log_lengthscale, dtype=_DTYPE).clone()
         self._log_outputscale = torch.as_tensor(log_outputscale, dtype=_DTYPE).clone()
         self._log_noise = torch.as_tensor(log_noise, dtype=_DTYPE).clone()
@@ -491,6 +494,48 @@ class GPSurrogate:
         return gp
 
     # ------------------------------------------------------------------ hyperparameters
+    def condition(self, X, Y) -> GPSurrogate:
+        """The same GP (hyperparameters kept) conditioned on new pairs ``X, Y``.
+
+        A posterior update without ML-II: one Cholesky factor, for refinement rounds
+        between full refits. Duplicate inputs are merged; jitter escalates on failure.
+        """
+        X = np.asarray(X, dtype=np.float64)
+        Y = np.asarray(Y, dtype=np.float64)
+        m = self.ndim
+        if X.ndim != 2 or X.shape != Y.shape or X.shape[1] != m:
+            raise ValueError(f"X and Y must both have shape (N, {m}), got {X.shape}, {Y.shape}")
+        X, Y, n_dup = merge_duplicates(X, Y, None if self.lifted_targets else self.grid)
+        if len(X) < m + 1:
+            raise ValueError(f"need at least M + 1 = {m + 1} distinct pairs, got {len(X)}")
+        jitter = self.jitter
+        while True:
+            try:
+                gp = type(self)(
+                    X,
+                    Y,
+                    self.grid,
+                    nu=self.nu,
+                    log_lengthscale=self._log_lengthscale,
+                    log_outputscale=self._log_outputscale,
+                    log_noise=self._log_noise,
+                    jitter=jitter,
+                    lifted_targets=self.lifted_targets,
+                    tie_periodic=self.tie_periodic,
+                    info={**self.info, "n_pairs": len(X), "n_duplicates": n_dup, "refit": False},
+                    warnings_=self.warnings,
+                    standardisation=(self._y_mean, self._y_std),
+                )
+                break
+            except _CholeskyFailure:
+                jitter = _JITTER_START if jitter == 0 else 10 * jitter
+                if jitter > _JITTER_MAX:
+                    raise np.linalg.LinAlgError(
+                        f"kernel matrix not positive definite even with jitter {jitter:g}"
+                    ) from None
+        gp.info["jitter"] = jitter
+        return gp
+
     def hyperparameters(self) -> dict:
         """Fitted hyperparameters in state / target units (JSON-ready lists).
 

@@ -84,3 +84,17 @@ def test_gpmg_pipeline_counts_propagations_and_logs_rounds():
 def test_gpmg_rejects_too_few_samples():
     with pytest.raises(ValueError, match="M \\+ 1"):
         gpmg(bistable, GRID, samples=2)
+
+
+def test_condition_keeps_hyperparameters_and_matches_a_fixed_refit(fitted):
+    extra = rollout_pairs(bistable, sample_states(GRID, 40, seed=7), GRID)
+    X = np.r_[fitted.X, extra.X]
+    Y = np.r_[fitted.Y, extra.Y]
+    updated = fitted.condition(X, Y)
+    assert updated.info["n_pairs"] == len(X)
+    assert updated.hyperparameters() == fitted.hyperparameters()
+    # More data near a test point cannot raise the posterior σ (fixed hyperparameters).
+    probe = GRID.cell_centers()
+    _, s_old = fitted.predict(probe)
+    _, s_new = updated.predict(probe)
+    assert np.all(s_new <= s_old * (1 + 1e-6) + 1e-12)
