@@ -5,7 +5,9 @@ Classes
 RoACallback
     Every ``eval_freq`` calls, fits the GPMG surrogate of the current deterministic policy's
     closed loop, computes its Morse graph and regions of attraction, and logs ``roa/*``
-    metrics, a RoA figure, a history file and, at the end of training, a report.
+    metrics, a RoA figure and a history file, keeps the model of the highest certified
+    coverage (``best_model_save_path``, ``callback_on_new_best``) and, at the end of
+    training, writes a reproducible report.
 RoAAnalysisWarning
     Issued when an analysis fails and training goes on.
 """
@@ -26,6 +28,7 @@ from rl_roa.callbacks.closed_loop import (
     system_grid,
 )
 from rl_roa.callbacks.recorder import TransitionRecorder, transitions_to_trajectories
+from rl_roa.callbacks.selection import package_versions, policy_sha256
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Figure, HParam
 from stable_baselines3.common.vec_env import DummyVecEnv
@@ -148,6 +151,14 @@ class RoACallback(BaseCallback):
 
     Parameters
     ----------
+    env : gymnasium.Env or str, optional
+        The env whose dynamics are used. Default: a fresh instance made from the training
+        env's spec (or the first sub-env of a ``DummyVecEnv`` without a spec).
+    callback_on_new_best : BaseCallback, optional
+        Called after each evaluation whose certified ``roa/coverage`` is strictly higher than
+        :attr:`best_coverage` (like ``EvalCallback``'s, whose reward it replaces); its
+        ``parent`` is this callback, and returning ``False`` stops training (e.g.
+        :class:`~rl_roa.callbacks.StopTrainingOnCoverage`).
     eval_freq : int, default 5000
         Evaluate every ``eval_freq`` calls of the callback, like ``EvalCallback``. **A call is
         one step of the vectorised env, i.e. ``n_envs`` timesteps**: with 4 envs,
@@ -159,9 +170,6 @@ class RoACallback(BaseCallback):
     system : object, optional
         Batched dynamics (``step_batch``, ``obs_from_state``, ``state_space``, ...; see
         :func:`rl_roa.callbacks.resolve_system`). Default: found from ``env``.
-    env : gymnasium.Env or str, optional
-        The env whose dynamics are used. Default: a fresh instance made from the training
-        env's spec (or the first sub-env of a ``DummyVecEnv`` without a spec).
     grid : Grid, optional
         Default: the env's declared state box with ``2**min(6 M, 16)`` cells (64 x 64 for a
         2-D state).
@@ -206,13 +214,17 @@ class RoACallback(BaseCallback):
         Passed to :meth:`rl_roa.GPSurrogate.fit`.
     seed : int, default 0
         Seed of the probe and hold-out states, the GP fit and the refinement.
-    final_analysis : bool, default True
-        Evaluate once more at the end of training if the last evaluation is older.
     log_path : str or Path, optional
         Folder of ``evaluations.npz`` (rewritten after each evaluation) and of the report.
+    best_model_save_path : str or Path, optional
+        Folder where ``model.save(best_model_save_path / "best_model")`` keeps the model of the
+        highest certified goal coverage so far (``roa/coverage``; not its reward), like
+        ``EvalCallback``'s. The final evaluation of ``final_analysis`` counts too.
     report_dir : str or Path, optional
         Where the final report goes (default ``log_path / "report"``, else, when the model
         logs to TensorBoard, its run folder ``/ "roa_report"``, else no report).
+    final_analysis : bool, default True
+        Evaluate once more at the end of training if the last evaluation is older.
     strict : bool, default False
         Re-raise analysis errors instead of logging and counting them.
     verbose : int, default 0
@@ -221,11 +233,39 @@ class RoACallback(BaseCallback):
     Attributes
     ----------
     history : list of dict
-        One entry per evaluation (keys :data:`HISTORY_KEYS`, plus ``error`` on failure).
+        One entry per evaluation (keys :data:`HISTORY_KEYS`, ``error`` on failure, and
+        ``policy_sha256``, the :func:`~rl_roa.callbacks.policy_sha256` of the policy
+        evaluated; also a string column of ``evaluations.npz``).
     last_result : AnalysisResult or None
+        Its ``metadata["policy_sha256"]`` names the policy it certifies.
     failures : int
+    best_coverage : float
+        Highest ``roa/coverage`` so far (``-inf`` before the first successful evaluation).
+    best_eval_index, best_timesteps : int or None
+        Index in :attr:`history` and ``num_timesteps`` of the evaluation of the best model.
+    best_policy_sha256 : str or None
+        Hash of the best model's policy weights (saved in ``best_model_path``).
+    best_model_path : Path or None
+        ``best_model.zip`` once saved.
     report_path : Path or None
         ``index.html`` of the report once written.
+
+    Notes
+    -----
+    ``report.json`` (written at the end of training) holds what reproduces the certificate:
+    ``result`` (grid, Morse graph with ``morse_nodes``/``morse_edges``, per-cell ``labels``,
+    ``morse_cells``, and ``metadata`` with ``policy_sha256``), ``history``, and at its top
+    level ``tau``, ``confidence``, ``source``, ``probe_budget``, ``seed``, ``seeds`` (probe,
+    hold-out, GP fit, refinement, model), ``grid``, ``goal``, ``settings`` (the other
+    analysis parameters), ``versions`` (:func:`~rl_roa.callbacks.package_versions`),
+    ``policy_sha256`` (the policy certified by ``result``), ``final_policy_sha256`` (the
+    model's weights at the end of training), ``certifies_final_policy`` (whether the two
+    agree) and ``best`` (the model selected by coverage).
+
+    The two hashes differ when the last evaluation failed, and also when it fell on the last
+    call of training: SB3 runs the callback *before* the gradient update of that step (and
+    PPO trains on its last rollout after it), so the model is updated once more after it and
+    ``final_analysis`` (which only compares timesteps) does not evaluate again.
 
     Examples
     --------
@@ -239,11 +279,12 @@ class RoACallback(BaseCallback):
 
     def __init__(
         self,
+        env: gym.Env | str | None = None,
+        callback_on_new_best: BaseCallback | None = None,
         eval_freq: int = 5_000,
         eval_every_timesteps: int | None = None,
         *,
         system: Any = None,
-        env: gym.Env | str | None = None,
         grid: Grid | None = None,
         tau: float | None = None,
         confidence: float = 0.95,
@@ -261,13 +302,25 @@ class RoACallback(BaseCallback):
         memory_limit: int | None = None,
         gp_kwargs: dict | None = None,
         seed: int = 0,
-        final_analysis: bool = True,
         log_path: str | Path | None = None,
+        best_model_save_path: str | Path | None = None,
         report_dir: str | Path | None = None,
+        final_analysis: bool = True,
         strict: bool = False,
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose=verbose)
+        if isinstance(env, bool | int | float | np.number):
+            raise TypeError(
+                f"env must be a gymnasium.Env, an env id or None, got {env!r}; the counts come "
+                "after the env and callback_on_new_best, as in EvalCallback: pass "
+                "eval_freq=... by keyword"
+            )
+        if callback_on_new_best is not None and not isinstance(callback_on_new_best, BaseCallback):
+            raise TypeError(
+                "callback_on_new_best must be a stable_baselines3 BaseCallback or None, got "
+                f"{type(callback_on_new_best).__name__}"
+            )
         for name, value in (
             ("eval_freq", eval_freq),
             ("probe_budget", probe_budget),
@@ -332,6 +385,12 @@ class RoACallback(BaseCallback):
         self.seed = int(seed)
         self.final_analysis = bool(final_analysis)
         self.log_path = None if log_path is None else Path(log_path)
+        self.best_model_save_path = (
+            None if best_model_save_path is None else Path(best_model_save_path)
+        )
+        self.callback_on_new_best = callback_on_new_best
+        if callback_on_new_best is not None:
+            callback_on_new_best.parent = self  # like EvalCallback: the child reads best_*
         self.report_dir = None if report_dir is None else Path(report_dir)
         self.strict = bool(strict)
 
@@ -347,6 +406,11 @@ class RoACallback(BaseCallback):
         self._probe_x: np.ndarray | None = None
         self._holdout_x: np.ndarray | None = None
         self._has_recorder = False
+        self.best_coverage = -np.inf
+        self.best_eval_index: int | None = None
+        self.best_timesteps: int | None = None
+        self.best_policy_sha256: str | None = None
+        self.best_model_path: Path | None = None
 
     # ------------------------------------------------------------------ setup
     def _find_system(self) -> Any:
@@ -421,8 +485,12 @@ class RoACallback(BaseCallback):
             )
         if self.log_path is not None:
             self.log_path.mkdir(parents=True, exist_ok=True)
+        if self.best_model_save_path is not None:
+            self.best_model_save_path.mkdir(parents=True, exist_ok=True)
         if self.eval_every_timesteps is not None:
             self._next_eval_timestep = self.num_timesteps + int(self.eval_every_timesteps)
+        if self.callback_on_new_best is not None:
+            self.callback_on_new_best.init_callback(self.model)
 
     def _on_training_start(self) -> None:
         hparams = {
@@ -441,6 +509,13 @@ class RoACallback(BaseCallback):
             if isinstance(value, int | float) and not isinstance(value, bool):
                 hparams[f"algo/{key}"] = float(value)
         self.logger.record("hparams", HParam(hparams, {"roa/coverage": 0.0}), exclude=_FIG_EXCLUDE)
+        if self.callback_on_new_best is not None:
+            self.callback_on_new_best.on_training_start(self.locals, self.globals)
+
+    def update_child_locals(self, locals_: dict[str, Any]) -> None:
+        """Pass the training loop's local variables on to ``callback_on_new_best``."""
+        if self.callback_on_new_best is not None:
+            self.callback_on_new_best.update_locals(locals_)
 
     # ------------------------------------------------------------------ data
     def _recorded_pairs(self) -> tuple[Pairs, int]:
@@ -510,7 +585,10 @@ class RoACallback(BaseCallback):
         transform = None if vec_normalize is None else vec_normalize.normalize_obs
         controller = PolicyFunction(self.model.policy, self.system, obs_transform=transform)
         phi = ClosedLoopMap(self.system, controller, self.tau)
-        entry: dict[str, Any] = {"timesteps": int(self.num_timesteps)}
+        entry: dict[str, Any] = {
+            "timesteps": int(self.num_timesteps),
+            "policy_sha256": policy_sha256(self.model.policy),
+        }
         pairs = Pairs(np.empty((0, grid.ndim)), np.empty((0, grid.ndim)))
         if self.source in ("probe", "both"):
             pairs = pairs + rollout_pairs(phi, self._probe_x, grid)
@@ -575,6 +653,7 @@ class RoACallback(BaseCallback):
             timesteps=int(self.num_timesteps),
             goal_node=node,
             gp=gp.info,
+            policy_sha256=entry["policy_sha256"],
         )
         self.last_result = result
         self.last_sigma = gmap.center_sigma
@@ -607,7 +686,14 @@ class RoACallback(BaseCallback):
     def _log_figure(self, key: str, fig) -> None:
         self.logger.record(key, Figure(fig, close=True), exclude=_FIG_EXCLUDE)
 
-    def _evaluate(self) -> None:
+    def _evaluate(self) -> bool:
+        """Analyse, log, save the history, and select the best model.
+
+        Returns
+        -------
+        bool
+            ``False`` when ``callback_on_new_best`` asks to stop training.
+        """
         self._n_evals += 1
         self._last_eval_timestep = self.num_timesteps
         try:
@@ -626,6 +712,8 @@ class RoACallback(BaseCallback):
                 RoAAnalysisWarning,
                 stacklevel=2,
             )
+        if "policy_sha256" not in entry:  # failed, or a subclass's analyze_policy
+            entry["policy_sha256"] = policy_sha256(self.model.policy)
         entry["failures"] = self.failures
         self.total_propagations += int(entry.get("propagations", 0))
         self.history.append(entry)
@@ -649,6 +737,35 @@ class RoACallback(BaseCallback):
                     f"{entry['morse_nodes']} Morse sets, {entry['attractors']} attractors, "
                     f"{entry['propagations']} propagations, {entry['seconds']:.1f} s"
                 )
+        return self._select(entry)
+
+    def _select(self, entry: dict[str, Any]) -> bool:
+        """Keep the policy of the highest certified coverage so far (like ``EvalCallback``).
+
+        On a strictly higher ``coverage`` than :attr:`best_coverage` (failed evaluations never
+        count): save the model to ``best_model_save_path / "best_model"`` (if given), update
+        the ``best_*`` attributes, then call ``callback_on_new_best``.
+
+        Returns
+        -------
+        bool
+            The answer of ``callback_on_new_best`` (``True`` without one or without a new best).
+        """
+        coverage = entry.get("coverage")
+        if "error" in entry or coverage is None or not float(coverage) > self.best_coverage:
+            return True
+        if self.verbose >= 1:
+            print(f"New best certified coverage: {float(coverage):.4f}")
+        if self.best_model_save_path is not None:
+            self.model.save(self.best_model_save_path / "best_model")
+            self.best_model_path = self.best_model_save_path / "best_model.zip"
+        self.best_coverage = float(coverage)
+        self.best_eval_index = len(self.history) - 1
+        self.best_timesteps = int(entry["timesteps"])
+        self.best_policy_sha256 = entry["policy_sha256"]
+        if self.callback_on_new_best is not None:
+            return bool(self.callback_on_new_best.on_step())
+        return True
 
     def _log_roa_figure(self, key: str) -> None:
         try:
@@ -670,6 +787,9 @@ class RoACallback(BaseCallback):
         }
         arrays["timesteps"] = arrays["timesteps"].astype(np.int64)
         arrays["errors"] = np.array([h.get("error", "") for h in self.history], dtype=str)
+        arrays["policy_sha256"] = np.array(
+            [h.get("policy_sha256", "") for h in self.history], dtype=str
+        )
         np.savez(self.log_path / "evaluations.npz", **arrays)
 
     # ------------------------------------------------------------------ hooks
@@ -679,9 +799,9 @@ class RoACallback(BaseCallback):
                 steps = int(self.eval_every_timesteps)
                 behind = (self.num_timesteps - self._next_eval_timestep) // steps
                 self._next_eval_timestep += steps * (behind + 1)
-                self._evaluate()
+                return self._evaluate()
         elif self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
-            self._evaluate()
+            return self._evaluate()
         return True
 
     def _report_folder(self) -> Path | None:
@@ -731,6 +851,8 @@ class RoACallback(BaseCallback):
             {k: (v.item() if isinstance(v, np.generic) else v) for k, v in h.items()}
             for h in self.history
         ]
+        certified_sha = self.last_result.metadata.get("policy_sha256")
+        final_sha = policy_sha256(self.model.policy)
         extra = {
             "timesteps": int(self.num_timesteps),
             "algorithm": type(self.model).__name__,
@@ -744,6 +866,40 @@ class RoACallback(BaseCallback):
             "final_coverage": ok[-1]["coverage"] if ok else None,
             "total_propagations": int(self.total_propagations),
             "seed": self.seed,
+            # Reproducibility: what the certificate in "result" was computed from.
+            "policy_sha256": certified_sha,
+            "final_policy_sha256": final_sha,
+            "certifies_final_policy": certified_sha == final_sha,
+            "versions": package_versions(),
+            "seeds": {
+                "callback": self.seed,
+                "probe_states": self.seed,
+                "holdout_states": self.seed + 1 if self.n_holdout else None,
+                "gp_fit": self.gp_kwargs.get("seed", self.seed),
+                "refinement": f"numpy.random.default_rng([{self.seed}, k]), k = 1, 2, ...",
+                "model": getattr(self.model, "seed", None),
+            },
+            "grid": self.grid.to_dict(),
+            "goal": None if self.goal is None else self.goal.tolist(),
+            "settings": {
+                "rule": self.rule,
+                "max_probe": self.max_probe,
+                "n_probe": getattr(self, "_n_probe", None),
+                "n_holdout": self.n_holdout,
+                "max_recorded_pairs": self.max_recorded_pairs,
+                "refine_rounds": self.refine_rounds,
+                "refine_points": self.refine_points,
+                "gp_kwargs": self.gp_kwargs,
+                "eval_freq": self.eval_freq,
+                "eval_every_timesteps": self.eval_every_timesteps,
+            },
+            "best": {
+                "coverage": None if self.best_eval_index is None else self.best_coverage,
+                "evaluation": self.best_eval_index,
+                "timesteps": self.best_timesteps,
+                "policy_sha256": self.best_policy_sha256,
+                "path": None if self.best_model_path is None else str(self.best_model_path),
+            },
         }
         index = write_report(
             folder,

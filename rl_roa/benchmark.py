@@ -45,6 +45,9 @@ class Row:
     quick_gpmg: tuple[int, int, int] = (200, 0, 10)
     tau: float | None = None
     padding: float = 1.0
+    # "ignore" where the dynamics keep X invariant and the attractor lies on X's boundary
+    # (car at its speed limit, landed lander): the authors' labelling.
+    escape: str = "conservative"
     baseline_kwargs: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -100,6 +103,7 @@ ROWS: tuple[Row, ...] = (
         ("gpmg", "topmg"),
         {"topmg": (1.0, 6.6e6), "gpmg": (1.0, 3_000)},
         gpmg=(200, 5, 20),
+        escape="ignore",
     ),
     Row(
         "land-toc",
@@ -110,6 +114,7 @@ ROWS: tuple[Row, ...] = (
         ("gpmg", "topmg"),
         {"topmg": (1.0, 1e6), "gpmg": (0.79, 300_000)},
         gpmg=(1000, 10, 50),
+        escape="ignore",
     ),
     Row(
         "ack-learned",
@@ -211,7 +216,9 @@ def run_method(
         "tau": phi.tau,
     }
     if method == "topmg":
-        res = analyze(TrueMap(phi, padding=row.padding), grid, show_progress=show_progress)
+        res = analyze(
+            TrueMap(phi, padding=row.padding), grid, escape=row.escape, show_progress=show_progress
+        )
         node = goal_attractor(res, goal)
         est = res.labels == node if node is not None else np.zeros(grid.n_cells, bool)
         out.update(morse_nodes=res.n_morse, attractors=len(res.attractors))
@@ -225,6 +232,7 @@ def run_method(
             per_round=per_round,
             goal_point=goal,
             seed=seed,
+            escape=row.escape,
             show_progress=show_progress,
         )
         node = run.goal

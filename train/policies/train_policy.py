@@ -1,0 +1,140 @@
+"""Train a SAC policy for a "Learned" benchmark row, keeping the best checkpoint.
+
+    python train/policies/train_policy.py --env rl_roa/Ackermann-v0 --steps 60000 \
+        --seed 1 --shaping 10 --termination-penalty -100 --save train/policies/ackermann_sac.zip
+
+``train/sac.py`` with two additions the harder systems need:
+
+* ``--shaping K``: the env's sparse reward (0 in the goal, -1 outside) plus
+  ``-K * sum(((x - goal) / (high - low))**2)`` (wrapped angles) computed from
+  ``info["state"]``; ``K = 1`` is the env's own ``reward="shaped"``.
+* ``--eval-every T``: every ``T`` timesteps the deterministic policy is scored on a small
+  grid (``--eval-subdiv``): the share of X whose closed loop reaches and holds the goal
+  (``ground_truth_roa``) times the TopMG ``roa_ratio`` of the goal attractor (zero when the
+  policy's attractor misses the goal point, e.g. a mountain car pinned to the wall at full
+  speed). The best-scoring checkpoint is saved to ``--save``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import rl_roa.envs  # noqa: F401  (registers the rl_roa/... ids)
+from rl_roa.callbacks import PolicyFunction, resolve_system
+from rl_roa.callbacks.training import TerminationPenalty, seed_everything
+
+
+class GoalShaping(gym.Wrapper):
+    """Add ``-scale * sum(((x - goal) / (high - low))**2)`` to the reward (from info["state"])."""
+
+    def __init__(self, env: gym.Env, scale: float) -> None:
+        super().__init__(env)
+        system = env.unwrapped
+        self.scale = float(scale)
+        self.goal = system.goal
+        self.width = system.state_space.high - system.state_space.low
+
+    def step(self, action):
+        """Step; the reward gets the shaping term of the new state."""
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        d = self.goal.difference(np.asarray(info["state"], dtype=np.float64)[None])[0]
+        extra = -self.scale * float(np.sum((d / self.width) ** 2))
+        if np.isfinite(extra):
+            reward = float(reward) + extra
+        return obs, reward, terminated, truncated, info
+
+
+def score(model, env_id: str, subdiv: int) -> dict[str, float]:
+    """True-RoA share of X and the TopMG roa_ratio of the deterministic policy."""
+    from rl_roa import TrueMap, analyze
+    from rl_roa.envs.closed_loop import closed_loop_map, default_grid
+    from rl_roa.envs.ground_truth import ground_truth_roa
+    from rl_roa.refine import goal_attractor
+    from rl_roa.roa import roa_ratio
+
+    system = resolve_system(env_id)
+    controller = PolicyFunction(model.policy, system)
+    grid = default_grid(env_id, subdiv=subdiv)
+    truth = ground_truth_roa(env_id, controller, grid, use_cache=False, progress=False)
+    phi = closed_loop_map(env_id, controller)
+    res = analyze(TrueMap(phi, padding=1.0), grid, show_progress=False)
+    node = goal_attractor(res, system.goal.center)
+    est = res.labels == node if node is not None else np.zeros(grid.n_cells, bool)
+    share = float(truth.true_fraction.mean())
+    ratio = float(roa_ratio(est, truth.true_fraction)) if share > 0 else 0.0
+    return {"share": share, "topmg_ratio": ratio, "score": share * min(ratio, 1.0)}
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Parse the arguments, train, keep the best checkpoint."""
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.env_util import make_vec_env
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--env", required=True)
+    p.add_argument("--steps", type=int, default=50_000)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--shaping", type=float, default=1.0)
+    p.add_argument("--termination-penalty", type=float, default=0.0)
+    p.add_argument("--net-arch", default="64,64")
+    p.add_argument("--gamma", type=float, default=0.99)
+    p.add_argument("--learning-starts", type=int, default=1_000)
+    p.add_argument("--eval-every", type=int, default=5_000)
+    p.add_argument("--eval-subdiv", type=int, default=8)
+    p.add_argument("--save", required=True)
+    p.add_argument("--log", default=None, help="JSON log of the evaluations")
+    args = p.parse_args(argv)
+
+    torch.set_num_threads(1)
+    seed_everything(args.seed)
+
+    def make() -> gym.Env:
+        env = gym.make(args.env, reward="sparse")
+        if args.shaping:
+            env = GoalShaping(env, args.shaping)
+        if args.termination_penalty:
+            env = TerminationPenalty(env, args.termination_penalty)
+        return env
+
+    env = make_vec_env(make, n_envs=1, seed=args.seed)
+    model = SAC(
+        "MlpPolicy",
+        env,
+        gamma=args.gamma,
+        learning_starts=args.learning_starts,
+        policy_kwargs={"net_arch": [int(n) for n in args.net_arch.split(",") if n]},
+        seed=args.seed,
+        device="cpu",
+    )
+    history: list[dict] = []
+    best = {"score": -1.0}
+    t0 = time.perf_counter()
+
+    class Eval(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.num_timesteps % args.eval_every == 0:
+                s = score(self.model, args.env, args.eval_subdiv)
+                s.update(step=self.num_timesteps, seconds=round(time.perf_counter() - t0, 1))
+                history.append(s)
+                print(json.dumps(s), flush=True)
+                if s["score"] > best["score"]:
+                    best.update(s)
+                    self.model.save(args.save)
+            return True
+
+    model.learn(args.steps, callback=Eval())
+    print(json.dumps({"best": best, "wall_seconds": round(time.perf_counter() - t0, 1)}))
+    if args.log:
+        Path(args.log).write_text(json.dumps({"args": vars(args), "history": history}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
