@@ -608,7 +608,7 @@ class RoACallback(BaseCallback):
         fit_kwargs = {"seed": self.seed, **self.gp_kwargs}
         rng = np.random.default_rng([self.seed, self._n_evals])
         gp = GPSurrogate.fit(pairs.X, pairs.Y, grid, **fit_kwargs)
-        gmap = GPMap(gp, confidence=self.confidence)
+        gmap = GPMap(gp, confidence=self.confidence, escaped=pairs.escaped)
         result = analyze(gmap, grid, rule=self.rule, memory_limit=self.memory_limit)
         node = self._goal_node(result)
         for _ in range(self.refine_rounds):
@@ -622,7 +622,7 @@ class RoACallback(BaseCallback):
             )
             pairs = pairs + rollout_pairs(phi, new_x, grid)
             gp = GPSurrogate.fit(pairs.X, pairs.Y, grid, **fit_kwargs)
-            gmap = GPMap(gp, confidence=self.confidence)
+            gmap = GPMap(gp, confidence=self.confidence, escaped=pairs.escaped)
             result = analyze(gmap, grid, rule=self.rule, memory_limit=self.memory_limit)
             node = self._goal_node(result)
         entry["coverage"] = 0.0 if node is None else float(result.coverage(node))

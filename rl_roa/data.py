@@ -137,6 +137,9 @@ class Pairs:
         Pairs dropped because the image was not finite.
     n_outside : int
         Pairs dropped because the image left X along a non-periodic dimension.
+    escaped : ndarray, shape (K, M), optional
+        Initial states of the dropped pairs: evidence that the map leaves X (or blows up)
+        there. The confidence map sends their cells to the sink (DESIGN §1.1).
     """
 
     X: np.ndarray
@@ -144,9 +147,13 @@ class Pairs:
     propagations: int = 0
     n_nonfinite: int = 0
     n_outside: int = 0
+    escaped: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.X = _as_states("X", self.X)
+        if self.escaped is None:
+            self.escaped = np.empty((0, self.X.shape[1]))
+        self.escaped = np.asarray(self.escaped, dtype=np.float64).reshape(-1, self.X.shape[1])
         self.Y = _as_states("Y", self.Y, self.X.shape[1])
         if len(self.X) != len(self.Y):
             raise ValueError(
@@ -182,6 +189,7 @@ class Pairs:
             self.propagations + other.propagations,
             self.n_nonfinite + other.n_nonfinite,
             self.n_outside + other.n_outside,
+            np.concatenate([self.escaped, other.escaped]),
         )
 
     def to_dict(self) -> dict:
@@ -204,7 +212,10 @@ def _filter(X: np.ndarray, Y: np.ndarray, grid: Grid | None, propagations: int) 
         outside = finite & ~inside
         n_outside = int(outside.sum())
         keep &= inside
-    return Pairs(X[keep], Y[keep], int(propagations), int((~finite).sum()), n_outside)
+    ok_x = np.all(np.isfinite(X), axis=1)
+    return Pairs(
+        X[keep], Y[keep], int(propagations), int((~finite).sum()), n_outside, X[~keep & ok_x]
+    )
 
 
 def rollout_pairs(

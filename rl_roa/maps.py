@@ -193,10 +193,18 @@ class GPMap:
         Extra padding of both boxes in cell widths.
     chunk_size : int, default 16384
         Points per call of ``predict``.
+    escaped : array_like, shape (K, M), optional
+        Sampled states whose true image left X (``Pairs.escaped``): the GP never saw those
+        images, so their cells map to the sink (DESIGN §1.1) instead of to the GP's guess.
     """
 
     def __init__(
-        self, surrogate, confidence: float = 0.95, padding: float = 0.0, chunk_size: int = 16384
+        self,
+        surrogate,
+        confidence: float = 0.95,
+        padding: float = 0.0,
+        chunk_size: int = 16384,
+        escaped=None,
     ) -> None:
         if not hasattr(surrogate, "predict"):
             raise TypeError(f"surrogate needs a predict method, got {type(surrogate).__name__}")
@@ -205,6 +213,7 @@ class GPMap:
         self.confidence = float(confidence)
         self.padding = float(padding)
         self.chunk_size = int(chunk_size)
+        self.escaped = None if escaped is None else np.asarray(escaped, dtype=np.float64)
         self.center_sigma: np.ndarray | None = None  # σ at the cell centres, kept for plots
 
     def _mean(self, points):
@@ -231,6 +240,9 @@ class GPMap:
         z = confidence_z(self.confidence, grid.ndim)
         lo_r, hi_r, invalid = _corner_boxes(grid, vert, mu, np.arange(grid.n_cells))
         invalid |= ~np.all(np.isfinite(mu) & np.isfinite(sigma), axis=1)
+        if self.escaped is not None and len(self.escaped):
+            cells = grid.point_to_cell(grid.wrap(self.escaped.reshape(-1, grid.ndim)))
+            invalid[cells[cells >= 0]] = True
         pad = self.padding * grid.width
         lo = np.stack([lo_r, mu - z * sigma], axis=1) - pad
         hi = np.stack([hi_r, mu + z * sigma], axis=1) + pad

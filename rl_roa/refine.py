@@ -229,7 +229,7 @@ def gpmg(
         else:
             gp = gp.condition(pairs.X, pairs.Y)
         t_fit = time.perf_counter() - t
-        gmap = GPMap(gp, confidence=confidence)
+        gmap = GPMap(gp, confidence=confidence, escaped=pairs.escaped)
         result = analyze(gmap, grid, rule=rule, escape=escape, show_progress=show_progress)
         result.seconds["fit"] = t_fit
         goal = goal_attractor(result, goal_point)

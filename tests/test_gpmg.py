@@ -98,3 +98,21 @@ def test_condition_keeps_hyperparameters_and_matches_a_fixed_refit(fitted):
     _, s_old = fitted.predict(probe)
     _, s_new = updated.predict(probe)
     assert np.all(s_new <= s_old * (1 + 1e-6) + 1e-12)
+
+
+def test_cells_of_escaping_samples_are_never_certified():
+    # A repeller: samples beyond |x| > 1/3 leave X within tau and are dropped from the fit.
+    grid = Grid([-1.0, -1.0], [1.0, 1.0], (16, 16))
+    run = gpmg(
+        lambda x: 3.0 * x,
+        grid,
+        samples=64,
+        goal_point=[0.0, 0.0],
+        seed=0,
+        fit_kwargs={"max_iter": 30},
+    )
+    assert run.pairs.n_outside == len(run.pairs.escaped) > 20
+    cells = grid.point_to_cell(run.pairs.escaped)
+    assert np.all(run.analysis.labels[cells] == -1)
+    assert run.analysis.cells.escaping[cells].all()
+    assert run.coverage() == 0.0

@@ -24,9 +24,8 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
-import torch
-
 import rl_roa.envs  # noqa: F401  (registers the rl_roa/... ids)
+import torch
 from rl_roa.callbacks import PolicyFunction, resolve_system
 from rl_roa.callbacks.training import TerminationPenalty, seed_everything
 
@@ -53,9 +52,10 @@ class GoalShaping(gym.Wrapper):
 
 def score(model, env_id: str, subdiv: int) -> dict[str, float]:
     """True-RoA share of X and the TopMG roa_ratio of the deterministic policy."""
-    from rl_roa import TrueMap, analyze
     from rl_roa.envs.closed_loop import closed_loop_map, default_grid
     from rl_roa.envs.ground_truth import ground_truth_roa
+
+    from rl_roa import TrueMap, analyze
     from rl_roa.refine import goal_attractor
     from rl_roa.roa import roa_ratio
 
@@ -69,7 +69,12 @@ def score(model, env_id: str, subdiv: int) -> dict[str, float]:
     est = res.labels == node if node is not None else np.zeros(grid.n_cells, bool)
     share = float(truth.true_fraction.mean())
     ratio = float(roa_ratio(est, truth.true_fraction)) if share > 0 else 0.0
-    return {"share": share, "topmg_ratio": ratio, "score": share * min(ratio, 1.0)}
+    # Where the closed loop started at the goal point comes to rest (scaled by X's extent).
+    x = np.asarray(system.goal.center, dtype=np.float64)[None]
+    for _ in range(int(round(30.0 / system.dt))):
+        x = system.step_batch(x, controller(x))
+    rest = float(np.max(np.abs(system.goal.difference(x)[0]) / grid.period))
+    return {"share": share, "topmg_ratio": ratio, "rest": rest, "score": share * min(ratio, 1.0)}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -89,7 +94,15 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--learning-starts", type=int, default=1_000)
     p.add_argument("--eval-every", type=int, default=5_000)
     p.add_argument("--eval-subdiv", type=int, default=8)
+    p.add_argument(
+        "--rest-tol",
+        type=float,
+        default=None,
+        help="score 0 unless the loop from the goal point rests within this share of X",
+    )
+    p.add_argument("--init", default=None, help="continue training this saved SAC model")
     p.add_argument("--save", required=True)
+    p.add_argument("--checkpoints", default=None, help="folder for every evaluated checkpoint")
     p.add_argument("--log", default=None, help="JSON log of the evaluations")
     args = p.parse_args(argv)
 
@@ -105,15 +118,18 @@ def main(argv: list[str] | None = None) -> None:
         return env
 
     env = make_vec_env(make, n_envs=1, seed=args.seed)
-    model = SAC(
-        "MlpPolicy",
-        env,
-        gamma=args.gamma,
-        learning_starts=args.learning_starts,
-        policy_kwargs={"net_arch": [int(n) for n in args.net_arch.split(",") if n]},
-        seed=args.seed,
-        device="cpu",
-    )
+    if args.init:
+        model = SAC.load(args.init, env=env, device="cpu")
+    else:
+        model = SAC(
+            "MlpPolicy",
+            env,
+            gamma=args.gamma,
+            learning_starts=args.learning_starts,
+            policy_kwargs={"net_arch": [int(n) for n in args.net_arch.split(",") if n]},
+            seed=args.seed,
+            device="cpu",
+        )
     history: list[dict] = []
     best = {"score": -1.0}
     t0 = time.perf_counter()
@@ -122,9 +138,14 @@ def main(argv: list[str] | None = None) -> None:
         def _on_step(self) -> bool:
             if self.num_timesteps % args.eval_every == 0:
                 s = score(self.model, args.env, args.eval_subdiv)
+                if args.rest_tol is not None and s["rest"] > args.rest_tol:
+                    s["score"] = 0.0
                 s.update(step=self.num_timesteps, seconds=round(time.perf_counter() - t0, 1))
                 history.append(s)
                 print(json.dumps(s), flush=True)
+                if args.checkpoints:
+                    Path(args.checkpoints).mkdir(parents=True, exist_ok=True)
+                    self.model.save(Path(args.checkpoints) / f"step{self.num_timesteps}.zip")
                 if s["score"] > best["score"]:
                     best.update(s)
                     self.model.save(args.save)
