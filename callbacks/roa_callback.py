@@ -438,11 +438,14 @@ class RoACallback(BaseCallback):
             self.grid = system_grid(self.system)
         if self.tau is None:
             self.tau = float(getattr(self.system, "DEFAULT_TAU", 1.0))
+        self._goal_halfwidth = None
         if self.goal is None:
             goal = getattr(self.system, "goal", None)
             centre = getattr(goal, "center", None)
             if centre is not None:
                 self.goal = np.asarray(centre, dtype=np.float64).reshape(-1)
+                # The env's goal box: the goal attractor must lie in it (goal_attractor).
+                self._goal_halfwidth = getattr(goal, "halfwidth", None)
             else:
                 warnings.warn(
                     "RoACallback found no goal (env.goal.center); roa/coverage will be the "
@@ -567,7 +570,7 @@ class RoACallback(BaseCallback):
 
         if self.goal is None:
             return max(result.attractors, key=result.coverage) if result.attractors else None
-        return goal_attractor(result, self.goal)
+        return goal_attractor(result, self.goal, self._goal_halfwidth)
 
     def analyze_policy(self) -> dict[str, Any]:
         """Run one analysis of the current policy and return its history entry.

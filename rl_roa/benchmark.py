@@ -207,6 +207,7 @@ def run_method(
         truth = ground_truth_roa(row.env_id, controller, grid, progress=show_progress)
     phi = closed_loop_map(row.env_id, controller, tau=row.tau)
     goal = phi.system.goal.center
+    halfwidth = phi.system.goal.halfwidth
     t0 = time.perf_counter()
     out: dict[str, Any] = {
         "row": row.key,
@@ -219,7 +220,7 @@ def run_method(
         res = analyze(
             TrueMap(phi, padding=row.padding), grid, escape=row.escape, show_progress=show_progress
         )
-        node = goal_attractor(res, goal)
+        node = goal_attractor(res, goal, halfwidth)
         est = res.labels == node if node is not None else np.zeros(grid.n_cells, bool)
         out.update(morse_nodes=res.n_morse, attractors=len(res.attractors))
     elif method == "gpmg":
@@ -231,6 +232,7 @@ def run_method(
             rounds=rounds,
             per_round=per_round,
             goal_point=goal,
+            goal_halfwidth=halfwidth,
             seed=seed,
             escape=row.escape,
             show_progress=show_progress,

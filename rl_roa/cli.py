@@ -85,6 +85,7 @@ def _analyze(args: argparse.Namespace) -> int:
     controller = load_controller(args.controller, args.env)
     phi = closed_loop_map(system, controller, tau=args.tau)
     goal = getattr(getattr(system, "goal", None), "center", None)
+    halfwidth = getattr(getattr(system, "goal", None), "halfwidth", None)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -108,7 +109,7 @@ def _analyze(args: argparse.Namespace) -> int:
         )
         from rl_roa.refine import goal_attractor
 
-        node = goal_attractor(result, goal)
+        node = goal_attractor(result, goal, halfwidth)
         propagations = phi.propagations
     else:
         run = gpmg(
@@ -120,6 +121,7 @@ def _analyze(args: argparse.Namespace) -> int:
             strategy=args.strategy,
             confidence=args.confidence,
             goal_point=goal,
+            goal_halfwidth=halfwidth,
             budget=args.budget,
             true_fraction=None if truth is None else truth.true_fraction,
             seed=args.seed,

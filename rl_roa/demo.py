@@ -76,7 +76,7 @@ def analyse_examples(out: Path) -> None:
     truth = ground_truth_roa(env_id, "lqr", grid, progress=True)
     phi = closed_loop_map(env_id, "lqr", tau=1.0)
     res = analyze(phi, grid, padding=1.0, show_progress=True)
-    goal = goal_attractor(res, [0.0, 0.0])
+    goal = goal_attractor(res, [0.0, 0.0], phi.system.goal.halfwidth)
     _print_result(
         f"pendulum, saturated LQR, TopMG ({phi.propagations:,} propagations)",
         res,
@@ -88,7 +88,13 @@ def analyse_examples(out: Path) -> None:
     phi = closed_loop_map(env_id, "lqr", tau=1.0)
     t = time.perf_counter()
     run = gpmg(
-        phi, grid, samples=300, goal_point=[0.0, 0.0], seed=0, true_fraction=truth.true_fraction
+        phi,
+        grid,
+        samples=300,
+        goal_point=[0.0, 0.0],
+        goal_halfwidth=phi.system.goal.halfwidth,
+        seed=0,
+        true_fraction=truth.true_fraction,
     )
     _print_result(
         f"pendulum, saturated LQR, GPMG ({run.propagations:,} propagations, "

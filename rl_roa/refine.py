@@ -64,30 +64,49 @@ class GPMGResult:
         return 0.0 if self.goal is None else self.analysis.coverage(self.goal)
 
 
-def goal_attractor(result: AnalysisResult, goal_point) -> int | None:
+def goal_attractor(
+    result: AnalysisResult, goal_point, halfwidth=None, *, margin_cells: float = 2.0
+) -> int | None:
     """The attractor of interest: the attractor whose Morse set holds ``goal_point``.
 
     Falls back to the attractor whose set comes nearest the goal (within 5 % of X's extent
     per dimension), and None when there is none: an attractor elsewhere whose *region*
     holds the goal is not the goal's (a hanging pendulum's basin may hold the upright
     state when the policy cannot balance).
+
+    With ``halfwidth`` (the goal box ``goal_point ± halfwidth``, as in the ground truth),
+    the attractor must also lie inside that box grown by ``margin_cells`` cells: a large
+    recurrent set that merely passes through the goal (a pendulum rotating for ever) is no
+    certificate of reaching it and staying.
     """
     if goal_point is None or not result.attractors:
         return None
     goal_point = np.asarray(goal_point, dtype=float)
-    node = result.node_containing(goal_point)
-    if node is not None and node in result.attractors:
-        return node
     grid = result.grid
 
+    def box(a: int) -> tuple[np.ndarray, np.ndarray]:
+        d = result.morse_graph.nodes[a]
+        return np.asarray(d["lower"]), np.asarray(d["upper"])
+
     def dist(a: int) -> float:
-        lo = np.asarray(result.morse_graph.nodes[a]["lower"])
-        hi = np.asarray(result.morse_graph.nodes[a]["upper"])
+        lo, hi = box(a)
         gap = grid.wrap_difference(np.clip(goal_point, lo, hi) - goal_point)
         return float(np.max(np.abs(gap) / grid.period))
 
-    best = min(result.attractors, key=dist)
-    return best if dist(best) < 0.05 else None
+    node = result.node_containing(goal_point)
+    if node is None or node not in result.attractors:
+        node = min(result.attractors, key=dist)
+        if dist(node) >= 0.05:
+            return None
+    if halfwidth is not None:
+        reach = np.asarray(halfwidth, dtype=float) + margin_cells * grid.width
+        lo, hi = box(node)
+        lo_d = grid.wrap_difference(lo - goal_point)
+        extent = hi - lo
+        inside = (lo_d >= -reach - 1e-12) & (lo_d + extent <= reach + 1e-12)
+        if not np.all(inside):
+            return None
+    return node
 
 
 def _boundary_cells(grid: Grid, mask: np.ndarray) -> np.ndarray:
@@ -153,6 +172,7 @@ def gpmg(
     strategy: str = "roa",
     confidence: float = 0.95,
     goal_point=None,
+    goal_halfwidth=None,
     budget: int | None = None,
     patience: int | None = None,
     true_fraction: np.ndarray | None = None,
@@ -184,6 +204,9 @@ def gpmg(
         Pointwise confidence 1 − δ of the map.
     goal_point : array_like, shape (M,), optional
         A state in the attractor of interest (the goal).
+    goal_halfwidth : array_like, shape (M,), optional
+        Half-widths of the goal box: the goal attractor must lie in it (up to two cells,
+        see :func:`goal_attractor`).
     budget : int, optional
         Stop before a round would exceed this many propagations.
     patience : int, optional
@@ -232,7 +255,7 @@ def gpmg(
         gmap = GPMap(gp, confidence=confidence, escaped=pairs.escaped)
         result = analyze(gmap, grid, rule=rule, escape=escape, show_progress=show_progress)
         result.seconds["fit"] = t_fit
-        goal = goal_attractor(result, goal_point)
+        goal = goal_attractor(result, goal_point, goal_halfwidth)
         entry.update(
             pairs=int(pairs.n_pairs),
             propagations=int(pairs.propagations),

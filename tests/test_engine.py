@@ -237,3 +237,16 @@ def test_padding_does_not_push_a_boundary_attractor_out_of_x():
     (a,) = res.attractors
     assert res.morse_graph.nodes[a]["upper"][0] == 1.0
     assert res.coverage(a) == 1.0
+
+
+def test_a_cycle_through_the_goal_is_not_the_goal_attractor():
+    from rl_roa.refine import goal_attractor
+
+    grid = Grid([-np.pi, -1], [np.pi, 1], (32, 32), periodic=[True, False])
+    res = analyze(rotation, grid)
+    (node,) = res.attractors
+    assert goal_attractor(res, [0.0, 0.0]) == node  # it passes through the goal point
+    assert goal_attractor(res, [0.0, 0.0], [0.1, 0.1]) is None  # but never stays there
+    # A spiral's attractor does lie in a small goal box.
+    spiral_res = analyze(spiral, Grid([-2, -2], [2, 2], (64, 64)))
+    assert goal_attractor(spiral_res, [0.0, 0.0], [0.05, 0.05]) in spiral_res.attractors
