@@ -30,6 +30,24 @@ from rl_roa.callbacks import PolicyFunction, resolve_system
 from rl_roa.callbacks.training import TerminationPenalty, seed_everything
 
 
+class SpeedPenalty(gym.Wrapper):
+    """Subtract ``weight * (a[0] + 1) / 2`` from the reward: a cost on the first action.
+
+    For ``rl_roa/Ackermann-v0`` ``a[0]`` is the normalised speed (-1 is standing still), so
+    this teaches the car to stop in the goal instead of creeping around it.
+    """
+
+    def __init__(self, env: gym.Env, weight: float) -> None:
+        super().__init__(env)
+        self.weight = float(weight)
+
+    def step(self, action):
+        """Step; the reward pays for the first action component."""
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        a0 = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -1.0, 1.0))
+        return obs, float(reward) - self.weight * (a0 + 1.0) / 2.0, terminated, truncated, info
+
+
 class GoalShaping(gym.Wrapper):
     """Add ``-scale * sum(((x - goal) / (high - low))**2)`` to the reward (from info["state"])."""
 
@@ -89,6 +107,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--shaping", type=float, default=1.0)
     p.add_argument("--termination-penalty", type=float, default=0.0)
+    p.add_argument(
+        "--speed-penalty", type=float, default=0.0, help="cost on a[0] (Ackermann: speed)"
+    )
     p.add_argument("--net-arch", default="64,64")
     p.add_argument("--gamma", type=float, default=0.99)
     p.add_argument("--learning-starts", type=int, default=1_000)
@@ -113,6 +134,8 @@ def main(argv: list[str] | None = None) -> None:
         env = gym.make(args.env, reward="sparse")
         if args.shaping:
             env = GoalShaping(env, args.shaping)
+        if args.speed_penalty:
+            env = SpeedPenalty(env, args.speed_penalty)
         if args.termination_penalty:
             env = TerminationPenalty(env, args.termination_penalty)
         return env
