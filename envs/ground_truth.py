@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 from rl_roa.envs.closed_loop import as_system
 
-__all__ = ["GroundTruth", "ground_truth_roa", "sample_points", "default_cache_dir"]
+__all__ = ["GroundTruth", "ground_truth_roa", "default_cache_dir"]
 
 _FORMAT = 1
 
@@ -41,31 +41,6 @@ def default_cache_dir() -> Path:
     return base / "ground_truth"
 
 
-def sample_points(grid, samples_per_cell: int, cells=None) -> np.ndarray:
-    """Centres of the ``s**M`` sub-cells of each cell, cell-major, shape (n * s**M, M).
-
-    Parameters
-    ----------
-    grid : rl_roa.Grid
-    samples_per_cell : int
-        Must be ``s**M`` for an integer ``s >= 1``.
-    cells : array_like of int, optional
-        Flat cell indices (default all, in order).
-    """
-    m = grid.ndim
-    s = int(round(samples_per_cell ** (1.0 / m)))
-    if s < 1 or s**m != samples_per_cell:
-        raise ValueError(
-            f"samples_per_cell must be s**{m} for an integer s >= 1, got {samples_per_cell}"
-        )
-    if cells is None:
-        cells = np.arange(grid.n_cells)
-    lo, _ = grid.cell_box(cells)
-    sub = np.stack(np.meshgrid(*[np.arange(s)] * m, indexing="ij"), axis=-1).reshape(-1, m)
-    offsets = (sub + 0.5) / s * grid.width
-    return (lo[:, None, :] + offsets[None, :, :]).reshape(-1, m)
-
-
 @dataclass
 class GroundTruth:
     """Result of :func:`ground_truth_roa`.
@@ -75,7 +50,8 @@ class GroundTruth:
     grid : rl_roa.Grid
     samples_per_cell : int
     inside : ndarray of bool, shape (n_cells * samples_per_cell,)
-        Per sample (cell-major, see :func:`sample_points`): in the true RoA of the goal.
+        Per sample (cell-major, see :meth:`rl_roa.Grid.sub_cell_points`): in the true
+        RoA of the goal.
     true_fraction : ndarray of float, shape (n_cells,)
         Share of each cell's samples in the true RoA.
     params : dict
@@ -108,7 +84,7 @@ class GroundTruth:
 
     def samples(self) -> np.ndarray:
         """The sample states, shape (len(inside), M)."""
-        return sample_points(self.grid, self.samples_per_cell, self.cells)
+        return self.grid.sub_cell_points(self.samples_per_cell, self.cells)
 
     def scores(self, estimated) -> dict[str, float]:
         """``roa_ratio`` and ``false_positive`` of an estimated RoA mask (n_cells,).
@@ -309,7 +285,7 @@ def ground_truth_roa(
     total_steps = 0
     for c0 in starts:
         chunk = todo[c0 : c0 + cells_per_chunk]
-        x = sample_points(grid, spc, chunk)
+        x = grid.sub_cell_points(spc, chunk)
         ok, steps = _simulate(sysobj, controller, x, n_periods, substeps, hold_periods, exits_fail)
         inside[c0 * spc : c0 * spc + len(x)] = ok
         total_steps += steps

@@ -153,7 +153,7 @@ class AnalysisResult:
             data["morse_cells"] = {
                 str(n): c.tolist() for n, c in self.morse_graph.nodes(data="cells")
             }
-        text = json.dumps(data, default=_json_default)
+        text = json.dumps(data, default=json_default)
         if path is not None:
             with open(path, "w", encoding="utf-8") as fh:
                 fh.write(text)
@@ -166,7 +166,8 @@ class AnalysisResult:
         return plot_roa(self, path, **kwargs)
 
 
-def _json_default(obj):
+def json_default(obj):
+    """``json.dumps`` fallback for numpy scalars and arrays."""
     if isinstance(obj, np.integer | np.floating | np.bool_):
         return obj.item()
     if isinstance(obj, np.ndarray):

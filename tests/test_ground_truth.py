@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 from rl_roa.envs import default_grid, get_controller, ground_truth_roa
-from rl_roa.envs.ground_truth import default_cache_dir, sample_points
+from rl_roa.envs.ground_truth import default_cache_dir
 
 PEND = "rl_roa/Pendulum-v0"
 
@@ -69,13 +69,13 @@ def test_cache_dir_from_environment(monkeypatch, tmp_path):
 def test_sample_points_lie_in_their_cells():
     grid = default_grid("rl_roa/LunarLander1D-v0", shape=(4, 2, 2))
     for spc in (1, 8, 27):
-        pts = sample_points(grid, spc)
+        pts = grid.sub_cell_points(spc)
         assert pts.shape == (grid.n_cells * spc, 3)
         np.testing.assert_array_equal(
             grid.point_to_cell(pts), np.repeat(np.arange(grid.n_cells), spc)
         )
     with pytest.raises(ValueError, match="samples_per_cell"):
-        sample_points(grid, 6)
+        grid.sub_cell_points(6)
 
 
 def test_bad_arguments():

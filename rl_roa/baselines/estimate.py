@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from rl_roa.analysis import json_default as _json_default
 from rl_roa.grid import Grid
 from rl_roa.roa import false_positive, roa_ratio
 
@@ -243,11 +244,3 @@ class RoAEstimate:
         ax.set_ylabel(names[dims[1]])
         ax.set_title(title or f"{self.method}: {{V <= {self.level:.3g}}} ({grid.n_cells:,} cells)")
         return report._finish(fig, path)
-
-
-def _json_default(obj):
-    if isinstance(obj, np.integer | np.floating | np.bool_):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
