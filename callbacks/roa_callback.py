@@ -60,6 +60,7 @@ HISTORY_KEYS = (
     "seconds",
     "roa_ratio",
     "false_positive",
+    "empirical_precision",
     "failures",
     "pairs",
     "recorded_pairs",
@@ -223,6 +224,11 @@ class RoACallback(BaseCallback):
     report_dir : str or Path, optional
         Where the final report goes (default ``log_path / "report"``, else, when the model
         logs to TensorBoard, its run folder ``/ "roa_report"``, else no report).
+    certificate_checks : int, default 0
+        After each analysis, simulate the true env from this many cells certified in the
+        goal's RoA and log ``roa/empirical_precision``, the share that really reach the goal
+        (their propagations count in ``roa/propagations``); below ``confidence`` it is
+        flagged (``certificate_flag`` in the history, a :class:`RoAAnalysisWarning`).
     final_analysis : bool, default True
         Evaluate once more at the end of training if the last evaluation is older.
     strict : bool, default False
@@ -305,6 +311,7 @@ class RoACallback(BaseCallback):
         log_path: str | Path | None = None,
         best_model_save_path: str | Path | None = None,
         report_dir: str | Path | None = None,
+        certificate_checks: int = 0,
         final_analysis: bool = True,
         strict: bool = False,
         verbose: int = 0,
@@ -384,6 +391,11 @@ class RoACallback(BaseCallback):
         self.gp_kwargs = dict(gp_kwargs or {})
         self.seed = int(seed)
         self.final_analysis = bool(final_analysis)
+        if int(certificate_checks) != certificate_checks or certificate_checks < 0:
+            raise ValueError(
+                f"certificate_checks must be an integer >= 0, got {certificate_checks!r}"
+            )
+        self.certificate_checks = int(certificate_checks)
         self.log_path = None if log_path is None else Path(log_path)
         self.best_model_save_path = (
             None if best_model_save_path is None else Path(best_model_save_path)
@@ -647,6 +659,19 @@ class RoACallback(BaseCallback):
                 entry["false_positive"] = 0.0
             else:
                 entry.update(result.compare(node, truth))
+        if self.certificate_checks and node is not None:
+            precision, spent = self._check_certificate(result, node, controller, rng)
+            entry["empirical_precision"] = precision
+            propagations += spent
+            if precision < self.confidence:
+                entry["certificate_flag"] = 1
+                warnings.warn(
+                    f"RoACallback: at timestep {self.num_timesteps} only {precision:.1%} of "
+                    f"simulated certified states reached the goal, below the stated "
+                    f"confidence {self.confidence:.0%}: the certificate is not trustworthy",
+                    RoAAnalysisWarning,
+                    stacklevel=2,
+                )
         entry["propagations"] = int(propagations)
         result.metadata.update(
             method="gpmg",
@@ -663,6 +688,33 @@ class RoACallback(BaseCallback):
         entry["seconds"] = time.perf_counter() - t0
         return entry
 
+    def _check_certificate(self, result, node: int, controller, rng) -> tuple[float, int]:
+        """Simulate the true closed loop from certified cells: share that reach the goal.
+
+        ``certificate_checks`` cell centres drawn from RoA(node) are run through
+        :func:`rl_roa.envs.ground_truth.ground_truth_roa` (reach the goal box and stay for
+        the hold time, leaving X a failure) on the env's own dynamics. Returns the share
+        and the propagations spent (counted in ``roa/propagations``).
+        """
+        from rl_roa.envs.ground_truth import ground_truth_roa
+
+        certified = np.flatnonzero(result.labels == node)
+        if certified.size == 0:
+            return float("nan"), 0
+        pick = rng.choice(
+            certified, size=min(self.certificate_checks, certified.size), replace=False
+        )
+        truth = ground_truth_roa(
+            self.system,
+            controller,
+            self.grid,
+            samples_per_cell=1,
+            cells=pick,
+            use_cache=False,
+            progress=False,
+        )
+        return float(np.mean(truth.inside)), int(truth.propagations)
+
     def _log_entry(self, entry: dict[str, Any]) -> None:
         rec = self.logger.record
         for key in (
@@ -676,6 +728,7 @@ class RoACallback(BaseCallback):
             "seconds",
             "roa_ratio",
             "false_positive",
+            "empirical_precision",
         ):
             value = entry.get(key)
             # roa_ratio is NaN (undefined) when the true RoA is empty: logged as such.

@@ -1,0 +1,53 @@
+"""The empirical check of every certificate: simulate the true env from certified cells."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import rl_roa.envs  # noqa: F401  (registers the envs)
+import torch
+from rl_roa.callbacks import RoACallback
+from rl_roa.callbacks.roa_callback import RoAAnalysisWarning
+from rl_roa.envs.closed_loop import default_grid
+
+from tests._sb3 import FAST, events, tiny_model
+
+ENV_ID = "rl_roa/Pendulum-v0"
+torch.set_num_threads(1)
+
+
+class WrongGoal(RoACallback):
+    """Deliberately broken: calls the largest attractor the goal's, wherever it is."""
+
+    def _goal_node(self, result):
+        return max(result.attractors, key=result.coverage) if result.attractors else None
+
+
+def test_a_wrong_certificate_is_caught_and_flagged(tmp_path):
+    cb = WrongGoal(
+        eval_freq=300, grid=default_grid(ENV_ID, subdiv=10), certificate_checks=24, **FAST
+    )
+    model = tiny_model("SAC", gym.make(ENV_ID), tmp_path)
+    with pytest.warns(RoAAnalysisWarning, match="certificate is not trustworthy"):
+        model.learn(300, callback=cb)
+    (entry,) = [h for h in cb.history if "error" not in h]
+    # An untrained policy reaches the upright goal from (almost) nowhere.
+    assert entry["empirical_precision"] < cb.confidence
+    assert entry["certificate_flag"] == 1
+    logged = events(tmp_path).Scalars("roa/empirical_precision")
+    assert [e.step for e in logged] == [300]
+    assert logged[0].value == pytest.approx(entry["empirical_precision"])
+
+
+def test_precision_is_one_where_the_goal_attractor_is_certified(tmp_path):
+    cb = RoACallback(
+        eval_freq=300, grid=default_grid(ENV_ID, subdiv=10), certificate_checks=24, **FAST
+    )
+    model = tiny_model("SAC", gym.make(ENV_ID), tmp_path)
+    model.learn(300, callback=cb)
+    (entry,) = [h for h in cb.history if "error" not in h]
+    if entry["goal_node"] is None:
+        # No certificate at all: nothing to check, nothing logged.
+        assert "empirical_precision" not in entry
+    else:
+        assert entry["empirical_precision"] >= cb.confidence
+    assert np.isfinite(entry["propagations"])
