@@ -47,9 +47,8 @@ __all__ = [
 ]
 
 SOURCES = ("probe", "recorded", "both")
-#: Scalars kept per evaluation (in ``evaluations.npz`` and the report), NaN when unknown.
-HISTORY_KEYS = (
-    "timesteps",
+#: Per-evaluation scalars logged as ``roa/<key>`` (when known).
+LOGGED_KEYS = (
     "coverage",
     "goal_attractor_size",
     "morse_nodes",
@@ -61,6 +60,11 @@ HISTORY_KEYS = (
     "roa_ratio",
     "false_positive",
     "empirical_precision",
+)
+#: Scalars kept per evaluation (in ``evaluations.npz`` and the report), NaN when unknown.
+HISTORY_KEYS = (
+    "timesteps",
+    *LOGGED_KEYS,
     "failures",
     "pairs",
     "recorded_pairs",
@@ -717,19 +721,7 @@ class RoACallback(BaseCallback):
 
     def _log_entry(self, entry: dict[str, Any]) -> None:
         rec = self.logger.record
-        for key in (
-            "coverage",
-            "goal_attractor_size",
-            "morse_nodes",
-            "attractors",
-            "confidence",
-            "propagations",
-            "gp_rmse",
-            "seconds",
-            "roa_ratio",
-            "false_positive",
-            "empirical_precision",
-        ):
+        for key in LOGGED_KEYS:
             value = entry.get(key)
             # roa_ratio is NaN (undefined) when the true RoA is empty: logged as such.
             if value is not None and (np.isfinite(value) or key == "roa_ratio"):
