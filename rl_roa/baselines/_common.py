@@ -25,6 +25,7 @@ import numpy as np
 from rl_roa.grid import Grid
 
 __all__ = [
+    "on_states",
     "ClosedLoop",
     "as_closed_loop",
     "difference_box",
@@ -364,3 +365,13 @@ def cells_inside(
         samples_inside = _values(V, grid.wrap_difference(points - goal)) <= level
         inside &= samples_inside.reshape(grid.n_cells, samples_per_cell).all(axis=1)
     return inside, samples_inside
+
+
+def on_states(V: Callable, grid: Grid, goal: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """``V`` of differences to the goal as a function of states (periodic dims wrapped)."""
+    goal = np.array(goal, dtype=np.float64, copy=True)
+
+    def V_states(x: np.ndarray) -> np.ndarray:
+        return V(grid.wrap_difference(np.asarray(x, dtype=np.float64) - goal))
+
+    return V_states

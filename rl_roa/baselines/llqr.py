@@ -22,6 +22,7 @@ from rl_roa.baselines._common import (
     cells_inside,
     check_grid,
     difference_box,
+    on_states,
     verify_level,
 )
 from rl_roa.baselines.estimate import RoAEstimate, SolverFailure
@@ -192,9 +193,7 @@ def llqr(
     level, info = verify_level(V, cl, grid, points, c_box, margin=margin, decrease=decrease)
     inside, samples_in = cells_inside(V, grid, cl.goal, level, points, spc)
     goal_vec = cl.goal.copy()
-
-    def V_states(x: np.ndarray) -> np.ndarray:
-        return V(grid.wrap_difference(np.asarray(x, dtype=np.float64) - goal_vec))
+    V_states = on_states(V, grid, goal_vec)
 
     return RoAEstimate(
         grid=grid,

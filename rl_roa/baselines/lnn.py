@@ -35,6 +35,7 @@ from rl_roa.baselines._common import (
     cells_inside,
     check_grid,
     difference_box,
+    on_states,
     verify_level,
 )
 from rl_roa.baselines.estimate import RoAEstimate
@@ -311,9 +312,7 @@ def lnn(
         if num_threads is not None:
             torch.set_num_threads(old_threads)
     goal_vec = cl.goal.copy()
-
-    def V_states(xs: np.ndarray) -> np.ndarray:
-        return V(grid.wrap_difference(np.asarray(xs, dtype=np.float64) - goal_vec))
+    V_states = on_states(V, grid, goal_vec)
 
     return RoAEstimate(
         grid=grid,
