@@ -7,8 +7,8 @@ resolve_system
 PolicyFunction
     An SB3 policy as a batched state -> normalised action function.
 ClosedLoopMap
-    ``phi_tau``: states (N, M) -> states after ``tau`` seconds under the policy, counting
-    propagations.
+    ``phi_tau`` under the policy (the engine's :class:`rl_roa.closed_loop.ClosedLoopMap`,
+    re-exported here).
 
 A *system* is any object with the attributes of :class:`rl_roa.envs.base.BenchmarkEnv` that
 the analysis needs: ``state_space`` (a ``Box`` X), ``periodic`` (bool mask), ``dt`` (control
@@ -25,6 +25,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from rl_roa.closed_loop import ClosedLoopMap
 from rl_roa.grid import Grid
 
 __all__ = ["ClosedLoopMap", "PolicyFunction", "resolve_system", "system_grid"]
@@ -150,76 +151,3 @@ class PolicyFunction:
             return a
         unit = (a - self.low) / (self.high - self.low)
         return self.sys_low + unit * (self.sys_high - self.sys_low)
-
-
-class ClosedLoopMap:
-    """The time-``tau`` map of the closed loop ``x' = f(x, pi(x))``, batched.
-
-    Parameters
-    ----------
-    system : object
-        The batched dynamics (see :func:`resolve_system`).
-    controller : callable
-        States (N, M) -> normalised actions (N, U), e.g. :class:`PolicyFunction`; held for one
-        control period ``system.dt``.
-    tau : float
-        Horizon in seconds, a whole multiple of ``system.dt``.
-
-    Attributes
-    ----------
-    propagations : int
-        Integrator steps of one state spent so far (states that leave X along a non-periodic
-        dimension or become non-finite stop and cost nothing more).
-    n_control : int
-        Control periods per call.
-
-    Examples
-    --------
-    >>> import rl_roa.envs
-    >>> system = resolve_system("rl_roa/Pendulum-v0")
-    >>> phi = ClosedLoopMap(system, lambda x: np.zeros((len(x), 1)), tau=0.1)
-    >>> phi(np.zeros((3, 2))).shape, phi.propagations
-    ((3, 2), 30)
-    """
-
-    def __init__(self, system: Any, controller, tau: float) -> None:
-        if not callable(controller):
-            raise TypeError(f"controller must be callable, got {type(controller).__name__}")
-        dt = float(system.dt)
-        if not (np.isfinite(tau) and tau > 0):
-            raise ValueError(f"tau must be a positive number of seconds, got {tau!r}")
-        k = int(round(tau / dt))
-        if k < 1 or abs(k * dt - tau) > 1e-9 * max(1.0, tau):
-            raise ValueError(f"tau={tau!r} is not a whole multiple of the env's dt={dt!r}")
-        self.system = system
-        self.controller = controller
-        self.tau = float(tau)
-        self.n_control = k
-        self.n_substeps = int(getattr(system, "n_substeps", 1))
-        self.low = np.asarray(system.state_space.low, dtype=np.float64)
-        self.high = np.asarray(system.state_space.high, dtype=np.float64)
-        self.periodic = np.asarray(system.periodic, dtype=bool)
-        self.propagations = 0
-
-    def _inside(self, x: np.ndarray) -> np.ndarray:
-        with np.errstate(invalid="ignore"):
-            ok = (x >= self.low) & (x <= self.high)
-        ok[:, self.periodic] = True
-        return np.all(ok & np.isfinite(x), axis=1)
-
-    def __call__(self, states) -> np.ndarray:
-        """Images after ``tau`` seconds, shape (N, M); escaped states keep their last value."""
-        x = np.array(states, dtype=np.float64, copy=True)
-        if x.ndim != 2:
-            raise ValueError(f"states must have shape (N, M), got {x.shape}")
-        active = self._inside(x)
-        for _ in range(self.n_control):
-            idx = np.flatnonzero(active)
-            if idx.size == 0:
-                break
-            xa = x[idx]
-            a = self.controller(xa)
-            x[idx] = self.system.step_batch(xa, a)
-            self.propagations += idx.size * self.n_substeps
-            active[idx] = self._inside(x[idx])
-        return x

@@ -473,7 +473,7 @@ class RoACallback(BaseCallback):
             raise ValueError(f"goal must have {self.grid.ndim} entries, got {self.goal.tolist()}")
         # Validates tau against the env's control period.
         probe_map = ClosedLoopMap(self.system, lambda x: x, self.tau)
-        per_pair = probe_map.n_control * probe_map.n_substeps
+        per_pair = probe_map.steps_per_call
         n_probe = min(self.probe_budget // per_pair, self.max_probe)
         if self.source in ("probe", "both") and n_probe < self.grid.ndim + 1:
             raise ValueError(

@@ -4,15 +4,15 @@
 that runs the closed loop for ``tau`` seconds (controller evaluated once per control period,
 zero-order hold) and counts propagations. Returned states are **wrapped** into X along the
 periodic dimensions (the engine re-lifts images relative to the image of the cell centre).
-Non-finite results stay NaN (the engine sends them to its sink); states that leave X along a
-non-periodic dimension are integrated on regardless (the engine decides what escaping means).
+States that leave X along a non-periodic dimension, or become non-finite, stop there and cost
+no more propagations (``stop_outside=False`` integrates on).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 
-import numpy as np
+from rl_roa.closed_loop import ClosedLoopMap as _EngineClosedLoopMap
 
 __all__ = ["ClosedLoopMap", "closed_loop_map", "default_grid", "as_system"]
 
@@ -42,85 +42,30 @@ def as_system(system):
     raise TypeError(f"cannot make a system out of {system!r}")
 
 
-class ClosedLoopMap:
-    """Batched time-τ map ``x -> phi_tau(x)`` of ``system`` under ``controller``.
+class ClosedLoopMap(_EngineClosedLoopMap):
+    """:class:`rl_roa.closed_loop.ClosedLoopMap` of a system given as an env id or env.
 
-    Parameters
-    ----------
-    system : BenchmarkEnv or StateAdapter
-        See :func:`as_system`.
-    controller : callable
-        ``(N, M) -> (N, U)`` actions in the system's action units (normalised for benchmark
-        envs, stock units for adapters).
-    tau : float
-        Duration in seconds; a whole number of control periods.
-    control_period : float, optional
-        Zero-order-hold period of the controller, a whole multiple of ``sim_dt``
-        (default: the system's ``dt``).
-
-    Attributes
-    ----------
-    propagations : int
-        Integrator steps times states spent so far (DESIGN §1).
-    n_periods : int
-        Control periods per call.
+    ``system`` goes through :func:`as_system` (``"rl_roa/Pendulum-v0"``, ``"Pendulum-v1"``,
+    an env instance, …); everything else is the engine's class.
     """
 
-    def __init__(self, system, controller: Callable, tau: float, control_period=None) -> None:
-        self.system = as_system(system)
-        if not callable(controller):
-            raise TypeError(f"controller must be callable, got {controller!r}")
-        self.controller = controller
-        period = self.system.dt if control_period is None else float(control_period)
-        sub = period / self.system.sim_dt
-        if period <= 0 or abs(sub - round(sub)) > 1e-9:
-            raise ValueError(
-                f"control_period={period} must be a positive multiple of sim_dt="
-                f"{self.system.sim_dt}"
-            )
-        n = float(tau) / period
-        if tau <= 0 or abs(n - round(n)) > 1e-9:
-            raise ValueError(
-                f"tau={tau} must be a positive multiple of the control period {period}"
-            )
-        self.tau = float(tau)
-        self.control_period = period
-        self.substeps = int(round(sub))
-        self.n_periods = int(round(n))
-        self.propagations = 0
-
-    @property
-    def steps_per_call(self) -> int:
-        """Propagations per state and call."""
-        return self.n_periods * self.substeps
-
-    @property
-    def grid_box(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(lower, upper, periodic)`` of the state box X."""
-        s = self.system
-        return s.state_space.low.copy(), s.state_space.high.copy(), np.array(s.periodic)
-
-    def __call__(self, states) -> np.ndarray:
-        """Images of states (N, M) after ``tau`` seconds, periodic dims wrapped."""
-        x = np.asarray(states, dtype=np.float64)
-        m = self.system.state_space.shape[0]
-        if x.ndim != 2 or x.shape[1] != m:
-            raise ValueError(f"states must have shape (N, {m}), got {x.shape}")
-        for _ in range(self.n_periods):
-            with np.errstate(invalid="ignore", over="ignore"):
-                u = self.controller(x)
-            x = self.system.step_batch(x, u, n_substeps=self.substeps)
-        self.propagations += x.shape[0] * self.steps_per_call
-        return x
-
-    def __repr__(self) -> str:
-        return (
-            f"ClosedLoopMap({type(self.system).__name__}, tau={self.tau}, "
-            f"propagations={self.propagations:,})"
+    def __init__(
+        self,
+        system,
+        controller: Callable,
+        tau: float,
+        control_period=None,
+        *,
+        stop_outside: bool = True,
+    ) -> None:
+        super().__init__(
+            as_system(system), controller, tau, control_period, stop_outside=stop_outside
         )
 
 
-def closed_loop_map(system, controller, tau: float | None = None, control_period=None):
+def closed_loop_map(
+    system, controller, tau: float | None = None, control_period=None, *, stop_outside: bool = True
+):
     """The time-τ closed-loop map for the engine (:class:`ClosedLoopMap`).
 
     Parameters
@@ -133,6 +78,9 @@ def closed_loop_map(system, controller, tau: float | None = None, control_period
         Seconds (default: the system's ``DEFAULT_TAU``).
     control_period : float, optional
         Zero-order-hold period (default: the system's ``dt``).
+    stop_outside : bool, default True
+        Stop states that leave X (see :class:`rl_roa.closed_loop.ClosedLoopMap`); False
+        follows them outside, e.g. to test a controller's physics.
 
     Examples
     --------
@@ -149,7 +97,7 @@ def closed_loop_map(system, controller, tau: float | None = None, control_period
         controller = get_controller(sysobj, controller)
     if tau is None:
         tau = getattr(sysobj, "DEFAULT_TAU", 1.0)
-    return ClosedLoopMap(sysobj, controller, tau, control_period)
+    return ClosedLoopMap(sysobj, controller, tau, control_period, stop_outside=stop_outside)
 
 
 def default_grid(system, shape=None, subdiv: int | None = None):

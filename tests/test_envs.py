@@ -217,7 +217,9 @@ def test_lander_stopping_distance_matches_simulation():
     ],
 )
 def test_reference_controllers_reach_goal(env_id, name, x0):
-    phi = closed_loop_map(env_id, name, tau=40.0 if "Mountain" in env_id else 25.0)
+    # The physics of the controller: follow the swing-up even where it leaves X.
+    tau = 40.0 if "Mountain" in env_id else 25.0
+    phi = closed_loop_map(env_id, name, tau=tau, stop_outside=False)
     y = phi(np.array([x0]))
     assert phi.system.goal.contains(y)[0], y
 
@@ -238,7 +240,8 @@ def test_closed_loop_map_counts_propagations():
 def test_closed_loop_map_keeps_nan():
     phi = closed_loop_map("rl_roa/Pendulum-v0", "lqr", tau=0.1)
     y = phi(np.array([[np.nan, 0.0], [0.1, 0.0]]))
-    assert np.all(np.isnan(y[0])) and np.all(np.isfinite(y[1]))
+    # A non-finite state stops where it is: its image stays non-finite (-> the sink).
+    assert np.isnan(y[0, 0]) and not np.all(np.isfinite(y[0])) and np.all(np.isfinite(y[1]))
 
 
 def test_default_grid():
