@@ -65,7 +65,12 @@ class GPMGResult:
 
 
 def goal_attractor(
-    result: AnalysisResult, goal_point, halfwidth=None, *, margin_cells: float = 2.0
+    result: AnalysisResult,
+    goal_point,
+    halfwidth=None,
+    *,
+    margin_cells: float = 2.0,
+    margin_fraction: float = 0.15,
 ) -> int | None:
     """The attractor of interest: the attractor whose Morse set holds ``goal_point``.
 
@@ -75,9 +80,13 @@ def goal_attractor(
     state when the policy cannot balance).
 
     With ``halfwidth`` (the goal box ``goal_point ± halfwidth``, as in the ground truth),
-    the attractor must also lie inside that box grown by ``margin_cells`` cells: a large
-    recurrent set that merely passes through the goal (a pendulum rotating for ever) is no
-    certificate of reaching it and staying.
+    the attractor must also lie inside that box grown by ``margin_cells`` cells or
+    ``margin_fraction`` of X's extent, whichever is larger: a large recurrent set that merely
+    passes through the goal (a pendulum rotating for ever) is no certificate of reaching it,
+    while an outer approximation of the goal equilibrium a few cells (or a GP's uncertainty)
+    wide still is. What such a certificate promises — reaching that neighbourhood of the
+    goal — is what ``roa_ratio``/``false_positive`` and the callback's empirical check
+    measure against the simulated truth.
     """
     if goal_point is None or not result.attractors:
         return None
@@ -99,7 +108,8 @@ def goal_attractor(
         if dist(node) >= 0.05:
             return None
     if halfwidth is not None:
-        reach = np.asarray(halfwidth, dtype=float) + margin_cells * grid.width
+        slack = np.maximum(margin_cells * grid.width, margin_fraction * grid.period)
+        reach = np.asarray(halfwidth, dtype=float) + slack
         lo, hi = box(node)
         lo_d = grid.wrap_difference(lo - goal_point)
         extent = hi - lo
