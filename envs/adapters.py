@@ -22,7 +22,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from rl_roa.envs.base import BoxGoal, wrap_states
+from rl_roa.envs.base import BoxGoal, in_box, wrap_states
 from rl_roa.envs.mountain_car import MAX_SPEED, mountain_car_update
 
 __all__ = [
@@ -88,11 +88,7 @@ class StateAdapter:
 
     def in_state_space(self, states) -> np.ndarray:
         """Finite and inside X along non-periodic dims, (N,)."""
-        x = np.atleast_2d(np.asarray(states, dtype=np.float64))
-        with np.errstate(invalid="ignore"):
-            ok = (x >= self.state_space.low) & (x <= self.state_space.high)
-        ok[:, self.periodic] = True
-        return np.all(ok & np.isfinite(x), axis=1)
+        return in_box(states, self.state_space.low, self.state_space.high, self.periodic)
 
     # -- batched model
     def obs_from_state(self, states) -> np.ndarray:

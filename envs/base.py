@@ -40,6 +40,15 @@ def wrap_states(states: np.ndarray, low: np.ndarray, high: np.ndarray, periodic:
     return out
 
 
+def in_box(states, low: np.ndarray, high: np.ndarray, periodic: np.ndarray) -> np.ndarray:
+    """Whether each state (N, M) is finite and inside ``[low, high]`` off the periodic dims."""
+    x = np.atleast_2d(np.asarray(states, dtype=np.float64))
+    with np.errstate(invalid="ignore"):
+        ok = (x >= low) & (x <= high)
+    ok[:, periodic] = True
+    return np.all(ok & np.isfinite(x), axis=1)
+
+
 @dataclass(frozen=True)
 class BoxGoal:
     """A box-shaped goal region ``|x - center| <= halfwidth`` (wrapped on periodic dims).
@@ -217,11 +226,7 @@ class BenchmarkEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def in_state_space(self, states) -> np.ndarray:
         """Whether each state (N, M) is finite and inside X along non-periodic dims, (N,)."""
-        x = np.atleast_2d(np.asarray(states, dtype=np.float64))
-        with np.errstate(invalid="ignore"):
-            ok = (x >= self.state_space.low) & (x <= self.state_space.high)
-        ok[:, self.periodic] = True
-        return np.all(ok & np.isfinite(x), axis=1)
+        return in_box(states, self.state_space.low, self.state_space.high, self.periodic)
 
     def physical_action(self, actions) -> np.ndarray:
         """Map normalised actions (N, U) in [-1, 1] (clipped) to physical units."""
