@@ -14,8 +14,11 @@ RoAAnalysisWarning
 
 from __future__ import annotations
 
+import copy
 import time
 import warnings
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +33,7 @@ from rl_roa.callbacks.closed_loop import (
 from rl_roa.callbacks.recorder import TransitionRecorder, transitions_to_trajectories
 from rl_roa.callbacks.selection import package_versions, policy_sha256
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.logger import Figure, HParam
+from stable_baselines3.common.logger import Figure, HParam, Logger
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from rl_roa.analysis import AnalysisResult, analyze
@@ -115,6 +118,27 @@ def simulated_ground_truth(
         )
 
     return truth
+
+
+@dataclass
+class _Snapshot:
+    """The policy of one evaluation, as the analysis sees it (see ``RoACallback._snapshot``)."""
+
+    timesteps: int
+    index: int  # 1, 2, ...: seeds the refinement, paces the figures
+    policy: Any
+    obs_transform: Any
+    policy_sha256: str
+    recorded: Pairs | None
+    recorded_envs: int
+
+
+def _frozen_normalizer(vec_normalize):
+    """``vec_normalize.normalize_obs`` with its statistics as they are now (None: no-op)."""
+    if not vec_normalize.norm_obs:
+        return None
+    obs_rms = copy.deepcopy(vec_normalize.obs_rms)
+    return lambda obs: vec_normalize._normalize_obs(obs, obs_rms)
 
 
 def _as_true_fraction(value) -> np.ndarray:
@@ -235,6 +259,14 @@ class RoACallback(BaseCallback):
         flagged (``certificate_flag`` in the history, a :class:`RoAAnalysisWarning`).
     final_analysis : bool, default True
         Evaluate once more at the end of training if the last evaluation is older.
+    background : bool, default False
+        Analyse off the training loop: at each evaluation a CPU copy of the policy (and of the
+        ``VecNormalize`` statistics) is taken at step ``t_k`` and analysed by a worker thread
+        while training goes on; its ``roa/*`` points are logged at step ``t_k`` when they
+        arrive (checked at every call). At most one analysis runs; a newer snapshot replaces
+        a waiting one (counted in :attr:`superseded`); the last one is awaited at the end of
+        training. The analysis is numpy, SciPy and torch work that mostly releases the GIL,
+        so a second core runs it beside the training (``benchmarks/results_callback.md``).
     strict : bool, default False
         Re-raise analysis errors instead of logging and counting them.
     verbose : int, default 0
@@ -249,6 +281,8 @@ class RoACallback(BaseCallback):
     last_result : AnalysisResult or None
         Its ``metadata["policy_sha256"]`` names the policy it certifies.
     failures : int
+    superseded : int
+        Background snapshots replaced by a newer one before their analysis started.
     best_coverage : float
         Highest ``roa/coverage`` so far (``-inf`` before the first successful evaluation).
     best_eval_index, best_timesteps : int or None
@@ -317,6 +351,7 @@ class RoACallback(BaseCallback):
         report_dir: str | Path | None = None,
         certificate_checks: int = 0,
         final_analysis: bool = True,
+        background: bool = False,
         strict: bool = False,
         verbose: int = 0,
     ) -> None:
@@ -395,6 +430,7 @@ class RoACallback(BaseCallback):
         self.gp_kwargs = dict(gp_kwargs or {})
         self.seed = int(seed)
         self.final_analysis = bool(final_analysis)
+        self.background = bool(background)
         if int(certificate_checks) != certificate_checks or certificate_checks < 0:
             raise ValueError(
                 f"certificate_checks must be an integer >= 0, got {certificate_checks!r}"
@@ -417,6 +453,11 @@ class RoACallback(BaseCallback):
         self.total_propagations = 0
         self.report_path: Path | None = None
         self._n_evals = 0
+        self.superseded = 0
+        self._executor: ThreadPoolExecutor | None = None
+        self._in_flight: tuple[_Snapshot, Future] | None = None
+        self._queued: _Snapshot | None = None
+        self._logger: Logger | None = None
         self._last_eval_timestep = -1
         self._next_eval_timestep = 0
         self._probe_x: np.ndarray | None = None
@@ -521,13 +562,17 @@ class RoACallback(BaseCallback):
             "roa/probe_budget": float(self.probe_budget),
             "roa/refine_rounds": float(self.refine_rounds),
             "roa/eval_freq": float(self.eval_freq),
+            "roa/background": float(self.background),
             "roa/seed": float(self.seed),
         }
         for key in ("learning_rate", "gamma", "batch_size", "buffer_size", "tau"):
             value = getattr(self.model, key, None)
             if isinstance(value, int | float) and not isinstance(value, bool):
                 hparams[f"algo/{key}"] = float(value)
-        self.logger.record("hparams", HParam(hparams, {"roa/coverage": 0.0}), exclude=_FIG_EXCLUDE)
+        self._roa_logger.record(
+            "hparams", HParam(hparams, {"roa/coverage": 0.0}), exclude=_FIG_EXCLUDE
+        )
+        self._roa_logger.dump(self.num_timesteps)
         if self.callback_on_new_best is not None:
             self.callback_on_new_best.on_training_start(self.locals, self.globals)
 
@@ -588,10 +633,50 @@ class RoACallback(BaseCallback):
             return max(result.attractors, key=result.coverage) if result.attractors else None
         return goal_attractor(result, self.goal, self._goal_halfwidth)
 
-    def analyze_policy(self) -> dict[str, Any]:
-        """Run one analysis of the current policy and return its history entry.
+    def _snapshot(self, detach: bool) -> _Snapshot:
+        """What one analysis needs from the training loop, taken at ``num_timesteps``.
 
-        Raises whatever the analysis raises; :meth:`_on_step` catches it unless ``strict``.
+        ``detach``: a CPU copy of the policy and a frozen copy of the ``VecNormalize``
+        statistics, so that training may go on while a worker analyses them (``background``);
+        otherwise the live policy (the training loop waits).
+        """
+        self._n_evals += 1
+        self._last_eval_timestep = self.num_timesteps
+        policy = self.model.policy
+        if detach:
+            policy = copy.deepcopy(policy).to("cpu")
+            policy.set_training_mode(False)
+        vec_normalize = self.model.get_vec_normalize_env()
+        transform = None
+        if vec_normalize is not None:
+            transform = _frozen_normalizer(vec_normalize) if detach else vec_normalize.normalize_obs
+        recorded, envs_seen = None, 0
+        if self._has_recorder and self.source in ("recorded", "both"):
+            recorded, envs_seen = self._recorded_pairs()
+        return _Snapshot(
+            timesteps=int(self.num_timesteps),
+            index=self._n_evals,
+            policy=policy,
+            obs_transform=transform,
+            policy_sha256=policy_sha256(policy),
+            recorded=recorded,
+            recorded_envs=envs_seen,
+        )
+
+    def analyze_policy(self) -> dict[str, Any]:
+        """Run one analysis of the current policy now and return its history entry.
+
+        Also sets :attr:`last_result`. Raises whatever the analysis raises; the periodic
+        evaluations catch it unless ``strict``.
+        """
+        entry, result, sigma = self._analyze(self._snapshot(detach=False))
+        self.last_result, self.last_sigma = result, sigma
+        return entry
+
+    def _analyze(self, snap: _Snapshot) -> tuple[dict[str, Any], AnalysisResult, np.ndarray]:
+        """GPMG on the snapshot's policy: the history entry, the result and the centre σ.
+
+        Touches neither the model nor the logger, so it may run in the background worker.
         """
         from rl_roa.refine import propose_states
         from rl_roa.surrogate import GPSurrogate
@@ -600,24 +685,21 @@ class RoACallback(BaseCallback):
         grid = self.grid
         grid.check_memory(self.memory_limit)
         # Under VecNormalize the policy sees normalised observations: query it the same way.
-        vec_normalize = self.model.get_vec_normalize_env()
-        transform = None if vec_normalize is None else vec_normalize.normalize_obs
-        controller = PolicyFunction(self.model.policy, self.system, obs_transform=transform)
+        controller = PolicyFunction(snap.policy, self.system, obs_transform=snap.obs_transform)
         phi = ClosedLoopMap(self.system, controller, self.tau)
         entry: dict[str, Any] = {
-            "timesteps": int(self.num_timesteps),
-            "policy_sha256": policy_sha256(self.model.policy),
+            "timesteps": snap.timesteps,
+            "policy_sha256": snap.policy_sha256,
         }
         pairs = Pairs(np.empty((0, grid.ndim)), np.empty((0, grid.ndim)))
         if self.source in ("probe", "both"):
             pairs = pairs + rollout_pairs(phi, self._probe_x, grid)
-        n_rec, envs_seen = 0, 0
-        if self._has_recorder and self.source in ("recorded", "both"):
-            rec, envs_seen = self._recorded_pairs()
-            n_rec = rec.n_pairs
-            pairs = pairs + rec
+        n_rec = 0
+        if snap.recorded is not None:
+            n_rec = snap.recorded.n_pairs
+            pairs = pairs + snap.recorded
         entry["recorded_pairs"] = n_rec
-        entry["recorded_envs"] = envs_seen
+        entry["recorded_envs"] = snap.recorded_envs
         if pairs.n_pairs < grid.ndim + 1:
             raise ValueError(
                 f"only {pairs.n_pairs} usable pairs for the GP fit (source={self.source!r}); "
@@ -625,7 +707,7 @@ class RoACallback(BaseCallback):
             )
         holdout = rollout_pairs(phi, self._holdout_x, grid) if self._holdout_x is not None else None
         fit_kwargs = {"seed": self.seed, **self.gp_kwargs}
-        rng = np.random.default_rng([self.seed, self._n_evals])
+        rng = np.random.default_rng([self.seed, snap.index])
         gp = GPSurrogate.fit(pairs.X, pairs.Y, grid, **fit_kwargs)
         gmap = GPMap(gp, confidence=self.confidence, escaped=pairs.escaped)
         result = analyze(gmap, grid, rule=self.rule, memory_limit=self.memory_limit)
@@ -669,28 +751,19 @@ class RoACallback(BaseCallback):
             propagations += spent
             if precision < self.confidence:
                 entry["certificate_flag"] = 1
-                warnings.warn(
-                    f"RoACallback: at timestep {self.num_timesteps} only {precision:.1%} of "
-                    f"simulated certified states reached the goal, below the stated "
-                    f"confidence {self.confidence:.0%}: the certificate is not trustworthy",
-                    RoAAnalysisWarning,
-                    stacklevel=2,
-                )
         entry["propagations"] = int(propagations)
         result.metadata.update(
             method="gpmg",
             confidence=self.confidence,
             source=self.source,
             tau=self.tau,
-            timesteps=int(self.num_timesteps),
+            timesteps=snap.timesteps,
             goal_node=node,
             gp=gp.info,
             policy_sha256=entry["policy_sha256"],
         )
-        self.last_result = result
-        self.last_sigma = gmap.center_sigma
         entry["seconds"] = time.perf_counter() - t0
-        return entry
+        return entry, result, gmap.center_sigma
 
     def _check_certificate(self, result, node: int, controller, rng) -> tuple[float, int]:
         """Simulate the true closed loop from certified cells: share that reach the goal.
@@ -719,8 +792,21 @@ class RoACallback(BaseCallback):
         )
         return float(np.mean(truth.inside)), int(truth.propagations)
 
+    @property
+    def _roa_logger(self) -> Logger:
+        """A logger writing to the model's outputs without flushing what the algorithm holds.
+
+        Its own key-value store: dumping ``roa/*`` at an evaluation's step (an earlier one
+        when the analysis ran in the background) leaves the algorithm's pending ``train/*``
+        values to the algorithm's own dump.
+        """
+        outputs = self.logger.output_formats
+        if self._logger is None or self._logger.output_formats is not outputs:
+            self._logger = Logger(self.logger.get_dir(), outputs)
+        return self._logger
+
     def _log_entry(self, entry: dict[str, Any]) -> None:
-        rec = self.logger.record
+        rec = self._roa_logger.record
         for key in LOGGED_KEYS:
             value = entry.get(key)
             # roa_ratio is NaN (undefined) when the true RoA is empty: logged as such.
@@ -732,67 +818,115 @@ class RoACallback(BaseCallback):
         rec("roa/failures", float(self.failures))
 
     def _log_figure(self, key: str, fig) -> None:
-        self.logger.record(key, Figure(fig, close=True), exclude=_FIG_EXCLUDE)
+        self._roa_logger.record(key, Figure(fig, close=True), exclude=_FIG_EXCLUDE)
 
     def _evaluate(self) -> bool:
-        """Analyse, log, save the history, and select the best model.
+        """Take a snapshot of the policy and analyse it, now or in the background.
 
         Returns
         -------
         bool
             ``False`` when ``callback_on_new_best`` asks to stop training.
         """
-        self._n_evals += 1
-        self._last_eval_timestep = self.num_timesteps
+        snap = self._snapshot(detach=self.background)
+        if not self.background:
+            return self._finish(snap, self._run(snap))
+        if self._in_flight is None:
+            self._submit(snap)
+        else:  # at most one in flight: the newest snapshot waits, an older waiting one goes
+            if self._queued is not None:
+                self.superseded += 1
+            self._queued = snap
+        return True
+
+    def _run(self, snap: _Snapshot):
+        """``_analyze`` with its failure caught (unless ``strict``): a triple or the error."""
         try:
-            entry = self.analyze_policy()
+            return self._analyze(snap)
         except Exception as exc:  # noqa: BLE001 - training must go on (unless strict)
             if self.strict:
                 raise
+            return exc
+
+    def _submit(self, snap: _Snapshot) -> None:
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rl-roa")
+        self._in_flight = (snap, self._executor.submit(self._run, snap))
+
+    def _collect(self, wait: bool) -> bool:
+        """Log the background analysis once it is done, and start the queued one.
+
+        ``wait``: block until nothing is in flight or queued (the end of training).
+        """
+        keep_training = True
+        while self._in_flight is not None:
+            snap, future = self._in_flight
+            if not (wait or future.done()):
+                break
+            self._in_flight = None
+            keep_training = self._finish(snap, future.result()) and keep_training
+            if self._queued is not None:
+                self._submit(self._queued)
+                self._queued = None
+        return keep_training
+
+    def _finish(self, snap: _Snapshot, outcome) -> bool:
+        """Log the outcome at the snapshot's step, save the history, select the best model."""
+        if isinstance(outcome, Exception):
             self.failures += 1
             entry = {
-                "timesteps": int(self.num_timesteps),
-                "error": f"{type(exc).__name__}: {exc}",
+                "timesteps": snap.timesteps,
+                "policy_sha256": snap.policy_sha256,
+                "error": f"{type(outcome).__name__}: {outcome}",
             }
             warnings.warn(
-                f"RoACallback: analysis at timestep {self.num_timesteps} failed "
+                f"RoACallback: analysis at timestep {snap.timesteps} failed "
                 f"({entry['error']}); training goes on (failure {self.failures}).",
                 RoAAnalysisWarning,
                 stacklevel=2,
             )
-        if "policy_sha256" not in entry:  # failed, or a subclass's analyze_policy
-            entry["policy_sha256"] = policy_sha256(self.model.policy)
+        else:
+            entry, self.last_result, self.last_sigma = outcome
+            if entry.get("certificate_flag"):
+                warnings.warn(
+                    f"RoACallback: at timestep {snap.timesteps} only "
+                    f"{entry['empirical_precision']:.1%} of simulated certified states reached "
+                    f"the goal, below the stated confidence {self.confidence:.0%}: the "
+                    "certificate is not trustworthy",
+                    RoAAnalysisWarning,
+                    stacklevel=2,
+                )
+        entry.setdefault("policy_sha256", snap.policy_sha256)
         entry["failures"] = self.failures
         self.total_propagations += int(entry.get("propagations", 0))
         self.history.append(entry)
         self._log_entry(entry)
-        if (
-            "error" not in entry
-            and self.figure_every
-            and (self._n_evals - 1) % self.figure_every == 0
-        ):
-            self._log_roa_figure("roa/map")
-        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
-        self.logger.dump(self.num_timesteps)
+        if "error" not in entry and self.figure_every and (snap.index - 1) % self.figure_every == 0:
+            self._log_roa_figure("roa/map", snap.timesteps)
+        self._roa_logger.record("time/total_timesteps", snap.timesteps, exclude="tensorboard")
+        self._roa_logger.dump(snap.timesteps)
         self._save_history()
         if self.verbose >= 1:
+            lag = self.num_timesteps - snap.timesteps
+            late = f" (logged {lag} timesteps later)" if lag else ""
             if "error" in entry:
-                print(f"RoA num_timesteps={self.num_timesteps}: failed ({entry['error']})")
+                print(f"RoA num_timesteps={snap.timesteps}: failed ({entry['error']}){late}")
             else:
                 print(
-                    f"RoA num_timesteps={self.num_timesteps}: coverage={entry['coverage']:.3f} "
+                    f"RoA num_timesteps={snap.timesteps}: coverage={entry['coverage']:.3f} "
                     f"(goal attractor {entry['goal_attractor_size']:.1%} of X), "
                     f"{entry['morse_nodes']} Morse sets, {entry['attractors']} attractors, "
-                    f"{entry['propagations']} propagations, {entry['seconds']:.1f} s"
+                    f"{entry['propagations']} propagations, {entry['seconds']:.1f} s{late}"
                 )
-        return self._select(entry)
+        return self._select(entry, snap.policy)
 
-    def _select(self, entry: dict[str, Any]) -> bool:
+    def _select(self, entry: dict[str, Any], policy) -> bool:
         """Keep the policy of the highest certified coverage so far (like ``EvalCallback``).
 
         On a strictly higher ``coverage`` than :attr:`best_coverage` (failed evaluations never
-        count): save the model to ``best_model_save_path / "best_model"`` (if given), update
-        the ``best_*`` attributes, then call ``callback_on_new_best``.
+        count): save the model with the evaluated ``policy``'s weights to
+        ``best_model_save_path / "best_model"`` (if given), update the ``best_*`` attributes,
+        then call ``callback_on_new_best``.
 
         Returns
         -------
@@ -805,7 +939,12 @@ class RoACallback(BaseCallback):
         if self.verbose >= 1:
             print(f"New best certified coverage: {float(coverage):.4f}")
         if self.best_model_save_path is not None:
-            self.model.save(self.best_model_save_path / "best_model")
+            live = self.model.policy
+            self.model.policy = policy  # a background snapshot may be older than the model
+            try:
+                self.model.save(self.best_model_save_path / "best_model")
+            finally:
+                self.model.policy = live
             self.best_model_path = self.best_model_save_path / "best_model.zip"
         self.best_coverage = float(coverage)
         self.best_eval_index = len(self.history) - 1
@@ -815,16 +954,17 @@ class RoACallback(BaseCallback):
             return bool(self.callback_on_new_best.on_step())
         return True
 
-    def _log_roa_figure(self, key: str) -> None:
+    def _log_roa_figure(self, key: str, timesteps: int) -> None:
         try:
             from rl_roa.report import plot_roa
         except ImportError as exc:  # the report module is optional for the callback
             warnings.warn(f"no RoA figure: {exc}", UserWarning, stacklevel=2)
             return
-        self._log_figure(key, plot_roa(self.last_result, title=self._figure_title()))
+        self._log_figure(key, plot_roa(self.last_result, title=self._figure_title(timesteps)))
 
-    def _figure_title(self) -> str:
-        return f"RoA of the policy at {self.num_timesteps:,} timesteps"
+    @staticmethod
+    def _figure_title(timesteps: int) -> str:
+        return f"RoA of the policy at {timesteps:,} timesteps"
 
     def _save_history(self) -> None:
         if self.log_path is None:
@@ -842,15 +982,16 @@ class RoACallback(BaseCallback):
 
     # ------------------------------------------------------------------ hooks
     def _on_step(self) -> bool:
+        keep_training = self._collect(wait=False) if self.background else True
         if self.eval_every_timesteps is not None:
             if self.num_timesteps >= self._next_eval_timestep:
                 steps = int(self.eval_every_timesteps)
                 behind = (self.num_timesteps - self._next_eval_timestep) // steps
                 self._next_eval_timestep += steps * (behind + 1)
-                return self._evaluate()
+                return self._evaluate() and keep_training
         elif self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
-            return self._evaluate()
-        return True
+            return self._evaluate() and keep_training
+        return keep_training
 
     def _report_folder(self) -> Path | None:
         if self.report_dir is not None:
@@ -863,8 +1004,16 @@ class RoACallback(BaseCallback):
         return Path(folder) / "roa_report" if folder else None
 
     def _on_training_end(self) -> None:
+        if self.background:
+            try:
+                self._collect(wait=True)  # the last snapshot is awaited, never dropped
+            finally:
+                if self._executor is not None:
+                    self._executor.shutdown(wait=True)
+                self._executor = None
         if self.final_analysis and self._last_eval_timestep != self.num_timesteps:
-            self._evaluate()
+            snap = self._snapshot(detach=False)
+            self._finish(snap, self._run(snap))
         if self.last_result is None:
             return
         folder = self._report_folder()
@@ -910,6 +1059,8 @@ class RoACallback(BaseCallback):
             "source": self.source,
             "probe_budget": self.probe_budget,
             "evaluations": len(self.history),
+            "background": self.background,
+            "superseded_snapshots": self.superseded,
             "failures": self.failures,
             "final_coverage": ok[-1]["coverage"] if ok else None,
             "total_propagations": int(self.total_propagations),
@@ -960,8 +1111,9 @@ class RoACallback(BaseCallback):
         # Coverage over training against timesteps: replaces the engine's history.png, drawn
         # against propagations (about the same at every evaluation, so meaningless here).
         fig_hist = plot_history(ok, Path(folder) / "history.png", x="timesteps")
-        self._log_figure("roa/report/roa", plot_roa(self.last_result, title=self._figure_title()))
+        title = self._figure_title(self.last_result.metadata.get("timesteps", self.num_timesteps))
+        self._log_figure("roa/report/roa", plot_roa(self.last_result, title=title))
         self._log_figure("roa/report/morse_graph", plot_morse_graph(self.last_result))
         self._log_figure("roa/report/coverage", fig_hist)
-        self.logger.dump(self.num_timesteps)
+        self._roa_logger.dump(self.num_timesteps)
         return index

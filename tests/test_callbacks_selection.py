@@ -36,11 +36,11 @@ class ScriptedRoACallback(RoACallback):
         super().__init__(figure_every=0, final_analysis=False, **kwargs)
         self.coverages = list(coverages)
 
-    def analyze_policy(self):
-        coverage = self.coverages[self._n_evals - 1]
+    def _analyze(self, snap):
+        coverage = self.coverages[snap.index - 1]
         if coverage is None:
             raise RuntimeError("scripted failure")
-        return {"timesteps": int(self.num_timesteps), "coverage": coverage}
+        return {"timesteps": snap.timesteps, "coverage": coverage}, None, None
 
 
 class SnapshotOnNewBest(BaseCallback):
