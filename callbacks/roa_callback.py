@@ -199,9 +199,10 @@ class RoACallback(BaseCallback):
     system : object, optional
         Batched dynamics (``step_batch``, ``obs_from_state``, ``state_space``, ...; see
         :func:`rl_roa.callbacks.resolve_system`). Default: found from ``env``.
-    grid : Grid, optional
+    grid : Grid or int, optional
         Default: the env's declared state box with ``2**min(6 M, 16)`` cells (64 x 64 for a
-        2-D state).
+        2-D state). An int ``k``: that box with ``2**k`` cells (handy in YAML files, e.g.
+        rl-baselines3-zoo's).
     tau : float, optional
         Horizon of the time-``tau`` map in seconds. Default: the env's ``DEFAULT_TAU``, else 1.
     confidence : float, default 0.95
@@ -404,8 +405,11 @@ class RoACallback(BaseCallback):
             raise ValueError(f"confidence must lie in (0, 1), got {confidence!r}")
         if tau is not None and not (np.isfinite(tau) and tau > 0):
             raise ValueError(f"tau must be a positive number of seconds, got {tau!r}")
-        if grid is not None and not isinstance(grid, Grid):
-            raise TypeError(f"grid must be an rl_roa.Grid, got {type(grid).__name__}")
+        if isinstance(grid, int | np.integer) and not isinstance(grid, bool):
+            if grid < 1:
+                raise ValueError(f"grid as an int is log2 of the cell count, >= 1; got {grid}")
+        elif grid is not None and not isinstance(grid, Grid):
+            raise TypeError(f"grid must be an rl_roa.Grid or an int, got {type(grid).__name__}")
         if rule not in ("downset", "strict"):
             raise ValueError(f"rule must be 'downset' or 'strict', got {rule!r}")
         self.eval_freq = int(eval_freq)
@@ -491,8 +495,8 @@ class RoACallback(BaseCallback):
 
     def _init_callback(self) -> None:
         self.system = self._find_system()
-        if self.grid is None:
-            self.grid = system_grid(self.system)
+        if not isinstance(self.grid, Grid):  # None or log2 of the cell count
+            self.grid = system_grid(self.system, self.grid)
         if self.tau is None:
             self.tau = float(getattr(self.system, "DEFAULT_TAU", 1.0))
         self._goal_halfwidth = None

@@ -121,7 +121,7 @@ def test_stop_training_on_coverage_threshold(tmp_path):
     assert cb.best_coverage == 0.7
 
 
-@pytest.mark.parametrize("algo", ["SAC", "TD3", "PPO"])
+@pytest.mark.parametrize("algo", sorted(ALGOS))
 def test_callback_works_with_continuous_action_algorithms(algo, tmp_path):
     cb = RoACallback(
         eval_freq=128, grid=_grid(), best_model_save_path=tmp_path / "best", strict=True, **FAST
