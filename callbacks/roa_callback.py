@@ -259,7 +259,10 @@ class RoACallback(BaseCallback):
         (their propagations count in ``roa/propagations``); below ``confidence`` it is
         flagged (``certificate_flag`` in the history, a :class:`RoAAnalysisWarning`).
     final_analysis : bool, default True
-        Evaluate once more at the end of training if the last evaluation is older.
+        Evaluate once more at the end of training unless the last evaluation saw the final
+        weights (compared by hash). An evaluation due on the last call of ``learn`` is always
+        run at the end of training instead: SB3 calls the callback before the gradient update
+        of a step, so the weights then are not yet the final ones.
     background : bool, default False
         Analyse off the training loop: at each evaluation a CPU copy of the policy (and of the
         ``VecNormalize`` statistics) is taken at step ``t_k`` and analysed by a worker thread
@@ -307,10 +310,8 @@ class RoACallback(BaseCallback):
     model's weights at the end of training), ``certifies_final_policy`` (whether the two
     agree) and ``best`` (the model selected by coverage).
 
-    The two hashes differ when the last evaluation failed, and also when it fell on the last
-    call of training: SB3 runs the callback *before* the gradient update of that step (and
-    PPO trains on its last rollout after it), so the model is updated once more after it and
-    ``final_analysis`` (which only compares timesteps) does not evaluate again.
+    The two hashes differ when the final analysis failed, or is off
+    (``final_analysis=False``) and the last evaluation came before the last call of ``learn``.
 
     Examples
     --------
@@ -463,6 +464,8 @@ class RoACallback(BaseCallback):
         self._queued: _Snapshot | None = None
         self._logger: Logger | None = None
         self._last_eval_timestep = -1
+        self._last_policy_sha256: str | None = None
+        self._deferred = False
         self._next_eval_timestep = 0
         self._probe_x: np.ndarray | None = None
         self._holdout_x: np.ndarray | None = None
@@ -657,12 +660,13 @@ class RoACallback(BaseCallback):
         recorded, envs_seen = None, 0
         if self._has_recorder and self.source in ("recorded", "both"):
             recorded, envs_seen = self._recorded_pairs()
+        self._last_policy_sha256 = policy_sha256(policy)
         return _Snapshot(
             timesteps=int(self.num_timesteps),
             index=self._n_evals,
             policy=policy,
             obs_transform=transform,
-            policy_sha256=policy_sha256(policy),
+            policy_sha256=self._last_policy_sha256,
             recorded=recorded,
             recorded_envs=envs_seen,
         )
@@ -992,10 +996,22 @@ class RoACallback(BaseCallback):
                 steps = int(self.eval_every_timesteps)
                 behind = (self.num_timesteps - self._next_eval_timestep) // steps
                 self._next_eval_timestep += steps * (behind + 1)
-                return self._evaluate() and keep_training
+                return self._due() and keep_training
         elif self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
-            return self._evaluate() and keep_training
+            return self._due() and keep_training
         return keep_training
+
+    def _due(self) -> bool:
+        """An evaluation is due: run it, unless this is the last call of ``learn``.
+
+        SB3 calls the callback before that step's gradient update (PPO trains on its last
+        rollout after it), so on the last call the weights are not yet the final ones: the
+        evaluation is deferred to ``_on_training_end``, at the same timestep.
+        """
+        if self.num_timesteps >= getattr(self.model, "_total_timesteps", np.inf):
+            self._deferred = True
+            return True
+        return self._evaluate()
 
     def _report_folder(self) -> Path | None:
         if self.report_dir is not None:
@@ -1015,7 +1031,10 @@ class RoACallback(BaseCallback):
                 if self._executor is not None:
                     self._executor.shutdown(wait=True)
                 self._executor = None
-        if self.final_analysis and self._last_eval_timestep != self.num_timesteps:
+        # By weights, not timesteps: SB3 updates the model once more after the last call.
+        stale = self._last_policy_sha256 != policy_sha256(self.model.policy)
+        if self._deferred or (self.final_analysis and stale):
+            self._deferred = False
             snap = self._snapshot(detach=False)
             self._finish(snap, self._run(snap))
         if self.last_result is None:

@@ -7,6 +7,38 @@ from rl_roa.envs.base import BenchmarkEnv
 
 __all__ = ["AcrobotEnv"]
 
+#: Batches at least this large take their sines and cosines from torch (vectorised SLEEF
+#: kernels, ~1-2 ns an element here against ~9 ns for numpy's float64 ``sin``, which made
+#: the trigonometry 70 % of an RK4 step: 2x the state-steps a second), but only when torch
+#: runs single-threaded (``torch.set_num_threads(1)``, as the benchmarks do). With more
+#: threads its pool, woken for every small op, made them ~10x *slower* than numpy on a shared
+#: 2-core machine, and switching the global thread count per call cost all of the gain; so
+#: then, and for small batches, numpy is used.
+_TORCH_TRIG_MIN = 1024
+
+
+def _torch_trig(n: int):
+    """The torch module when it should take the trigonometry of ``n`` elements, else None."""
+    if n < _TORCH_TRIG_MIN:
+        return None
+    try:
+        import torch
+    except ImportError:  # pragma: no cover - torch is a dependency of the engine
+        return None
+    return torch if torch.get_num_threads() == 1 else None
+
+
+def _sin_cos(*angles: np.ndarray) -> list[np.ndarray]:
+    """Sines of ``angles`` and the cosine of ``angles[-1]``, as numpy arrays."""
+    torch = _torch_trig(angles[0].size)
+    if torch is None:
+        return [np.sin(a) for a in angles] + [np.cos(angles[-1])]
+    with torch.no_grad():
+        ts = [torch.from_numpy(np.ascontiguousarray(a)) for a in angles]
+        out = [torch.sin(t).numpy() for t in ts]
+        out.append(torch.cos(ts[-1]).numpy())
+    return out
+
 
 class AcrobotEnv(BenchmarkEnv):
     r"""Acrobot: two links, torque at the elbow only.
@@ -108,14 +140,13 @@ class AcrobotEnv(BenchmarkEnv):
         g1c = (self.m1 * self.lc1 + self.m2 * self.l1) * self.g
         g2c = self.m2 * self.g * self.lc2
         b = self.damping
-        c2 = np.cos(t2)
-        s2 = np.sin(t2)
+        s12, s1, s2, c2 = _sin_cos(t1 + t2, t1, t2)
         as2 = a * s2
-        g2 = g2c * np.sin(t1 + t2)
+        g2 = g2c * s12
         # r1 = -h1, r2 = u - h2 (see bias)
         r1 = as2 * (2.0 * w1 + w2) * w2
         r1 -= b * w1
-        r1 -= g1c * np.sin(t1)
+        r1 -= g1c * s1
         r1 -= g2
         r2 = u[0] - as2 * w1 * w1
         r2 -= b * w2

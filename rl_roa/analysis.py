@@ -20,6 +20,8 @@ from rl_roa.morse import (
     MorseDecomposition,
     cell_graph,
     morse_decomposition,
+    prune_sink,
+    pruned_cell_graph,
 )
 from rl_roa.roa import RULES, false_positive, roa_labels, roa_ratio
 
@@ -27,6 +29,10 @@ __all__ = ["analyze", "AnalysisResult", "ShortTauWarning"]
 
 #: Median centre displacement (in cells) below which :func:`analyze` warns.
 MIN_DISPLACEMENT_CELLS = 2.0
+
+#: ``prune=None`` prunes sink-reaching cells (``escape="conservative"``) above this many
+#: cells, where a full cell graph (thousands of edges a cell in 4-D) no longer fits.
+PRUNE_AUTO_CELLS = 2**18
 
 
 class ShortTauWarning(UserWarning):
@@ -201,6 +207,8 @@ def analyze(
     max_image_cells: int | None = MAX_IMAGE_CELLS,
     show_progress: bool = False,
     keep: bool = True,
+    prune: bool | None = None,
+    subdivide: tuple[int, int] | None = None,
 ) -> AnalysisResult:
     """Morse graph and regions of attraction of a closed-loop map on a grid.
 
@@ -232,6 +240,19 @@ def analyze(
     keep : bool, default True
         Keep the image boxes, cell graph and decomposition on the result (for plots and
         refinement); False frees them.
+    prune : bool, optional
+        Sink pruning (``escape="conservative"`` only; see :func:`rl_roa.morse.prune_sink`):
+        cells that can reach the sink get no edges, found by box queries on a prefix sum,
+        and the cell graph is built on the others only. The labels are the same as without
+        it; the Morse graph keeps only the Morse sets that cannot reach the sink (and
+        ``result.cells``/``decomposition`` are those of the pruned graph, with
+        ``cell_ids``). With a :class:`GPMap` the means alone first decide what they can, so
+        σ is predicted only at the centres of the cells left. None (default): on above
+        :data:`PRUNE_AUTO_CELLS` cells.
+    subdivide : (int, int), optional
+        ``(k_min, k_max)``: adaptive subdivision from ``2**k_min`` to ``2**k_max`` cells
+        (see :func:`rl_roa.adaptive.analyze_adaptive`); ``grid`` then only gives X and its
+        periodic dimensions, and the result is on the uniform grid of ``2**k_max`` cells.
 
     Returns
     -------
@@ -251,12 +272,54 @@ def analyze(
         raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
     if escape not in ESCAPE_RULES:
         raise ValueError(f"escape must be one of {ESCAPE_RULES}, got {escape!r}")
-    grid.check_memory(memory_limit)
+    if subdivide is not None:
+        from rl_roa.adaptive import analyze_adaptive
+
+        return analyze_adaptive(
+            step,
+            grid,
+            subdivide,
+            padding=padding,
+            confidence=confidence,
+            rule=rule,
+            escape=escape,
+            memory_limit=memory_limit,
+            max_image_cells=max_image_cells,
+            show_progress=show_progress,
+            keep=keep,
+        )
+    if prune is None:
+        prune = grid.n_cells > PRUNE_AUTO_CELLS
+    prune = bool(prune) and escape == "conservative"
+    grid.check_memory(memory_limit, pruned=prune)
     box_map = as_box_map(step, padding=padding, confidence=confidence)
+    clear = getattr(box_map, "clear_cache", None)
+    if callable(clear):
+        clear()
     seconds: dict[str, float] = {}
+    meta: dict[str, Any] = {}
 
     t = time.perf_counter()
-    images = box_map.cell_images(grid, show_progress=show_progress)
+    pre_reach = None
+    evaluations = 0
+    if prune and isinstance(box_map, GPMap):
+        # The means alone (R boxes, a subset of F_mu) settle most sink-reaching cells; σ,
+        # the O(N^2) part of the GP, is then predicted only at the centres of the rest.
+        pre = box_map.cell_images(grid, show_progress=show_progress, sigma=False)
+        seconds["map_means"] = time.perf_counter() - t
+        t1 = time.perf_counter()
+        pre_pruning = prune_sink(grid, pre, max_image_cells=max_image_cells, settle=1e-3)
+        pre_reach = pre_pruning.reach
+        seconds["prune_means"] = time.perf_counter() - t1
+        evaluations += pre.evaluations
+        meta["sigma_cells"] = int(np.count_nonzero(~pre_reach))
+        del pre, pre_pruning
+        images = box_map.cell_images(
+            grid, show_progress=show_progress, cells=np.flatnonzero(~pre_reach)
+        )
+    else:
+        images = box_map.cell_images(grid, show_progress=show_progress)
+    evaluations += images.evaluations
     seconds["map"] = time.perf_counter() - t
 
     displacement = images.median_displacement(grid)
@@ -270,7 +333,19 @@ def analyze(
         )
 
     t = time.perf_counter()
-    cells = cell_graph(grid, images, escape=escape, max_image_cells=max_image_cells)
+    if prune:
+        pruning = prune_sink(grid, images, max_image_cells=max_image_cells, reach=pre_reach)
+        seconds["prune"] = time.perf_counter() - t
+        cells = pruned_cell_graph(grid, images, pruning)
+        meta.update(
+            sink_pruned_cells=int(np.count_nonzero(pruning.reach)),
+            prune_rounds=pruning.rounds,
+            too_wide_cells=pruning.too_wide,
+        )
+        del pruning
+    else:
+        cells = cell_graph(grid, images, escape=escape, max_image_cells=max_image_cells)
+        meta["too_wide_cells"] = int(np.count_nonzero(cells.too_wide))
     seconds["graph"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -288,7 +363,7 @@ def analyze(
         rule=rule,
         escape=escape,
         seconds=seconds,
-        evaluations=images.evaluations,
+        evaluations=evaluations,
         n_edges=cells.n_edges,
         images=images if keep else None,
         cells=cells if keep else None,
@@ -296,6 +371,7 @@ def analyze(
         metadata={
             "map": type(box_map).__name__,
             "median_displacement_cells": displacement,
-            "too_wide_cells": int(np.count_nonzero(cells.too_wide)),
+            "sink_pruning": prune,
+            **meta,
         },
     )

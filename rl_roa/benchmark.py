@@ -49,6 +49,10 @@ class Row:
     # (car at its speed limit, landed lander): the authors' labelling.
     escape: str = "conservative"
     baseline_kwargs: dict[str, Any] = field(default_factory=dict)
+    # Ground truth on this many random cells only (None: every cell): 4-D grids of 2^20
+    # cells would need ~10^10 simulated steps for all of them. Scores are then the subset
+    # estimates of GroundTruth.scores.
+    truth_cells: int | None = None
 
     @property
     def learned(self) -> bool:
@@ -151,7 +155,7 @@ ROWS: tuple[Row, ...] = (
         "Acro (LQR)",
         "rl_roa/Acrobot-v0",
         "lqr",
-        16,
+        20,
         ANALYTIC,
         {
             "lnn": (0.89, 5.7e9),
@@ -163,20 +167,35 @@ ROWS: tuple[Row, ...] = (
         gpmg=(500, 0, 10),
         quick_subdiv=12,
         quick_gpmg=(300, 0, 10),
+        padding=0.0,
+        truth_cells=8192,
     ),
     Row(
         "acro-hybrid",
         "Acro (Hybrid)",
         "rl_roa/Acrobot-v0",
         "hybrid",
-        16,
+        20,
         ("gpmg", "topmg"),
         {"lnn": (0.14, 533e6), "topmg": (0.99, 2.1e9), "gpmg": (1.0, 2.5e6)},
         gpmg=(1500, 0, 10),
         quick_subdiv=12,
         quick_gpmg=(400, 0, 10),
+        padding=0.0,
+        truth_cells=8192,
     ),
 )
+
+
+def _truth(row: Row, controller, grid, *, quick: bool, show_progress: bool):
+    """The row's ground truth (on a random cell subset when ``row.truth_cells`` is set)."""
+    from rl_roa.envs.ground_truth import ground_truth_roa
+
+    cells = None
+    if row.truth_cells is not None and not quick and row.truth_cells < grid.n_cells:
+        rng = np.random.default_rng(0)
+        cells = rng.choice(grid.n_cells, size=row.truth_cells, replace=False)
+    return ground_truth_roa(row.env_id, controller, grid, progress=show_progress, cells=cells)
 
 
 def _controller(row: Row, env_id: str):
@@ -197,14 +216,13 @@ def run_method(
     """Run one method on one row and score it against the ground truth."""
     from rl_roa import TrueMap, analyze
     from rl_roa.envs.closed_loop import closed_loop_map, default_grid
-    from rl_roa.envs.ground_truth import ground_truth_roa
     from rl_roa.refine import goal_attractor, gpmg
     from rl_roa.roa import false_positive, roa_ratio
 
     grid = default_grid(row.env_id, subdiv=row.quick_subdiv if quick else row.subdiv)
     controller = _controller(row, row.env_id)
     if truth is None:
-        truth = ground_truth_roa(row.env_id, controller, grid, progress=show_progress)
+        truth = _truth(row, controller, grid, quick=quick, show_progress=show_progress)
     phi = closed_loop_map(row.env_id, controller, tau=row.tau)
     goal = phi.system.goal.center
     halfwidth = phi.system.goal.halfwidth
@@ -253,10 +271,13 @@ def run_method(
         est = estimate.inside
     out["seconds"] = time.perf_counter() - t0
     out["propagations"] = int(phi.propagations)
-    out["roa_ratio"] = roa_ratio(est, truth.true_fraction)
-    out["false_positive"] = false_positive(est, truth.true_fraction)
+    if getattr(truth, "cells", None) is not None:  # a random cell subset (Row.truth_cells)
+        out.update(truth.scores(est), truth_cells=len(truth.cells))
+    else:
+        out["roa_ratio"] = roa_ratio(est, truth.true_fraction)
+        out["false_positive"] = false_positive(est, truth.true_fraction)
     out["coverage"] = float(np.count_nonzero(est) / grid.n_cells)
-    out["true_coverage"] = float(truth.true_fraction.mean())
+    out["true_coverage"] = float(np.nanmean(truth.true_fraction))
     return out
 
 
@@ -271,7 +292,6 @@ def run_paper_suite(
 ) -> list[dict]:
     """Run the suite; writes ``results.json`` and ``paper_tables.md`` into ``out_dir``."""
     from rl_roa.envs.closed_loop import default_grid
-    from rl_roa.envs.ground_truth import ground_truth_roa
 
     chosen = [r for r in ROWS if rows is None or r.key in rows]
     unknown = set(rows or ()) - {r.key for r in ROWS}
@@ -285,8 +305,8 @@ def run_paper_suite(
             results.append({"row": row.key, "method": "*", "skipped": "no trained policy"})
             continue
         grid = default_grid(row.env_id, subdiv=row.quick_subdiv if quick else row.subdiv)
-        truth = ground_truth_roa(
-            row.env_id, _controller(row, row.env_id), grid, progress=show_progress
+        truth = _truth(
+            row, _controller(row, row.env_id), grid, quick=quick, show_progress=show_progress
         )
         for method in row.methods:
             if methods is not None and method not in methods:

@@ -180,6 +180,64 @@ class Grid:
         cells = np.asarray(cells, dtype=np.int64).reshape(-1)
         return np.stack(np.unravel_index(cells, self.shape), axis=1).astype(np.int64)
 
+    def _ratio(self, other: Grid) -> np.ndarray:
+        """Per dimension, cells of the finer of ``self`` and ``other`` in one of the coarser.
+
+        Both must partition the same box, one refining the other.
+        """
+        if (
+            other.ndim != self.ndim
+            or not np.array_equal(other.lower, self.lower)
+            or not np.array_equal(other.upper, self.upper)
+            or not np.array_equal(other.periodic, self.periodic)
+        ):
+            raise ValueError(f"grids of different boxes: {self!r} and {other!r}")
+        a, b = np.asarray(self.shape), np.asarray(other.shape)
+        fine, coarse = np.maximum(a, b), np.minimum(a, b)
+        if np.any(a > b) and np.any(a < b):
+            raise ValueError(f"neither of {self.shape} and {other.shape} refines the other")
+        return fine // coarse
+
+    def parent_cells(self, cells, coarse: Grid) -> np.ndarray:
+        """The cell of the coarser grid ``coarse`` (same box) holding each cell of this one.
+
+        Parameters
+        ----------
+        cells : array_like of int, shape (N,)
+        coarse : Grid
+            A grid of the same box whose shape divides this one's.
+
+        Returns
+        -------
+        ndarray of int64, shape (N,)
+        """
+        r = self._ratio(coarse)
+        if np.any(np.asarray(coarse.shape) > np.asarray(self.shape)):
+            raise ValueError(f"{coarse.shape} is not coarser than {self.shape}")
+        return coarse.multi_to_flat(self.flat_to_multi(cells) // r)
+
+    def child_cells(self, cells, fine: Grid) -> np.ndarray:
+        """The cells of the finer grid ``fine`` (same box) inside each cell of this one.
+
+        Parameters
+        ----------
+        cells : array_like of int, shape (N,)
+        fine : Grid
+            A grid of the same box whose shape is a multiple of this one's.
+
+        Returns
+        -------
+        ndarray of int64, shape (N, R)
+            ``R = fine.n_cells // self.n_cells`` children per cell, in C order of their
+            offsets.
+        """
+        r = self._ratio(fine)
+        if np.any(np.asarray(fine.shape) < np.asarray(self.shape)):
+            raise ValueError(f"{fine.shape} is not finer than {self.shape}")
+        offsets = np.indices(tuple(r)).reshape(self.ndim, -1).T  # (R, M)
+        multi = self.flat_to_multi(cells)[:, None, :] * r + offsets[None]
+        return multi @ fine.strides
+
     def point_to_cell(self, points) -> np.ndarray:
         """Flat index of the cell holding each point; -1 for points outside X.
 
@@ -302,7 +360,15 @@ class Grid:
         count[~finite] = 0
         return first_c, count, escapes
 
-    def boxes_to_cells(self, lo, hi, *, max_pairs: int = 2**26, max_cells: int | None = None):
+    def boxes_to_cells(
+        self,
+        lo,
+        hi,
+        *,
+        max_pairs: int = 2**26,
+        max_cells: int | None = None,
+        dtype=np.int64,
+    ):
         """The cells meeting each box, in CSR form, and the escape flags of the boxes.
 
         Parameters
@@ -314,12 +380,14 @@ class Grid:
         max_cells : int, optional
             Boxes meeting more cells than this get no cells; they are flagged in ``escapes``
             and ``too_wide`` (an image that uncertain says nothing).
+        dtype : numpy integer type, default int64
+            Type of ``cells`` (``np.int32`` halves the memory when the cells fit).
 
         Returns
         -------
         indptr : ndarray of int64, shape (N + 1,)
             The cells of box ``i`` are ``cells[indptr[i]:indptr[i + 1]]``.
-        cells : ndarray of int64, shape (P,)
+        cells : ndarray of ``dtype``, shape (P,)
             Flat indices of the covered cells, each once per box.
         escapes : ndarray of bool, shape (N,)
         too_wide : ndarray of bool, shape (N,)
@@ -342,7 +410,7 @@ class Grid:
                 f"{total:,} box-cell pairs (~{total * 16 / 2**30:.1f} GiB) exceed max_pairs="
                 f"{max_pairs:,}: the image boxes are too large for this grid"
             )
-        cells = np.empty(total, dtype=np.int64)
+        cells = np.empty(total, dtype=dtype)
         # Boxes with the same count per dimension share one offset pattern: fill each group
         # with dense broadcasting instead of decomposing every pair's offset.
         key = np.ravel_multi_index(tuple(count.T), tuple(n + 1))
@@ -369,24 +437,92 @@ class Grid:
                 cells[pos] = flat
         return indptr, cells, escapes, too_wide
 
+    @property
+    def index_dtype(self):
+        """Smallest of int32 / int64 that holds every flat cell index (and -1)."""
+        return np.int32 if self.n_cells < 2**31 - 1 else np.int64
+
+    def box_counts(self, mask, first, count) -> np.ndarray:
+        """Per box, how many cells of ``mask`` it meets, by an M-dimensional prefix sum.
+
+        ``first``/``count`` are those of :meth:`box_index_ranges` (lifted along periodic
+        dimensions). One gather of ``2**M`` prefix-sum corners per box, whatever its size: no
+        box-cell pairs are formed. Along a periodic dimension the mask is tiled twice, so a
+        lifted range ``[first mod n, first mod n + count)`` never wraps.
+
+        Parameters
+        ----------
+        mask : ndarray of bool, shape (n_cells,)
+        first, count : ndarray of int, shape (N, M)
+
+        Returns
+        -------
+        ndarray of int64, shape (N,)
+        """
+        n = np.asarray(self.shape, dtype=np.int64)
+        arr = np.asarray(mask, dtype=bool).reshape(self.shape)
+        reps = tuple(2 if p else 1 for p in self.periodic)
+        if any(r > 1 for r in reps):
+            arr = np.tile(arr, reps)
+        dtype = np.int32 if arr.size < 2**31 else np.int64
+        pre = np.zeros(tuple(k + 1 for k in arr.shape), dtype=dtype)
+        inner = pre[(slice(1, None),) * self.ndim]
+        inner[...] = arr
+        for d in range(self.ndim):
+            np.cumsum(inner, axis=d, out=inner)
+        first = np.asarray(first, dtype=np.int64)
+        count = np.asarray(count, dtype=np.int64)
+        start = np.where(self.periodic, np.mod(first, n), first)
+        stop = start + count
+        pstr = np.cumprod((pre.shape[1:] + (1,))[::-1])[::-1].astype(np.int64)
+        flat = pre.reshape(-1)
+        total = np.zeros(len(first), dtype=np.int64)
+        for corner in range(2**self.ndim):
+            bits = (corner >> np.arange(self.ndim)[::-1]) & 1  # 1: the upper end
+            idx = np.where(bits == 1, stop, start) @ pstr
+            sign = -1 if (self.ndim - bits.sum()) % 2 else 1
+            total += sign * flat[idx].astype(np.int64)
+        total[np.any(count <= 0, axis=1)] = 0
+        return total
+
     # ------------------------------------------------------------------ memory
-    def memory_estimate(self, edges_per_cell: float | None = None) -> int:
+    def memory_estimate(
+        self,
+        edges_per_cell: float | None = None,
+        *,
+        pruned: bool = False,
+        boxes_per_cell: int = 2,
+        kept_share: float = 0.25,
+    ) -> int:
         """Bytes the analysis of this grid needs at its peak, roughly.
 
         Counts the images at vertices and centres, the per-cell image boxes, the edge list
-        (``edges_per_cell`` int64 pairs plus the CSR copy; default ``3**M``, an image box of
-        about a cell's size) and the per-cell labels.
+        (``edges_per_cell`` pairs with int32 indices where they fit plus the CSR copy and
+        the float64 copy ``scipy.sparse.csgraph`` makes; default ``3**M``, an image box of
+        about a cell's size) and the per-cell labels. With ``pruned`` (sink pruning), edges
+        are built for ``kept_share`` of the cells only, and the box index ranges
+        (``boxes_per_cell`` boxes) and the periodically tiled prefix sum are added.
         """
         m = self.ndim
         if edges_per_cell is None:
             edges_per_cell = 3.0**m
-        per_cell = 2 * m * 8 + 2 * m * 8 + edges_per_cell * (16 + 12) + 6 * 8
+        idx = 4 if self.index_dtype is np.int32 else 8
+        per_edge = 2 * idx + 1 + idx + 8 + idx  # COO pair + data, CSR copy, csgraph's copies
+        per_cell = 2 * m * 8 + boxes_per_cell * 2 * m * 8 + 6 * 8
+        if pruned:
+            tiles = 2 ** int(np.count_nonzero(self.periodic))
+            per_cell += boxes_per_cell * 2 * m * 8 + tiles * idx + 2
+            per_cell += kept_share * edges_per_cell * per_edge
+        else:
+            per_cell += edges_per_cell * per_edge
         return int(self.n_vertices * m * 8 + self.n_cells * per_cell)
 
-    def check_memory(self, limit: int | None = None, edges_per_cell: float | None = None) -> None:
+    def check_memory(
+        self, limit: int | None = None, edges_per_cell: float | None = None, *, pruned=False
+    ) -> None:
         """Raise :class:`GridTooLargeError`, stating the estimate, if the grid will not fit."""
         limit = DEFAULT_MEMORY_LIMIT if limit is None else int(limit)
-        need = self.memory_estimate(edges_per_cell)
+        need = self.memory_estimate(edges_per_cell, pruned=pruned)
         if need > limit:
             raise GridTooLargeError(
                 f"grid {self.shape} ({self.n_cells:,} cells) needs about {need / 2**30:.2f} GiB, "

@@ -46,6 +46,10 @@ class BoxImages:
     exact : bool
         True for boxes that bound the true map (TopMG): they are never capped by
         ``max_image_cells``.
+    cells : ndarray of int64, shape (n,), optional
+        When the images are of a subset of the cells only (``cell_images(grid, cells=...)``):
+        their flat indices, row ``i`` of ``lo``/``hi``/``invalid`` being cell ``cells[i]``.
+        None: every cell, in flat order.
     """
 
     lo: np.ndarray
@@ -55,6 +59,7 @@ class BoxImages:
     center_images: np.ndarray | None = None
     padding: np.ndarray | None = None
     exact: bool = False
+    cells: np.ndarray | None = None
 
     def median_displacement(self, grid: Grid) -> float:
         """Median over cells of the centre's displacement, in cell widths (max norm).
@@ -64,7 +69,7 @@ class BoxImages:
         """
         if self.center_images is None:
             return float("nan")
-        d = grid.wrap_difference(self.center_images - grid.cell_centers()) / grid.width
+        d = grid.wrap_difference(self.center_images - grid.cell_centers(self.cells)) / grid.width
         d = np.max(np.abs(d), axis=1)
         return float(np.median(d[np.isfinite(d)])) if np.isfinite(d).any() else float("nan")
 
@@ -74,7 +79,12 @@ class BoxMap(Protocol):
     """What :func:`rl_roa.analyze` needs of a map: image boxes for all cells of a grid."""
 
     def cell_images(self, grid: Grid, *, show_progress: bool = False) -> BoxImages:
-        """Image boxes of every cell of ``grid``."""
+        """Image boxes of every cell of ``grid``.
+
+        :class:`TrueMap` and :class:`GPMap` also take ``cells=`` (flat indices: images of
+        those cells only, evaluating the map at their vertices and centres only), which
+        sink pruning and adaptive subdivision use when a map offers it.
+        """
         ...
 
 
@@ -94,13 +104,14 @@ def _evaluate(fn, points: np.ndarray, chunk: int, desc: str, show: bool) -> np.n
 
 
 def _corner_boxes(
-    grid: Grid, vertex_images: np.ndarray, reference: np.ndarray, cells: np.ndarray
+    grid: Grid, vertex_images: np.ndarray, reference: np.ndarray | None, cells: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Bounding boxes of the corner images of ``cells``, lifted next to ``reference``.
 
     Along periodic dimensions each corner image is moved by whole periods to lie within half
-    a period of the cell's reference image (its centre image): images of neighbouring
-    corners are close, so this undoes the wrap and the box does not span the circle.
+    a period of the cell's reference image (its centre image; None: its first corner's
+    image): images of neighbouring corners are close, so this undoes the wrap and the box
+    does not span the circle.
     """
     m = grid.ndim
     lo = np.empty((len(cells), m))
@@ -110,12 +121,59 @@ def _corner_boxes(
     for s in range(0, len(cells), block):
         sl = slice(s, s + block)
         corners = vertex_images[grid.cell_vertices(cells[sl])]  # (b, 2^M, M)
-        ref = reference[sl, None, :]
+        ref = corners[:, :1, :] if reference is None else reference[sl, None, :]
         corners = ref + grid.wrap_difference(corners - ref)
         invalid[sl] = ~np.all(np.isfinite(corners), axis=(1, 2))
         lo[sl] = corners.min(axis=1)
         hi[sl] = corners.max(axis=1)
     return lo, hi, invalid
+
+
+def _cells_arg(grid: Grid, cells) -> np.ndarray | None:
+    if cells is None:
+        return None
+    cells = np.asarray(cells, dtype=np.int64).reshape(-1)
+    if cells.size and (cells.min() < 0 or cells.max() >= grid.n_cells):
+        raise ValueError(f"cells must be flat indices in [0, {grid.n_cells})")
+    return cells
+
+
+def _vertex_images(fn, grid: Grid, cells, chunk: int, desc: str, show: bool, cache=None):
+    """``fn`` at the vertices of ``cells`` (None: all), as a full-size vertex array.
+
+    Vertices not needed are NaN. ``cache`` (a dict) keeps the values per grid between calls:
+    a call on a subset of cells reuses the vertices evaluated since the last call on all
+    cells or the last ``clear_cache()`` (:func:`rl_roa.analyze` clears it when it starts, so
+    a map whose function changes between analyses is never served stale values). Returns
+    the array and the number of new evaluations.
+    """
+    if cells is None:
+        needed = None
+    else:
+        needed = np.zeros(grid.n_vertices, dtype=bool)
+        block = max(1, 2**22 // 2**grid.ndim)
+        for s in range(0, len(cells), block):
+            needed[grid.cell_vertices(cells[s : s + block]).reshape(-1)] = True
+    if cache is not None and cells is not None and cache.get("grid") == grid:
+        vert, done = cache["values"], cache["done"]
+    else:
+        vert = np.full((grid.n_vertices, grid.ndim), np.nan)
+        done = np.zeros(grid.n_vertices, dtype=bool)
+    todo = np.flatnonzero(~done if needed is None else needed & ~done)
+    if todo.size == grid.n_vertices:
+        vert = _evaluate(fn, grid.vertices(), chunk, desc, show)
+    elif todo.size:
+        vert[todo] = _evaluate(fn, _vertex_coords(grid, todo), chunk, desc, show)
+    done[todo] = True
+    if cache is not None:
+        cache.update(grid=grid, values=vert, done=done)
+    return vert, int(todo.size)
+
+
+def _vertex_coords(grid: Grid, vertices: np.ndarray) -> np.ndarray:
+    """Coordinates of flat vertex indices, shape (N, M)."""
+    multi = np.stack(np.unravel_index(vertices, grid.vertex_shape), axis=1)
+    return grid.lower + multi * grid.width
 
 
 class TrueMap:
@@ -131,9 +189,14 @@ class TrueMap:
         corner-and-centre bound for maps that are not monotone over a cell).
     chunk_size : int, default 16384
         States per call of ``step``.
+    centers : bool, default True
+        Also evaluate the cell centres (DESIGN §1.8). False uses the corners only — the
+        paper's input representation (its Step 1) — at about half the evaluations in 4-D.
     """
 
-    def __init__(self, step, padding: float = 0.0, chunk_size: int = 16384) -> None:
+    def __init__(
+        self, step, padding: float = 0.0, chunk_size: int = 16384, *, centers: bool = True
+    ) -> None:
         if not callable(step):
             raise TypeError(f"step must be callable, got {type(step).__name__}")
         if padding < 0:
@@ -141,25 +204,47 @@ class TrueMap:
         self.step = step
         self.padding = float(padding)
         self.chunk_size = int(chunk_size)
+        self.centers = bool(centers)
         self.evaluations = 0
+        self._cache: dict = {}
 
-    def cell_images(self, grid: Grid, *, show_progress: bool = False) -> BoxImages:
-        """Bounding box of φτ at the corners and centre of every cell, padded."""
-        vert = _evaluate(
-            self.step, grid.vertices(), self.chunk_size, "map: vertices", show_progress
+    def clear_cache(self) -> None:
+        """Forget the vertex images kept for calls on subsets of cells."""
+        self._cache.clear()
+
+    def cell_images(self, grid: Grid, *, show_progress: bool = False, cells=None) -> BoxImages:
+        """Bounding box of φτ at the corners (and centre) of every cell, padded.
+
+        ``cells`` (flat indices) restricts the images to those cells; the map is then
+        evaluated only at their vertices (each once, and not again for vertices of earlier
+        calls on the same grid) and centres.
+        """
+        cells = _cells_arg(grid, cells)
+        vert, n_eval = _vertex_images(
+            self.step, grid, cells, self.chunk_size, "map: vertices", show_progress, self._cache
         )
-        cent = _evaluate(
-            self.step, grid.cell_centers(), self.chunk_size, "map: centres", show_progress
-        )
-        n_eval = len(vert) + len(cent)
+        ids = np.arange(grid.n_cells) if cells is None else cells
+        cent = None
+        if self.centers:
+            pts = grid.cell_centers(ids)
+            cent = _evaluate(self.step, pts, self.chunk_size, "map: centres", show_progress)
+            n_eval += len(cent)
         self.evaluations += n_eval
-        lo, hi, invalid = _corner_boxes(grid, vert, cent, np.arange(grid.n_cells))
-        lo = np.minimum(lo, cent)
-        hi = np.maximum(hi, cent)
-        invalid |= ~np.all(np.isfinite(cent), axis=1)
+        lo, hi, invalid = _corner_boxes(grid, vert, cent, ids)
+        if cent is not None:
+            lo = np.minimum(lo, cent)
+            hi = np.maximum(hi, cent)
+            invalid |= ~np.all(np.isfinite(cent), axis=1)
         pad = self.padding * grid.width
         return BoxImages(
-            (lo - pad)[:, None], (hi + pad)[:, None], invalid, n_eval, cent, pad, exact=True
+            (lo - pad)[:, None],
+            (hi + pad)[:, None],
+            invalid,
+            n_eval,
+            cent,
+            pad,
+            exact=True,
+            cells=cells,
         )
 
 
@@ -215,6 +300,11 @@ class GPMap:
         self.chunk_size = int(chunk_size)
         self.escaped = None if escaped is None else np.asarray(escaped, dtype=np.float64)
         self.center_sigma: np.ndarray | None = None  # σ at the cell centres, kept for plots
+        self._cache: dict = {}
+
+    def clear_cache(self) -> None:
+        """Forget the vertex means kept for calls on subsets of cells."""
+        self._cache.clear()
 
     def _mean(self, points):
         try:  # the vertices need no σ: skipping it is ~4x cheaper for GPSurrogate
@@ -222,28 +312,72 @@ class GPMap:
         except TypeError:
             return self.surrogate.predict(points)[0]
 
-    def cell_images(self, grid: Grid, *, show_progress: bool = False) -> BoxImages:
-        """R(ξ) and B(ξ) for every cell: two boxes per cell."""
-        vert = _evaluate(
-            self._mean, grid.vertices(), self.chunk_size, "GP: vertices", show_progress
+    def cell_images(
+        self, grid: Grid, *, show_progress: bool = False, cells=None, sigma: bool = True
+    ) -> BoxImages:
+        """R(ξ) and B(ξ) for every cell: two boxes per cell.
+
+        Parameters
+        ----------
+        grid : Grid
+        show_progress : bool
+        cells : array_like of int, optional
+            Only these cells (flat indices): the GP is evaluated at their vertices (each
+            once; vertices of earlier calls on the same grid are reused) and centres only.
+        sigma : bool, default True
+            False: R(ξ) only (one box a cell, lifted next to the first corner's image), no
+            prediction at the centres — a *subset* of F_μ(ξ), so any cell that reaches the
+            sink with these boxes reaches it with the full map too (sink pruning uses this
+            to skip σ, the O(N²) part, wherever the means alone decide).
+        """
+        cells = _cells_arg(grid, cells)
+        vert, n_eval = _vertex_images(
+            self._mean, grid, cells, self.chunk_size, "GP: vertices", show_progress, self._cache
         )
-        centers = grid.cell_centers()
+        ids = np.arange(grid.n_cells) if cells is None else cells
+        if not sigma:
+            lo_r, hi_r, invalid = _corner_boxes(grid, vert, None, ids)
+            self._mark_escaped(grid, ids, invalid)
+            pad = self.padding * grid.width
+            return BoxImages(
+                (lo_r - pad)[:, None],
+                (hi_r + pad)[:, None],
+                invalid,
+                n_eval,
+                None,
+                pad,
+                cells=cells,
+            )
+        centers = grid.cell_centers(ids)
         mu = np.empty_like(centers)
-        sigma = np.empty_like(centers)
+        sd = np.empty_like(centers)
         for s in progress(
             range(0, len(centers), self.chunk_size), desc="GP: centres", disable=not show_progress
         ):
-            m, sd = self.surrogate.predict(centers[s : s + self.chunk_size])
+            m, sdev = self.surrogate.predict(centers[s : s + self.chunk_size])
             mu[s : s + self.chunk_size] = m
-            sigma[s : s + self.chunk_size] = sd
-        self.center_sigma = sigma
+            sd[s : s + self.chunk_size] = sdev
+        if cells is None:
+            self.center_sigma = sd
+        else:  # σ where computed; NaN on the cells left out (already decided)
+            self.center_sigma = np.full((grid.n_cells, grid.ndim), np.nan)
+            self.center_sigma[cells] = sd
         z = confidence_z(self.confidence, grid.ndim)
-        lo_r, hi_r, invalid = _corner_boxes(grid, vert, mu, np.arange(grid.n_cells))
-        invalid |= ~np.all(np.isfinite(mu) & np.isfinite(sigma), axis=1)
-        if self.escaped is not None and len(self.escaped):
-            cells = grid.point_to_cell(grid.wrap(self.escaped.reshape(-1, grid.ndim)))
-            invalid[cells[cells >= 0]] = True
+        lo_r, hi_r, invalid = _corner_boxes(grid, vert, mu, ids)
+        invalid |= ~np.all(np.isfinite(mu) & np.isfinite(sd), axis=1)
+        self._mark_escaped(grid, ids, invalid)
         pad = self.padding * grid.width
-        lo = np.stack([lo_r, mu - z * sigma], axis=1) - pad
-        hi = np.stack([hi_r, mu + z * sigma], axis=1) + pad
-        return BoxImages(lo, hi, invalid, len(vert) + len(centers), mu, pad)
+        lo = np.stack([lo_r, mu - z * sd], axis=1) - pad
+        hi = np.stack([hi_r, mu + z * sd], axis=1) + pad
+        return BoxImages(lo, hi, invalid, n_eval + len(centers), mu, pad, cells=cells)
+
+    def _mark_escaped(self, grid: Grid, ids: np.ndarray, invalid: np.ndarray) -> None:
+        """Cells holding a sampled state whose true image left X go to the sink."""
+        if self.escaped is None or not len(self.escaped):
+            return
+        hit = grid.point_to_cell(grid.wrap(self.escaped.reshape(-1, grid.ndim)))
+        hit = hit[hit >= 0]
+        if len(ids) == grid.n_cells:
+            invalid[hit] = True
+        else:
+            invalid |= np.isin(ids, hit)

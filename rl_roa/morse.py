@@ -27,7 +27,15 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components
 from rl_roa.grid import Grid
 from rl_roa.maps import BoxImages
 
-__all__ = ["CellGraph", "MorseDecomposition", "cell_graph", "morse_decomposition"]
+__all__ = [
+    "CellGraph",
+    "MorseDecomposition",
+    "SinkPruning",
+    "cell_graph",
+    "morse_decomposition",
+    "prune_sink",
+    "pruned_cell_graph",
+]
 
 ESCAPE_RULES = ("conservative", "ignore")
 
@@ -44,11 +52,16 @@ class CellGraph:
         Cells with an edge to the sink ("escapes X", a non-finite or a too wide image).
     too_wide : ndarray of bool, shape (n_cells,)
         Cells sent to the sink because their image covered too many cells.
+    cell_ids : ndarray of int64, shape (n,), optional
+        For the graph of a subset of the cells (:func:`pruned_cell_graph`): node ``i`` is
+        grid cell ``cell_ids[i]`` and every other cell is known to reach the sink. None:
+        node ``i`` is cell ``i``.
     """
 
     adjacency: sp.csr_matrix
     escaping: np.ndarray
     too_wide: np.ndarray
+    cell_ids: np.ndarray | None = None
 
     @property
     def n_edges(self) -> int:
@@ -65,6 +78,29 @@ class CellGraph:
 
 #: Default cap on the cells one image box may cover; wider images go to the sink.
 MAX_IMAGE_CELLS = 1024
+
+
+def _sink_rows(grid: Grid, images: BoxImages, escape: str, max_image_cells, first, count, escapes):
+    """Per image row: to the sink (invalid, too wide, or escaping under the escape rule)."""
+    n, k = images.lo.shape[:2]
+    lo = images.lo.reshape(-1, grid.ndim)
+    hi = images.hi.reshape(-1, grid.ndim)
+    cap = None if images.exact else max_image_cells
+    too_wide = np.zeros(len(lo), dtype=bool)
+    if cap is not None:
+        too_wide = np.prod(count, axis=1) > cap
+    if images.padding is not None:
+        # Escaping is decided on the unpadded boxes (see BoxImages.padding).
+        pad = np.asarray(images.padding)
+        out = ~grid.periodic & ((lo + pad < grid.lower) | (hi - pad > grid.upper))
+        finite = np.all(np.isfinite(lo) & np.isfinite(hi), axis=1)
+        escapes = np.any(out, axis=1) | ~finite
+    escapes = escapes | too_wide
+    wide = too_wide.reshape(n, k).any(axis=1)
+    to_sink = images.invalid | wide
+    if escape == "conservative":
+        to_sink = to_sink | escapes.reshape(n, k).any(axis=1)
+    return to_sink, wide, too_wide
 
 
 def cell_graph(
@@ -94,25 +130,20 @@ def cell_graph(
     if escape not in ESCAPE_RULES:
         raise ValueError(f"escape must be one of {ESCAPE_RULES}, got {escape!r}")
     n = grid.n_cells
-    if images.lo.shape[0] != n:
-        raise ValueError(f"images hold {images.lo.shape[0]} cells, the grid has {n}")
+    if images.lo.shape[0] != n or images.cells is not None:
+        raise ValueError(
+            f"images hold {images.lo.shape[0]} cells, the grid has {n} (images of a subset "
+            "of cells go through pruned_cell_graph)"
+        )
     k = images.lo.shape[1]
     lo = images.lo.reshape(-1, grid.ndim)
     hi = images.hi.reshape(-1, grid.ndim)
     cap = None if images.exact else max_image_cells
     box_ptr, box_cells, escapes, too_wide = grid.boxes_to_cells(
-        lo, hi, max_pairs=_max_pairs(n), max_cells=cap
+        lo, hi, max_pairs=_max_pairs(n), max_cells=cap, dtype=grid.index_dtype
     )
-    if images.padding is not None:
-        # Escaping is decided on the unpadded boxes (see BoxImages.padding).
-        pad = np.asarray(images.padding)
-        out = ~grid.periodic & ((lo + pad < grid.lower) | (hi - pad > grid.upper))
-        finite = np.all(np.isfinite(lo) & np.isfinite(hi), axis=1)
-        escapes = np.any(out, axis=1) | ~finite | too_wide
-    wide = too_wide.reshape(n, k).any(axis=1)
-    to_sink = images.invalid | wide
-    if escape == "conservative":
-        to_sink |= escapes.reshape(n, k).any(axis=1)
+    first, count, _ = grid.box_index_ranges(lo, hi)
+    to_sink, wide, _ = _sink_rows(grid, images, escape, max_image_cells, first, count, escapes)
     if k == 1:
         # One box per cell: its cover is already the CSR row, duplicate-free.
         data = np.ones(len(box_cells), dtype=np.int8)
@@ -124,6 +155,171 @@ def cell_graph(
         adj.sum_duplicates()
         adj.data[:] = 1
     return CellGraph(adj, to_sink, wide)
+
+
+@dataclass
+class SinkPruning:
+    """Cells known to reach the sink, found without building their edges.
+
+    Attributes
+    ----------
+    reach : ndarray of bool, shape (n_cells,)
+        Cells shown to reach the sink (an image row sent there, or a box meeting such a
+        cell, transitively). Every other cell may or may not: :func:`pruned_cell_graph`
+        decides them exactly.
+    rows_left : ndarray of int64
+        Image rows (cells of ``images``) not in ``reach``.
+    first, count : ndarray of int64, shape (n_rows * K, M)
+        Box index ranges of every image box (:meth:`Grid.box_index_ranges`).
+    rounds : int
+        Prefix-sum rounds run.
+    edges_left : int
+        Box-cell pairs of the rows left (what their explicit graph will cost at most).
+    too_wide : int
+        Rows sent to the sink for an image wider than ``max_image_cells``.
+    """
+
+    reach: np.ndarray
+    rows_left: np.ndarray
+    first: np.ndarray
+    count: np.ndarray
+    rounds: int
+    edges_left: int
+    too_wide: int = 0
+
+
+#: Stop the prefix-sum rounds of :func:`prune_sink` once a round settles fewer than this
+#: share of the cells left and their explicit graph has at most ``edge_budget`` edges.
+PRUNE_SETTLE = 0.01
+
+
+def prune_sink(
+    grid: Grid,
+    images: BoxImages,
+    *,
+    max_image_cells: int | None = MAX_IMAGE_CELLS,
+    reach: np.ndarray | None = None,
+    max_rounds: int = 500,
+    edge_budget: int = 2**25,
+    settle: float | None = None,
+) -> SinkPruning:
+    """Find cells that reach the sink, in rounds of box queries on a prefix sum.
+
+    Under ``escape="conservative"`` a cell that can reach the sink is in no region of
+    attraction, and the Morse sets it reaches (or lies in) are not in any attractor's
+    down-set: what the rest of the graph does there changes no label. So such cells need no
+    edges. Round 0 marks the rows sent to the sink; each later round marks every cell one of
+    whose image boxes meets a marked cell — one ``2**M``-corner query on an M-dimensional
+    prefix sum of the marked cells per box (:meth:`Grid.box_counts`), whatever the box's
+    size. In 4-D, where the acrobot's image boxes cover thousands of cells, this replaces
+    billions of edges by a few gathers per cell.
+
+    Parameters
+    ----------
+    grid : Grid
+    images : BoxImages
+        Of all cells or of a subset (``images.cells``).
+    max_image_cells : int or None
+        As in :func:`cell_graph`.
+    reach : ndarray of bool, shape (n_cells,), optional
+        Cells already known to reach the sink (e.g. from a cheaper map whose images are
+        subsets of these).
+    max_rounds : int
+    edge_budget : int
+        Stop early (see :data:`PRUNE_SETTLE`) once the rows left have at most this many
+        box-cell pairs; negative: only ``settle`` stops it.
+    settle : float, optional
+        Stop once a round settles fewer than this share of the rows left, whatever their
+        edges (a pre-pass whose leftovers are decided later anyway).
+    """
+    k = images.lo.shape[1]
+    lo = images.lo.reshape(-1, grid.ndim)
+    hi = images.hi.reshape(-1, grid.ndim)
+    first, count, escapes = grid.box_index_ranges(lo, hi)
+    to_sink, wide, _ = _sink_rows(
+        grid, images, "conservative", max_image_cells, first, count, escapes
+    )
+    row_cells = np.arange(grid.n_cells) if images.cells is None else images.cells
+    reach = np.zeros(grid.n_cells, dtype=bool) if reach is None else reach.copy()
+    reach[row_cells[to_sink]] = True
+    left = ~reach[row_cells]
+    per_row = np.prod(count, axis=1).reshape(-1, k).sum(axis=1)
+    rounds = 0
+    offsets = np.arange(k)
+    while rounds < max_rounds:
+        rows = np.flatnonzero(left)
+        if rows.size == 0:
+            break
+        rounds += 1
+        boxes = (rows[:, None] * k + offsets).reshape(-1)
+        hits = grid.box_counts(reach, first[boxes], count[boxes]).reshape(-1, k).sum(axis=1)
+        new = rows[hits > 0]
+        reach[row_cells[new]] = True
+        left[new] = False
+        if new.size == 0:
+            break
+        if new.size < PRUNE_SETTLE * rows.size and 0 <= per_row[left].sum() <= edge_budget:
+            break
+        if settle is not None and new.size < settle * rows.size:
+            break
+    rows = np.flatnonzero(left)
+    return SinkPruning(
+        reach, rows, first, count, rounds, int(per_row[rows].sum()), int(np.count_nonzero(wide))
+    )
+
+
+def pruned_cell_graph(
+    grid: Grid, images: BoxImages, pruning: SinkPruning, *, chunk_pairs: int = 2**24
+) -> CellGraph:
+    """The cell graph on the cells :func:`prune_sink` left, all others folded into the sink.
+
+    Edges are built per chunk of cells (at most ``chunk_pairs`` box-cell pairs at a time)
+    with int32 indices where they fit; an edge into a cell known to reach the sink becomes
+    an edge to the sink. Labels computed on this graph equal those of the full graph under
+    ``escape="conservative"`` (see :func:`prune_sink`); its Morse sets are those of the full
+    graph that cannot reach the sink.
+    """
+    k = images.lo.shape[1]
+    lo = images.lo.reshape(-1, grid.ndim)
+    hi = images.hi.reshape(-1, grid.ndim)
+    row_cells = np.arange(grid.n_cells) if images.cells is None else images.cells
+    rows = pruning.rows_left
+    ids = row_cells[rows]
+    order = np.argsort(ids, kind="stable")
+    rows, ids = rows[order], ids[order]
+    s = len(ids)
+    itype = grid.index_dtype
+    local = np.full(grid.n_cells, -1, dtype=itype)
+    local[ids] = np.arange(s, dtype=itype)
+    to_sink = np.zeros(s, dtype=bool)
+    per_row = np.prod(pruning.count, axis=1).reshape(-1, k).sum(axis=1)[rows]
+    bounds = np.searchsorted(
+        np.cumsum(per_row), np.arange(chunk_pairs, per_row.sum() + 1, chunk_pairs)
+    )
+    cuts = np.unique(np.r_[0, np.minimum(bounds + 1, s), s])
+    blocks = []
+    for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+        boxes = (rows[a:b, None] * k + np.arange(k)).reshape(-1)
+        ptr, cells, _, _ = grid.boxes_to_cells(
+            lo[boxes],
+            hi[boxes],
+            max_pairs=max(chunk_pairs, int(per_row[a:b].sum())),
+            dtype=itype,
+        )
+        src = np.repeat(np.arange(len(boxes), dtype=itype) // k, np.diff(ptr))
+        dst = local[cells]
+        gone = dst < 0
+        to_sink[a + np.unique(src[gone])] = True
+        src, dst = src[~gone], dst[~gone]
+        block = sp.csr_matrix((np.ones(len(src), dtype=np.int8), (src, dst)), shape=(b - a, s))
+        block.sum_duplicates()
+        block.data[:] = 1
+        blocks.append(block)
+    if blocks:
+        adj = sp.vstack(blocks, format="csr")
+    else:
+        adj = sp.csr_matrix((s, s), dtype=np.int8)
+    return CellGraph(adj, to_sink, np.zeros(s, dtype=bool), cell_ids=ids)
 
 
 def _max_pairs(n_cells: int) -> int:
@@ -153,6 +349,9 @@ class MorseDecomposition:
         The Morse graph: nodes 0..G-1 with attributes ``cells`` (flat indices), ``size``,
         ``attractor``, ``reaches_sink``, ``lower``/``upper`` (bounding box); edges the
         transitive reduction of reachability.
+    cell_ids, n_cells : optional
+        Of a pruned graph (see :attr:`CellGraph.cell_ids`): ``component`` is then per node
+        of that graph, node ``i`` being grid cell ``cell_ids[i]`` of ``n_cells``.
     """
 
     component: np.ndarray
@@ -160,6 +359,8 @@ class MorseDecomposition:
     reach: np.ndarray
     node_bit: np.ndarray
     graph: nx.DiGraph
+    cell_ids: np.ndarray | None = None
+    n_cells: int | None = None
 
     @property
     def n_morse(self) -> int:
@@ -281,6 +482,18 @@ def _reverse_topological_reach(
 def morse_decomposition(graph: CellGraph, grid: Grid) -> MorseDecomposition:
     """Morse sets, their reachability and the Morse graph of a cell graph."""
     adj = graph.adjacency
+    ids, n_cells = graph.cell_ids, grid.n_cells if graph.cell_ids is not None else None
+    if adj.shape[0] == 0:
+        empty = np.zeros(0, dtype=np.int64)
+        return MorseDecomposition(
+            empty,
+            empty,
+            np.zeros((0, 1), np.uint64),
+            np.zeros(1, np.int64),
+            nx.DiGraph(),
+            ids,
+            n_cells,
+        )
     n_comp, comp = connected_components(adj, directed=True, connection="strong")
     comp = comp.astype(np.int64)  # scipy returns int32
     sizes = np.bincount(comp, minlength=n_comp)
@@ -306,8 +519,8 @@ def morse_decomposition(graph: CellGraph, grid: Grid) -> MorseDecomposition:
     morse_comp = morse_comp[order]
     node_bit = np.r_[order, g].astype(np.int64)  # bit of node i; the sink's bit last
 
-    morse_graph = _morse_graph(grid, comp, morse_comp, reach, node_bit)
-    return MorseDecomposition(comp, morse_comp, reach, node_bit, morse_graph)
+    morse_graph = _morse_graph(grid, comp, morse_comp, reach, node_bit, ids)
+    return MorseDecomposition(comp, morse_comp, reach, node_bit, morse_graph, ids, n_cells)
 
 
 def _unpack(rows: np.ndarray, n_bits: int) -> np.ndarray:
@@ -315,7 +528,7 @@ def _unpack(rows: np.ndarray, n_bits: int) -> np.ndarray:
     return np.unpackbits(rows.view(np.uint8), axis=1, bitorder="little")[:, :n_bits].astype(bool)
 
 
-def _morse_graph(grid, comp, morse_comp, reach, node_bit) -> nx.DiGraph:
+def _morse_graph(grid, comp, morse_comp, reach, node_bit, cell_ids=None) -> nx.DiGraph:
     """The Morse graph: node attributes from the cells, edges the transitive reduction.
 
     With ``R[i, j]`` = "Morse set i reaches j" (i ≠ j), the edge i → j is kept iff no k
@@ -341,6 +554,8 @@ def _morse_graph(grid, comp, morse_comp, reach, node_bit) -> nx.DiGraph:
     cells = np.flatnonzero(node >= 0)
     cells = cells[np.argsort(node[cells], kind="stable")]
     starts = np.searchsorted(node[cells], np.arange(g))
+    if cell_ids is not None:  # nodes of a pruned graph -> grid cells (order kept: ids sorted)
+        cells = np.asarray(cell_ids, dtype=np.int64)[cells]
     lo, hi = grid.cell_box(cells)
     lo_n = np.minimum.reduceat(lo, starts, axis=0)
     hi_n = np.maximum.reduceat(hi, starts, axis=0)

@@ -42,6 +42,7 @@ def roa_labels(
     Returns
     -------
     labels : ndarray of int64, shape (n_cells,)
+        Per grid cell (of a pruned decomposition too: the cells left out get −1).
     """
     if rule not in RULES:
         raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
@@ -72,7 +73,13 @@ def roa_labels(
                 if only_a and clean:
                     members |= decomposition.node_mask([s])
         comp_label[comp_ok & _subset(sets, members)] = a
-    return comp_label[decomposition.component]
+    labels = comp_label[decomposition.component]
+    if decomposition.cell_ids is None:
+        return labels
+    # A pruned graph: every cell left out reaches the sink.
+    full = np.full(decomposition.n_cells, -1, dtype=np.int64)
+    full[decomposition.cell_ids] = labels
+    return full
 
 
 def _check_pair(estimated: np.ndarray, true_fraction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -35,6 +35,11 @@ GP per output dimension, batched over the outputs (``batch_shape = [M]``):
   small chunks under ``torch.no_grad()``; ``return_std=False`` skips the O(N^2) part.
 - **Large data**: above ``inducing_threshold`` pairs the fit uses a random subsample of the
   pairs (``info["model"] == "subsample"``); an inducing-point (SVGP) model is not used.
+- **Exogenous inputs** (``input_grid`` in :meth:`GPSurrogate.fit`): the inputs may carry
+  ``D - M`` extra coordinates after the state (e.g. the action of a one-step dynamics model
+  ``f(x, u)``, :mod:`rl_roa.dynamics_model`). Inputs are then scaled to ``input_grid``'s
+  box (D dimensions, the state dimensions first), targets stay ``y - x[:, :M]`` and the
+  predictions ``x[:, :M] + displacement``.
 """
 
 from __future__ import annotations
@@ -111,8 +116,9 @@ def _matern_cross(a: torch.Tensor, b: torch.Tensor, nu: float, exact: bool = Tru
 
 
 def _displacement(grid: Grid, X: np.ndarray, Y: np.ndarray, lifted: bool) -> np.ndarray:
-    """``Y - X``, wrapped along periodic dimensions unless the images are lifted."""
-    return Y - X if lifted else grid.wrap_difference(Y - X)
+    """``Y - X`` (state columns of ``X``), wrapped along periodic dims unless lifted."""
+    d = Y - X[:, : Y.shape[1]]
+    return d if lifted else grid.wrap_difference(d)
 
 
 def _standardisation(
@@ -123,6 +129,36 @@ def _standardisation(
     mean = disp.mean(axis=0)
     std = disp.std(axis=0)
     return mean, np.where(std > 1e-12 * (1.0 + np.abs(mean)), std, 1.0)
+
+
+def _check_input_grid(grid: Grid, input_grid: Grid | None) -> Grid:
+    """The box the inputs are scaled to: ``grid``, or ``input_grid`` extending it."""
+    if input_grid is None:
+        return grid
+    if not isinstance(input_grid, Grid):
+        raise TypeError(f"input_grid must be a Grid, got {type(input_grid).__name__}")
+    m = grid.ndim
+    if (
+        input_grid.ndim < m
+        or not np.array_equal(input_grid.lower[:m], grid.lower)
+        or not np.array_equal(input_grid.upper[:m], grid.upper)
+        or not np.array_equal(input_grid.periodic[:m], grid.periodic)
+    ):
+        raise ValueError(
+            f"input_grid must extend grid: its first {m} dimensions must have grid's bounds "
+            f"and periodic mask, got {input_grid!r} for {grid!r}"
+        )
+    return input_grid
+
+
+def _merge(X: np.ndarray, Y: np.ndarray, in_grid: Grid, lifted: bool):
+    """:func:`rl_roa.data.merge_duplicates` for inputs that may carry exogenous columns."""
+    m = Y.shape[1]
+    if X.shape[1] == m:
+        return merge_duplicates(X, Y, None if lifted else in_grid)
+    # Pad the images with the exogenous inputs (zero displacement there), merge, cut back.
+    Xu, Yu, n_dup = merge_duplicates(X, np.c_[Y, X[:, m:]], None if lifted else in_grid)
+    return Xu, Yu[:, :m], n_dup
 
 
 class GPSurrogate:
@@ -176,8 +212,10 @@ class GPSurrogate:
         info: dict | None = None,
         warnings_: list[str] | None = None,
         standardisation: tuple[np.ndarray, np.ndarray] | None = None,
+        input_grid: Grid | None = None,
     ) -> None:
         self.grid = grid
+        self.input_grid = grid if input_grid is None else input_grid
         self.nu = float(nu)
         self.X = np.asarray(X, dtype=np.float64)
         self.Y = np.asarray(Y, dtype=np.float64)
@@ -199,6 +237,11 @@ class GPSurrogate:
     def ndim(self) -> int:
         """State dimension M."""
         return self.grid.ndim
+
+    @property
+    def n_inputs(self) -> int:
+        """Input dimension D (M, plus the exogenous inputs of ``input_grid``)."""
+        return self.input_grid.ndim
 
     @staticmethod
     def _feature_dims(grid: Grid) -> np.ndarray:
@@ -239,9 +282,9 @@ class GPSurrogate:
 
     # ------------------------------------------------------------------ cache
     def _build_cache(self) -> None:
-        groups = torch.as_tensor(self._groups(self.grid, self.tie_periodic))
+        groups = torch.as_tensor(self._groups(self.input_grid, self.tie_periodic))
         with torch.no_grad():
-            F = self._features(self.grid, self.X)
+            F = self._features(self.input_grid, self.X)
             ls = torch.exp(self._log_lengthscale)[:, groups]  # (M, Df)
             self._train_scaled = F[None, :, :] / ls[:, None, :]  # (M, N, Df)
             self._ls_feat = ls
@@ -279,6 +322,7 @@ class GPSurrogate:
         periodic_targets: str = "auto",
         tie_periodic: bool = False,
         verbose: bool = False,
+        input_grid: Grid | None = None,
     ) -> GPSurrogate:
         """Fit the GP to pairs ``(x_i, y_i = phi_tau(x_i))`` by ML-II.
 
@@ -335,6 +379,12 @@ class GPSurrogate:
             invariant in the angle.
         verbose : bool, default False
             Print the result of each optimisation.
+        input_grid : Grid, optional
+            Inputs with exogenous coordinates: ``X`` is then (N, D) with the state in its
+            first M columns (those of ``grid``) followed by ``D - M`` further inputs (e.g.
+            actions), scaled to the box of ``input_grid`` (D dimensions, its first M equal to
+            ``grid``'s; only its bounds and periodic mask are used). ``Y`` stays (N, M).
+            Default: the inputs are the state (``grid``).
 
         Returns
         -------
@@ -352,12 +402,14 @@ class GPSurrogate:
         if nu not in (1.5, 2.5):
             raise ValueError(f"nu must be 1.5 or 2.5 (Matérn with nu > 1), got {nu!r}")
         m = grid.ndim
+        in_grid = _check_input_grid(grid, input_grid)
+        d_in = in_grid.ndim
         X = np.asarray(X, dtype=np.float64)
         Y = np.asarray(Y, dtype=np.float64)
-        if X.ndim != 2 or X.shape[1] != m:
-            raise ValueError(f"X must have shape (N, {m}), got {X.shape}")
-        if Y.shape != X.shape:
-            raise ValueError(f"Y must have the shape of X {X.shape}, got {Y.shape}")
+        if X.ndim != 2 or X.shape[1] != d_in:
+            raise ValueError(f"X must have shape (N, {d_in}), got {X.shape}")
+        if Y.shape != (len(X), m):
+            raise ValueError(f"Y must have shape ({len(X)}, {m}), got {Y.shape}")
         bad = ~(np.all(np.isfinite(X), axis=1) & np.all(np.isfinite(Y), axis=1))
         if bad.any():
             raise ValueError(
@@ -379,7 +431,7 @@ class GPSurrogate:
                 f"periodic_targets must be 'auto', 'wrap' or 'lifted', got {periodic_targets!r}"
             )
         n_input = len(X)
-        X, Y, n_dup = merge_duplicates(X, Y, None if lifted else grid)
+        X, Y, n_dup = _merge(X, Y, in_grid, lifted)
         if len(X) < m + 1:
             raise ValueError(
                 f"need at least M + 1 = {m + 1} distinct pairs to fit a GP in {m} dimensions, "
@@ -404,9 +456,9 @@ class GPSurrogate:
 
         y_mean, y_std = _standardisation(grid, X, Y, lifted)
         disp = (_displacement(grid, X, Y, lifted) - y_mean) / y_std
-        F = cls._features(grid, X)
+        F = cls._features(in_grid, X)
         y = torch.as_tensor(disp.T.copy(), dtype=_DTYPE)
-        groups = cls._groups(grid, tie_periodic)
+        groups = cls._groups(in_grid, tie_periodic)
         n_hyper = len(X)
         if max_fit_pairs is not None and len(X) > max_fit_pairs:
             if max_fit_pairs < m + 1:
@@ -452,6 +504,7 @@ class GPSurrogate:
                     jitter=jitter,
                     lifted_targets=lifted,
                     tie_periodic=tie_periodic,
+                    input_grid=input_grid,
                 )
                 break
             except _CholeskyFailure:
@@ -502,10 +555,12 @@ class GPSurrogate:
         """
         X = np.asarray(X, dtype=np.float64)
         Y = np.asarray(Y, dtype=np.float64)
-        m = self.ndim
-        if X.ndim != 2 or X.shape != Y.shape or X.shape[1] != m:
-            raise ValueError(f"X and Y must both have shape (N, {m}), got {X.shape}, {Y.shape}")
-        X, Y, n_dup = merge_duplicates(X, Y, None if self.lifted_targets else self.grid)
+        m, d_in = self.ndim, self.n_inputs
+        if X.ndim != 2 or X.shape[1] != d_in or Y.shape != (len(X), m):
+            raise ValueError(
+                f"X and Y must have shapes (N, {d_in}) and (N, {m}), got {X.shape}, {Y.shape}"
+            )
+        X, Y, n_dup = _merge(X, Y, self.input_grid, self.lifted_targets)
         if len(X) < m + 1:
             raise ValueError(f"need at least M + 1 = {m + 1} distinct pairs, got {len(X)}")
         jitter = self.jitter
@@ -525,6 +580,7 @@ class GPSurrogate:
                     info={**self.info, "n_pairs": len(X), "n_duplicates": n_dup, "refit": False},
                     warnings_=self.warnings,
                     standardisation=(self._y_mean, self._y_std),
+                    input_grid=self.input_grid,
                 )
                 break
             except _CholeskyFailure:
@@ -544,11 +600,11 @@ class GPSurrogate:
         units of state dimension ``d`` (for an angle: along the chord, about radians-like
         units for short distances).
         """
-        period = self.grid.period[self._feature_dims(self.grid)]
+        period = self.input_grid.period[self._feature_dims(self.input_grid)]
         ls = self._ls_feat.numpy() * period[None, :]
         var = self._y_std**2
         return {
-            "features": self._feature_names(self.grid),
+            "features": self._feature_names(self.input_grid),
             "lengthscale": ls.tolist(),
             "outputscale": (torch.exp(self._log_outputscale).numpy() * var).tolist(),
             "noise": (torch.exp(self._log_noise).numpy() * var).tolist(),
@@ -569,8 +625,8 @@ class GPSurrogate:
     # ------------------------------------------------------------------ prediction
     def _check_points(self, points) -> np.ndarray:
         pts = np.asarray(points, dtype=np.float64)
-        if pts.ndim != 2 or pts.shape[1] != self.ndim:
-            raise ValueError(f"points must have shape (N, {self.ndim}), got {pts.shape}")
+        if pts.ndim != 2 or pts.shape[1] != self.n_inputs:
+            raise ValueError(f"points must have shape (N, {self.n_inputs}), got {pts.shape}")
         if not np.all(np.isfinite(pts)):
             bad = np.flatnonzero(~np.all(np.isfinite(pts), axis=1))
             raise ValueError(f"points has non-finite rows {bad[:10].tolist()}")
@@ -617,7 +673,7 @@ class GPSurrogate:
         if int(chunk_size) != chunk_size or chunk_size < 1:
             raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
         chunk_size = int(chunk_size)
-        feats = self._features(self.grid, pts)
+        feats = self._features(self.input_grid, pts)
         disp = torch.empty((m, p), dtype=_DTYPE)
         var = torch.empty((m, p), dtype=_DTYPE) if return_std else None
         starts = range(0, p, chunk_size)
@@ -637,7 +693,7 @@ class GPSurrogate:
                 if var is not None:
                     v = torch.linalg.solve_triangular(self._L, ks, upper=False)
                     var[:, i : i + chunk_size] = (s2[:, None] - (v * v).sum(-2)).clamp_min(0.0)
-        mean = pts + disp.numpy().T * self._y_std + self._y_mean
+        mean = pts[:, :m] + disp.numpy().T * self._y_std + self._y_mean
         if var is None:
             return mean, None
         if include_noise:
@@ -657,8 +713,8 @@ class GPSurrogate:
         """
         X = self._check_points(X)
         Y = np.asarray(Y, dtype=np.float64)
-        if Y.shape != X.shape:
-            raise ValueError(f"Y must have the shape of X {X.shape}, got {Y.shape}")
+        if Y.shape != (len(X), self.ndim):
+            raise ValueError(f"Y must have shape ({len(X)}, {self.ndim}), got {Y.shape}")
         mean, _ = self.predict(X, return_std=False)
         err = self.grid.wrap_difference(Y - mean)
         if per_dim:
@@ -685,6 +741,7 @@ class GPSurrogate:
                 "jitter": self.jitter,
                 "lifted_targets": self.lifted_targets,
                 "tie_periodic": self.tie_periodic,
+                "input_grid": None if self.input_grid is self.grid else self.input_grid.to_dict(),
                 "info": self.info,
                 "warnings": self.warnings,
             },
@@ -699,6 +756,10 @@ class GPSurrogate:
             raise ValueError(f"unknown GPSurrogate file format {state.get('format')!r} in {path}")
         g = state["grid"]
         grid = Grid(g["lower"], g["upper"], g["shape"], g["periodic"])
+        gi = state.get("input_grid")
+        input_grid = (
+            None if gi is None else Grid(gi["lower"], gi["upper"], gi["shape"], gi["periodic"])
+        )
         return cls(
             state["X"].numpy(),
             state["Y"].numpy(),
@@ -712,6 +773,7 @@ class GPSurrogate:
             tie_periodic=state["tie_periodic"],
             info=state["info"],
             warnings_=state["warnings"],
+            input_grid=input_grid,
         )
 
     def __repr__(self) -> str:

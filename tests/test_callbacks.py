@@ -122,6 +122,7 @@ def test_training_logs_roa_metrics_figure_and_report(env_id, tmp_path):
     assert cb.report_path == report / "index.html" and cb.report_path.exists()
     assert (report / "roa.png").exists() and (report / "history.png").exists()
     data = json.loads((report / "report.json").read_text())
+    assert data["certifies_final_policy"] is True  # the evaluation at 600 came after training
     assert len(data["history"]) == 3 and len(data["result"]["labels"]) == cb.grid.n_cells
     assert cb.grid.n_cells == (2**12 if grid is None else 2**10)
 

@@ -141,7 +141,8 @@ def test_callback_works_with_continuous_action_algorithms(algo, tmp_path):
 @pytest.mark.parametrize("eval_freq", [120, 100])
 def test_report_is_reproducible_and_names_the_final_policy(eval_freq, tmp_path):
     # 120: evaluations at 120, 240, and the final analysis at 300 of the final policy.
-    # 100: the last one at 300 comes before that step's gradient update, and is not redone.
+    # 100: the one due at 300 falls on the last call, before that step's gradient update:
+    # it is deferred to the end of training and sees the final weights.
     cb = RoACallback(
         eval_freq=eval_freq,
         grid=_grid(),
@@ -171,8 +172,10 @@ def test_report_is_reproducible_and_names_the_final_policy(eval_freq, tmp_path):
     assert data["final_policy_sha256"] == final_sha
     certified = data["history"][-1]["policy_sha256"]
     assert data["policy_sha256"] == data["result"]["metadata"]["policy_sha256"] == certified
-    assert data["certifies_final_policy"] is (eval_freq == 120)
-    assert (certified == final_sha) is (eval_freq == 120)
+    assert data["certifies_final_policy"] is True
+    assert certified == final_sha
+    steps = [h["timesteps"] for h in cb.history]
+    assert steps == ([120, 240, 300] if eval_freq == 120 else [100, 200, 300])
     assert (data["tau"], data["confidence"], data["source"]) == (cb.tau, 0.95, "probe")
     assert data["seeds"]["callback"] == 3 and data["seeds"]["holdout_states"] == 4
     assert data["seeds"]["model"] == 0
@@ -182,7 +185,6 @@ def test_report_is_reproducible_and_names_the_final_policy(eval_freq, tmp_path):
 
     # Model selection on the real analyses: the first evaluation of the highest coverage.
     coverages = [h["coverage"] for h in cb.history]
-    assert len(coverages) == 3
     assert cb.best_eval_index == int(np.argmax(coverages))
     assert data["best"]["evaluation"] == cb.best_eval_index
     assert data["best"]["coverage"] == max(coverages)

@@ -1,0 +1,302 @@
+"""Adaptive subdivision: Morse graph and RoA at a fine level, refining only where it matters.
+
+``analyze(step, grid, subdivide=(k_min, k_max))`` starts from the uniform grid of
+``2**k_min`` cells and, level by level (CMGDB's round-robin bisection), splits only
+
+- the cells of Morse sets,
+- the cells next to a boundary between regions of attraction (labels that differ across a
+  face, undecided cells included), and
+- with a GP map, the cells whose σ box spans more than ``sigma_cells`` cells of their level,
+
+until they reach ``2**k_max`` cells. CMGDB's adaptive mode refines Morse sets only, so its
+RoA boundaries stay at the coarse level; here they end at the fine level.
+
+The partition is a set of *leaves*, cells of different levels. The cell graph lives on the
+leaves: the image boxes of a leaf (computed once, on its own level's grid, at its own
+vertices and centre) are covered by cells of the finest grid, and each fine cell stands for
+the leaf holding it. The result is reported on the uniform grid of ``2**k_max`` cells:
+labels per fine cell (a leaf's label on all its fine cells) and Morse sets as fine cells, so
+every metric reads it like a uniform result.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import networkx as nx
+import numpy as np
+import scipy.sparse as sp
+
+from rl_roa.grid import Grid
+from rl_roa.maps import GPMap, confidence_z
+from rl_roa.morse import MAX_IMAGE_CELLS, CellGraph, morse_decomposition
+from rl_roa.roa import roa_labels
+
+__all__ = ["analyze_adaptive", "boundary_cells"]
+
+
+def boundary_cells(grid: Grid, labels: np.ndarray) -> np.ndarray:
+    """Cells with a face neighbour of another label (periodic dims wrap), bool (n_cells,)."""
+    arr = np.asarray(labels).reshape(grid.shape)
+    out = np.zeros(arr.shape, dtype=bool)
+    for d in range(grid.ndim):
+        for shift in (1, -1):
+            diff = np.roll(arr, shift, axis=d) != arr
+            if not grid.periodic[d]:
+                edge = [slice(None)] * grid.ndim
+                edge[d] = 0 if shift == 1 else -1
+                diff[tuple(edge)] = False
+            out |= diff
+    return out.reshape(-1)
+
+
+class _Leaves:
+    """The current partition: level and cell index of every leaf, and its image boxes."""
+
+    def __init__(self, grids: dict[int, Grid], fine: Grid) -> None:
+        self.grids = grids
+        self.fine = fine
+        m = fine.ndim
+        self.level = np.zeros(0, dtype=np.int64)
+        self.cell = np.zeros(0, dtype=np.int64)
+        self.lo = np.zeros((0, 0, m))
+        self.hi = np.zeros((0, 0, m))
+        self.pad = np.zeros((0, m))
+        self.invalid = np.zeros(0, dtype=bool)
+        self.sigma = np.zeros((0, m))
+
+    def add(self, level, cells, images, pad, sigma) -> None:
+        k = images.lo.shape[1]
+        if self.lo.shape[1] == 0:
+            self.lo = np.zeros((0, k, self.fine.ndim))
+            self.hi = np.zeros((0, k, self.fine.ndim))
+        self.level = np.r_[self.level, np.full(len(cells), level)]
+        self.cell = np.r_[self.cell, cells]
+        self.lo = np.concatenate([self.lo, images.lo])
+        self.hi = np.concatenate([self.hi, images.hi])
+        self.pad = np.concatenate([self.pad, np.broadcast_to(pad, (len(cells), len(pad)))])
+        self.invalid = np.r_[self.invalid, images.invalid]
+        self.sigma = np.concatenate([self.sigma, sigma])
+
+    def keep(self, mask: np.ndarray) -> None:
+        for name in ("level", "cell", "lo", "hi", "pad", "invalid", "sigma"):
+            setattr(self, name, getattr(self, name)[mask])
+
+    def fine_map(self) -> np.ndarray:
+        """Leaf id of every fine cell, shape (fine.n_cells,)."""
+        out = np.full(self.fine.n_cells, -1, dtype=self.fine.index_dtype)
+        for lev in np.unique(self.level):
+            ids = np.flatnonzero(self.level == lev)
+            kids = self.grids[int(lev)].child_cells(self.cell[ids], self.fine)
+            out[kids] = ids[:, None]
+        return out
+
+
+def _images(box_map, grid: Grid, cells: np.ndarray, show_progress: bool):
+    """Images of ``cells`` of ``grid`` and the σ at their centres (zeros for exact maps)."""
+    images = box_map.cell_images(grid, show_progress=show_progress, cells=cells)
+    sigma = np.zeros((len(cells), grid.ndim))
+    if isinstance(box_map, GPMap) and box_map.center_sigma is not None:
+        sigma = box_map.center_sigma[cells]
+    return images, sigma
+
+
+def _leaf_graph(leaves: _Leaves, leaf_of_fine, escape, cap_cells) -> CellGraph:
+    """Cell graph on the leaves: a leaf's boxes, covered by fine cells, map to their leaves."""
+    fine = leaves.fine
+    n, k, m = leaves.lo.shape
+    lo = leaves.lo.reshape(-1, m)
+    hi = leaves.hi.reshape(-1, m)
+    ptr, cells, escapes, too_wide = fine.boxes_to_cells(
+        lo,
+        hi,
+        max_pairs=max(2**26, 64 * fine.n_cells),
+        max_cells=cap_cells,
+        dtype=fine.index_dtype,
+    )
+    # Escapes are decided on the unpadded boxes (BoxImages.padding), per leaf's own padding.
+    pad = np.repeat(leaves.pad, k, axis=0)
+    out = ~fine.periodic & ((lo + pad < fine.lower) | (hi - pad > fine.upper))
+    finite = np.all(np.isfinite(lo) & np.isfinite(hi), axis=1)
+    escapes = np.any(out, axis=1) | ~finite | too_wide
+    wide = too_wide.reshape(n, k).any(axis=1)
+    to_sink = leaves.invalid | wide
+    if escape == "conservative":
+        to_sink |= escapes.reshape(n, k).any(axis=1)
+    rows = np.repeat(np.arange(n * k, dtype=np.int64) // k, np.diff(ptr))
+    cols = leaf_of_fine[cells]
+    adj = sp.csr_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(n, n))
+    adj.sum_duplicates()
+    adj.data[:] = 1
+    return CellGraph(adj, to_sink, wide)
+
+
+def _fine_graph_nodes(dec, fine: Grid, leaf_of_fine: np.ndarray) -> nx.DiGraph:
+    """The Morse graph with node ``cells`` (and boxes) as cells of the fine grid."""
+    mg = dec.graph.copy()
+    for node, leaves in dec.graph.nodes(data="cells"):
+        cells = np.flatnonzero(np.isin(leaf_of_fine, leaves))
+        lo, hi = fine.cell_box(cells)
+        mg.nodes[node].update(
+            cells=cells,
+            size=int(len(cells)),
+            lower=lo.min(axis=0).tolist(),
+            upper=hi.max(axis=0).tolist(),
+        )
+    return mg
+
+
+def analyze_adaptive(
+    step,
+    grid: Grid,
+    subdivide: tuple[int, int],
+    *,
+    padding: float = 0.0,
+    confidence: float = 0.95,
+    rule: str = "downset",
+    escape: str = "conservative",
+    memory_limit: int | None = None,
+    max_image_cells: int | None = MAX_IMAGE_CELLS,
+    show_progress: bool = False,
+    keep: bool = True,
+    boundary: bool = True,
+    sigma_cells: float = 2.0,
+):
+    """Adaptive subdivision from ``2**k_min`` to ``2**k_max`` cells (see the module docstring).
+
+    Parameters
+    ----------
+    step : callable, surrogate or box map
+        As for :func:`rl_roa.analyze`; a box map must accept ``cell_images(grid,
+        cells=...)`` (:class:`~rl_roa.maps.TrueMap` and :class:`~rl_roa.maps.GPMap` do).
+    grid : Grid
+        Gives X and its periodic dimensions (its shape is not used).
+    subdivide : (int, int)
+        ``(k_min, k_max)`` with ``0 <= k_min <= k_max``.
+    boundary : bool, default True
+        Refine the cells next to RoA boundaries (False: Morse sets only, like CMGDB).
+    sigma_cells : float, default 2.0
+        GP maps: also refine cells whose ±zσ box is wider than this many cells of their
+        level along some dimension.
+    padding, confidence, rule, escape, memory_limit, max_image_cells, show_progress, keep
+        As for :func:`rl_roa.analyze` (``padding`` is in cells of each leaf's own level).
+
+    Returns
+    -------
+    AnalysisResult
+        On ``Grid.from_subdiv(grid.lower, grid.upper, k_max, grid.periodic)``, with
+        ``metadata["adaptive"]``: leaves per level, evaluations, and the share of the
+        evaluations a uniform ``2**k_max`` grid needs (vertices + centres).
+    """
+    from rl_roa.analysis import AnalysisResult, as_box_map
+
+    k_min, k_max = (int(k) for k in subdivide)
+    if not 0 <= k_min <= k_max:
+        raise ValueError(
+            f"subdivide must be (k_min, k_max) with 0 <= k_min <= k_max, got {subdivide}"
+        )
+    grids = {
+        k: Grid.from_subdiv(grid.lower, grid.upper, k, grid.periodic)
+        for k in range(k_min, k_max + 1)
+    }
+    fine = grids[k_max]
+    fine.check_memory(memory_limit)
+    box_map = as_box_map(step, padding=padding, confidence=confidence)
+    if not hasattr(box_map, "clear_cache"):
+        raise TypeError(
+            f"adaptive subdivision needs a box map with cell_images(grid, cells=...); "
+            f"got {type(box_map).__name__}"
+        )
+    box_map.clear_cache()
+    is_gp = isinstance(box_map, GPMap)
+    z = confidence_z(confidence if not is_gp else box_map.confidence, grid.ndim)
+    pad_cells = float(getattr(box_map, "padding", 0.0))
+    seconds = {"map": 0.0, "graph": 0.0, "morse": 0.0, "roa": 0.0}
+    evaluations = 0
+    history: list[dict[str, Any]] = []
+
+    leaves = _Leaves(grids, fine)
+    t = time.perf_counter()
+    cells0 = np.arange(grids[k_min].n_cells)
+    images, sigma = _images(box_map, grids[k_min], cells0, show_progress)
+    evaluations += images.evaluations
+    leaves.add(k_min, cells0, images, pad_cells * grids[k_min].width, sigma)
+    seconds["map"] += time.perf_counter() - t
+    exact = bool(images.exact)
+
+    while True:
+        t = time.perf_counter()
+        leaf_of_fine = leaves.fine_map()
+        cap = None
+        if not exact and max_image_cells is not None:
+            cap = int(max_image_cells * fine.n_cells / grids[int(leaves.level.min())].n_cells)
+        graph = _leaf_graph(leaves, leaf_of_fine, escape, cap)
+        seconds["graph"] += time.perf_counter() - t
+        t = time.perf_counter()
+        dec = morse_decomposition(graph, fine)
+        seconds["morse"] += time.perf_counter() - t
+        t = time.perf_counter()
+        leaf_labels = roa_labels(dec, rule=rule, escape=escape)
+        seconds["roa"] += time.perf_counter() - t
+        levels, counts = np.unique(leaves.level, return_counts=True)
+        history.append({"leaves": dict(zip(levels.tolist(), counts.tolist(), strict=True))})
+
+        select = np.zeros(len(leaves.level), dtype=bool)
+        for _, members in dec.graph.nodes(data="cells"):
+            select[members] = True
+        if boundary:
+            edge = boundary_cells(fine, leaf_labels[leaf_of_fine])
+            select[np.unique(leaf_of_fine[edge])] = True
+        if is_gp:
+            width = np.stack([grids[int(lv)].width for lv in leaves.level])
+            select |= np.any(2 * z * leaves.sigma > sigma_cells * width, axis=1)
+        select &= leaves.level < k_max
+        if not select.any():
+            break
+        t = time.perf_counter()
+        split = np.flatnonzero(select)
+        new = []
+        for lev in np.unique(leaves.level[split]):
+            parents = split[leaves.level[split] == lev]
+            g_next = grids[int(lev) + 1]
+            kids = grids[int(lev)].child_cells(leaves.cell[parents], g_next).reshape(-1)
+            images, sigma = _images(box_map, g_next, kids, show_progress)
+            new.append((int(lev) + 1, kids, images, pad_cells * g_next.width, sigma))
+            evaluations += images.evaluations
+        leaves.keep(~select)
+        for item in new:
+            leaves.add(*item)
+        seconds["map"] += time.perf_counter() - t
+
+    labels = leaf_labels[leaf_of_fine].astype(np.int64)
+    morse_graph = _fine_graph_nodes(dec, fine, leaf_of_fine)
+    uniform = fine.n_vertices + fine.n_cells
+    if exact and not getattr(box_map, "centers", True):
+        uniform = fine.n_vertices
+    return AnalysisResult(
+        grid=fine,
+        morse_graph=morse_graph,
+        labels=labels,
+        rule=rule,
+        escape=escape,
+        seconds=seconds,
+        evaluations=evaluations,
+        n_edges=graph.n_edges,
+        images=None,
+        cells=graph if keep else None,
+        decomposition=dec if keep else None,
+        metadata={
+            "map": type(box_map).__name__,
+            "median_displacement_cells": float("nan"),
+            "too_wide_cells": int(np.count_nonzero(graph.too_wide)),
+            "adaptive": {
+                "subdivide": [k_min, k_max],
+                "leaves": int(len(leaves.level)),
+                "history": history,
+                "evaluations": int(evaluations),
+                "uniform_evaluations": int(uniform),
+                "evaluation_fraction": evaluations / uniform,
+            },
+        },
+    )

@@ -1,0 +1,171 @@
+"""Scale machinery: parent/child cell maps, prefix-sum box counts, sink pruning, adaptive
+subdivision (issue 9), by property tests and small-grid cross-checks against the uniform,
+unpruned engine."""
+
+import warnings
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from rl_roa import Grid, TrueMap, analyze
+
+
+@st.composite
+def grid_pairs(draw, max_dim=3):
+    """A coarse grid and a finer one of the same box."""
+    m = draw(st.integers(1, max_dim))
+    lower = np.array(draw(st.lists(st.floats(-10, 10), min_size=m, max_size=m)))
+    span = np.array(draw(st.lists(st.floats(0.1, 10), min_size=m, max_size=m)))
+    coarse = [draw(st.integers(0, 3)) for _ in range(m)]
+    extra = [draw(st.integers(0, 2)) for _ in range(m)]
+    periodic = draw(st.lists(st.booleans(), min_size=m, max_size=m))
+    c = Grid(lower, lower + span, tuple(2**k for k in coarse), periodic)
+    fine = tuple(2 ** (k + e) for k, e in zip(coarse, extra, strict=True))
+    f = Grid(lower, lower + span, fine, periodic)
+    return c, f
+
+
+@settings(max_examples=60, deadline=None)
+@given(grid_pairs())
+def test_children_partition_the_fine_grid_and_lie_in_their_parent(pair):
+    coarse, fine = pair
+    kids = coarse.child_cells(np.arange(coarse.n_cells), fine)
+    assert kids.shape == (coarse.n_cells, fine.n_cells // coarse.n_cells)
+    assert np.array_equal(np.sort(kids.reshape(-1)), np.arange(fine.n_cells))
+    parents = fine.parent_cells(kids.reshape(-1), coarse)
+    assert np.array_equal(parents, np.repeat(np.arange(coarse.n_cells), kids.shape[1]))
+    lo_c, hi_c = coarse.cell_box(parents)
+    lo_f, hi_f = fine.cell_box(kids.reshape(-1))
+    tol = 1e-9 * (1 + np.abs(fine.upper))
+    assert np.all(lo_f >= lo_c - tol) and np.all(hi_f <= hi_c + tol)
+    # The centre of a child is a point of its parent.
+    assert np.array_equal(coarse.point_to_cell(fine.cell_centers(kids.reshape(-1))), parents)
+
+
+def test_parent_child_reject_mismatched_grids():
+    a = Grid([0, 0], [1, 1], (4, 4))
+    with pytest.raises(ValueError, match="different boxes"):
+        a.child_cells([0], Grid([0, 0], [2, 1], (8, 8)))
+    with pytest.raises(ValueError, match="refines"):
+        a.child_cells([0], Grid([0, 0], [1, 1], (8, 2)))
+    with pytest.raises(ValueError, match="not finer"):
+        a.child_cells([0], Grid([0, 0], [1, 1], (2, 2)))
+
+
+@settings(max_examples=60, deadline=None)
+@given(grid_pairs(max_dim=3).map(lambda p: p[1]), st.data())
+def test_box_counts_equal_the_explicit_cover(grid, data):
+    rng = np.random.default_rng(data.draw(st.integers(0, 2**16)))
+    mask = rng.random(grid.n_cells) < data.draw(st.floats(0, 1))
+    n = 20
+    lo = grid.lower + rng.uniform(-0.3, 1.0, (n, grid.ndim)) * grid.period
+    hi = lo + rng.uniform(0, 0.8, (n, grid.ndim)) * grid.period
+    first, count, _ = grid.box_index_ranges(lo, hi)
+    ptr, cells, _, _ = grid.boxes_to_cells(lo, hi)
+    explicit = np.add.reduceat(np.r_[mask[cells], 0], ptr[:-1]) * (np.diff(ptr) > 0)
+    assert np.array_equal(grid.box_counts(mask, first, count), explicit)
+
+
+def _pendulum_like(x):
+    """A damped pendulum whose fast states fly out of the velocity box (the sink)."""
+    th, w = x[:, 0], x[:, 1]
+    for _ in range(20):
+        th, w = th + 0.05 * w, w + 0.05 * (-np.sin(th) - 0.3 * w + 0.4 * np.sign(w))
+    return np.stack([th, w], axis=1)
+
+
+@pytest.mark.parametrize("padding", [0.0, 1.0])
+def test_sink_pruning_keeps_the_labels(padding):
+    grid = Grid([-np.pi, -3], [np.pi, 3], (64, 64), [True, False])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        full = analyze(TrueMap(_pendulum_like, padding=padding), grid, prune=False)
+        pruned = analyze(TrueMap(_pendulum_like, padding=padding), grid, prune=True)
+    assert np.array_equal(full.labels, pruned.labels)
+    assert 0 < pruned.metadata["sink_pruned_cells"] < grid.n_cells
+    # The pruned Morse graph holds exactly the Morse sets that cannot reach the sink.
+    keep = {
+        tuple(c.tolist())
+        for n, c in full.morse_graph.nodes(data="cells")
+        if not full.morse_graph.nodes[n]["reaches_sink"]
+    }
+    assert {tuple(c.tolist()) for _, c in pruned.morse_graph.nodes(data="cells")} == keep
+    assert pruned.cells.adjacency.shape[0] < grid.n_cells
+
+
+def test_sink_pruning_with_a_gp_map_matches_and_skips_sigma():
+    from rl_roa import GPMap, GPSurrogate
+
+    grid = Grid([-np.pi, -3], [np.pi, 3], (32, 32), [True, False])
+    rng = np.random.default_rng(0)
+    x = rng.uniform(grid.lower, grid.upper, (120, 2))
+    y = _pendulum_like(x)
+    inside = grid.contains(y)
+    gp = GPSurrogate.fit(x[inside], y[inside], grid, seed=0, max_iter=30)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        full = analyze(GPMap(gp, escaped=x[~inside]), grid, prune=False)
+        pruned = analyze(GPMap(gp, escaped=x[~inside]), grid, prune=True)
+    assert np.array_equal(full.labels, pruned.labels)
+    assert pruned.metadata["sigma_cells"] < grid.n_cells
+
+
+def _match(u, a):
+    """Node map from result u to result a by identical cell sets, or None."""
+    ku = {tuple(c.tolist()): n for n, c in u.morse_graph.nodes(data="cells")}
+    ka = {tuple(c.tolist()): n for n, c in a.morse_graph.nodes(data="cells")}
+    if set(ku) != set(ka):
+        return None
+    return {ku[k]: ka[k] for k in ku}
+
+
+def test_adaptive_subdivision_matches_the_uniform_grid_on_pendulum_lqr():
+    from rl_roa.envs.closed_loop import closed_loop_map, default_grid
+
+    from rl_roa.roa import roa_ratio
+
+    phi = closed_loop_map("rl_roa/Pendulum-v0", "lqr", tau=1.0)
+    grid = default_grid("rl_roa/Pendulum-v0", subdiv=14)
+    uniform = analyze(TrueMap(phi, padding=1.0), grid)
+    adaptive = analyze(TrueMap(phi, padding=1.0), grid, subdivide=(8, 14))
+    assert adaptive.grid == grid
+    nodes = _match(uniform, adaptive)
+    assert nodes is not None, "different Morse sets"
+    assert {(nodes[a], nodes[b]) for a, b in uniform.morse_graph.edges} == set(
+        adaptive.morse_graph.edges
+    )
+    assert len(uniform.attractors) == 3
+    for a in uniform.attractors:
+        truth = (uniform.labels == a).astype(float)
+        assert roa_ratio(adaptive.labels == nodes[a], truth) >= 0.99
+        assert np.mean((adaptive.labels == nodes[a]) & (uniform.labels != a)) <= 0.01
+    info = adaptive.metadata["adaptive"]
+    assert info["evaluation_fraction"] < 0.8  # measured 0.64 (2^8 -> 2^14)
+    assert info["evaluations"] == adaptive.evaluations
+
+
+def test_subdivide_rejects_bad_levels():
+    grid = Grid([-1, -1], [1, 1], (4, 4))
+    with pytest.raises(ValueError, match="k_min"):
+        analyze(lambda x: 0.5 * x, grid, subdivide=(6, 4))
+
+
+def test_acrobot_torch_trigonometry_matches_numpy():
+    torch = pytest.importorskip("torch")
+    from rl_roa.envs.controllers import make_env
+
+    env = make_env("rl_roa/Acrobot-v0")
+    rng = np.random.default_rng(0)
+    x = rng.uniform(env.state_space.low, env.state_space.high, (4096, 4))
+    u = rng.uniform(-1, 1, (4096, 1))
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        slow = env.step_batch(x, u)  # numpy path (torch not single-threaded)
+        torch.set_num_threads(1)
+        fast = env.step_batch(x, u)  # torch sines and cosines
+    finally:
+        torch.set_num_threads(threads)
+    np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-12)
