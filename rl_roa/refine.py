@@ -162,7 +162,8 @@ def propose_states(
         cand = np.r_[np.flatnonzero(undecided), _boundary_cells(grid, decided)]
         cand = np.unique(cand)
         if cand.size:
-            score = np.max(sigma[cand] / grid.width, axis=1)
+            # NaN σ: cells pruned as reaching the sink before σ was computed; they go last.
+            score = np.nan_to_num(np.max(sigma[cand] / grid.width, axis=1), nan=-np.inf)
             k = min(cand.size, max(n, cand.size // 10))
             cells = cand[np.argsort(score)[::-1][:k]]
     if cells.size == 0:
