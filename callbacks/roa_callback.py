@@ -36,10 +36,9 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Figure, HParam, Logger
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from rl_roa.analysis import AnalysisResult, analyze
+from rl_roa.analysis import AnalysisResult
 from rl_roa.data import Pairs, rollout_pairs, sample_states, segment_trajectories
 from rl_roa.grid import Grid
-from rl_roa.maps import GPMap
 
 __all__ = [
     "HISTORY_KEYS",
@@ -686,8 +685,7 @@ class RoACallback(BaseCallback):
 
         Touches neither the model nor the logger, so it may run in the background worker.
         """
-        from rl_roa.refine import propose_states
-        from rl_roa.surrogate import GPSurrogate
+        from rl_roa.refine import gpmg
 
         t0 = time.perf_counter()
         grid = self.grid
@@ -714,26 +712,27 @@ class RoACallback(BaseCallback):
                 f"need at least {grid.ndim + 1}"
             )
         holdout = rollout_pairs(phi, self._holdout_x, grid) if self._holdout_x is not None else None
-        fit_kwargs = {"seed": self.seed, **self.gp_kwargs}
         rng = np.random.default_rng([self.seed, snap.index])
-        gp = GPSurrogate.fit(pairs.X, pairs.Y, grid, **fit_kwargs)
-        gmap = GPMap(gp, confidence=self.confidence, escaped=pairs.escaped)
-        result = analyze(gmap, grid, rule=self.rule, memory_limit=self.memory_limit)
+        # The paper's steps 2-4 on the pairs at hand; refinement rounds re-fit every round.
+        run = gpmg(
+            phi,
+            grid,
+            samples=0,
+            initial_pairs=pairs,
+            rounds=self.refine_rounds,
+            per_round=self.refine_points,
+            strategy="roa",
+            confidence=self.confidence,
+            goal_point=self.goal,
+            goal_halfwidth=self._goal_halfwidth,
+            seed=int(rng.integers(2**31)),
+            rule=self.rule,
+            fit_kwargs={"seed": self.seed, **self.gp_kwargs},
+            refit_every=1,
+            memory_limit=self.memory_limit,
+        )
+        result, gp, pairs = run.analysis, run.surrogate, run.pairs
         node = self._goal_node(result)
-        for _ in range(self.refine_rounds):
-            new_x = propose_states(
-                result,
-                self.refine_points,
-                strategy="roa",
-                goal=node,
-                sigma=gmap.center_sigma,
-                rng=rng,
-            )
-            pairs = pairs + rollout_pairs(phi, new_x, grid)
-            gp = GPSurrogate.fit(pairs.X, pairs.Y, grid, **fit_kwargs)
-            gmap = GPMap(gp, confidence=self.confidence, escaped=pairs.escaped)
-            result = analyze(gmap, grid, rule=self.rule, memory_limit=self.memory_limit)
-            node = self._goal_node(result)
         entry["coverage"] = 0.0 if node is None else float(result.coverage(node))
         entry["goal_node"] = node
         entry["goal_attractor_size"] = (
@@ -771,7 +770,7 @@ class RoACallback(BaseCallback):
             policy_sha256=entry["policy_sha256"],
         )
         entry["seconds"] = time.perf_counter() - t0
-        return entry, result, gmap.center_sigma
+        return entry, result, run.sigma
 
     def _check_certificate(self, result, node: int, controller, rng) -> tuple[float, int]:
         """Simulate the true closed loop from certified cells: share that reach the goal.

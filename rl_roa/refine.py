@@ -193,6 +193,8 @@ def gpmg(
     escape: str = "conservative",
     fit_kwargs: dict | None = None,
     refit_every: int = 10,
+    initial_pairs: Pairs | None = None,
+    memory_limit: int | None = None,
     show_progress: bool = False,
     callback: Callable[[dict[str, Any]], None] | None = None,
 ) -> GPMGResult:
@@ -233,14 +235,29 @@ def gpmg(
         Hyperparameters are re-fitted (ML-II) every this many rounds; in between the GP is
         only conditioned on the new pairs (:meth:`GPSurrogate.condition`), which costs one
         Cholesky factor instead of an optimisation.
+    initial_pairs : Pairs, optional
+        Pairs already at hand (e.g. the callback's probes and recorded segments); the
+        ``samples`` new initial states are added to them (``samples=0``: none).
+    memory_limit : int, optional
+        Passed to :func:`rl_roa.analyze`.
     callback : callable, optional
         Called with each round's history entry.
     """
-    if samples < grid.ndim + 1:
-        raise ValueError(f"samples must be at least M + 1 = {grid.ndim + 1}, got {samples}")
     rng = np.random.default_rng(seed)
     fit_kwargs = {"seed": seed, **(fit_kwargs or {})}
-    pairs = rollout_pairs(step, sample_states(grid, samples, method=initial, seed=rng), grid)
+    pairs = Pairs(np.empty((0, grid.ndim)), np.empty((0, grid.ndim)))
+    if initial_pairs is not None:
+        pairs = pairs + initial_pairs
+    if samples > 0:
+        start = sample_states(grid, samples, method=initial, seed=rng)
+        pairs = pairs + rollout_pairs(step, start, grid)
+    if pairs.n_pairs < grid.ndim + 1:
+        raise ValueError(
+            f"GPMG needs at least M + 1 = {grid.ndim + 1} pairs to fit the GP, got "
+            f"{pairs.n_pairs} (samples={samples}"
+            + ("" if initial_pairs is None else f", initial_pairs={initial_pairs.n_pairs}")
+            + ")"
+        )
     history: list[dict[str, Any]] = []
     previous = None
     unchanged = 0
@@ -264,7 +281,14 @@ def gpmg(
             gp = gp.condition(pairs.X, pairs.Y)
         t_fit = time.perf_counter() - t
         gmap = GPMap(gp, confidence=confidence, escaped=pairs.escaped)
-        result = analyze(gmap, grid, rule=rule, escape=escape, show_progress=show_progress)
+        result = analyze(
+            gmap,
+            grid,
+            rule=rule,
+            escape=escape,
+            memory_limit=memory_limit,
+            show_progress=show_progress,
+        )
         result.seconds["fit"] = t_fit
         goal = goal_attractor(result, goal_point, goal_halfwidth)
         entry.update(
