@@ -48,7 +48,7 @@ __all__ = [
     "simulated_ground_truth",
 ]
 
-SOURCES = ("probe", "recorded", "both")
+SOURCES = ("probe", "recorded", "both", "model")
 #: Per-evaluation scalars logged as ``roa/<key>`` (when known).
 LOGGED_KEYS = (
     "coverage",
@@ -62,6 +62,8 @@ LOGGED_KEYS = (
     "roa_ratio",
     "false_positive",
     "empirical_precision",
+    "model_rmse",
+    "extrapolating_share",
 )
 #: Scalars kept per evaluation (in ``evaluations.npz`` and the report), NaN when unknown.
 HISTORY_KEYS = (
@@ -130,6 +132,7 @@ class _Snapshot:
     policy_sha256: str
     recorded: Pairs | None
     recorded_envs: int
+    transitions: dict[str, np.ndarray] | None = None  # source="model": all sub-envs'
 
 
 def _frozen_normalizer(vec_normalize):
@@ -206,13 +209,18 @@ class RoACallback(BaseCallback):
         Horizon of the time-``tau`` map in seconds. Default: the env's ``DEFAULT_TAU``, else 1.
     confidence : float, default 0.95
         Pointwise confidence of the GP map.
-    source : {"probe", "recorded", "both"}, default "probe"
+    source : {"probe", "recorded", "both", "model"}, default "probe"
         Data of the fit. ``"probe"``: rollouts of the current deterministic policy from one
         fixed, seeded scrambled-Sobol set of initial states (reused at every evaluation, so
         coverage curves compare point to point). ``"recorded"``: the ``TransitionRecorder``
         buffers of all sub-envs cut into ``tau``-segments; those are transitions of the
         *stochastic* behaviour policies of the past, not of the policy being certified, so
-        they are biased. ``"both"``: their union. The default is ``"probe"`` (see
+        they are biased. ``"both"``: their union. ``"model"``: no env interaction at all —
+        a GP of the *open-loop* one-step dynamics ``(x, u) -> x'`` fitted to the recorded
+        transitions (whatever policy made them), closed with the current policy through
+        pathwise posterior samples (:class:`rl_roa.dynamics_model.DynamicsModel`); also logs
+        ``roa/model_rmse`` (held-out recorded transitions) and ``roa/extrapolating_share``
+        (share of cells far from any recorded state). The default is ``"probe"`` (see
         ``benchmarks/results_callback.md`` for the measured hold-out errors).
     probe_budget : int, default 40_000
         Propagations per evaluation for the probe pairs: ``probe_budget // (tau / sim_dt)``
@@ -224,6 +232,11 @@ class RoACallback(BaseCallback):
         Held-out probe pairs for ``roa/gp_rmse`` (their propagations count too).
     max_recorded_pairs : int, default 256
         Most recent recorded pairs used (shared over the sub-envs).
+    model_pairs : int, default 200
+        ``source="model"``: transitions in the GP, spread over the state space (the rest
+        are held out for ``roa/model_rmse``).
+    max_model_transitions : int, default 20_000
+        ``source="model"``: most recent recorded transitions considered.
     refine_rounds : int, default 0
         Refinement rounds (paper, Step 4) per evaluation, each adding ``refine_points``
         states inside and around the goal's RoA.
@@ -338,6 +351,8 @@ class RoACallback(BaseCallback):
         max_probe: int = 256,
         n_holdout: int = 32,
         max_recorded_pairs: int = 256,
+        model_pairs: int = 200,
+        max_model_transitions: int = 20_000,
         refine_rounds: int = 0,
         refine_points: int = 32,
         goal=None,
@@ -374,6 +389,8 @@ class RoACallback(BaseCallback):
             ("max_probe", max_probe),
             ("n_holdout", n_holdout),
             ("max_recorded_pairs", max_recorded_pairs),
+            ("model_pairs", model_pairs),
+            ("max_model_transitions", max_model_transitions),
             ("refine_rounds", refine_rounds),
             ("refine_points", refine_points),
             ("figure_every", figure_every),
@@ -424,6 +441,8 @@ class RoACallback(BaseCallback):
         self.max_probe = int(max_probe)
         self.n_holdout = int(n_holdout)
         self.max_recorded_pairs = int(max_recorded_pairs)
+        self.model_pairs = int(model_pairs)
+        self.max_model_transitions = int(max_model_transitions)
         self.refine_rounds = int(refine_rounds)
         self.refine_points = int(refine_points)
         self.goal = None if goal is None else np.asarray(goal, dtype=np.float64).reshape(-1)
@@ -535,7 +554,7 @@ class RoACallback(BaseCallback):
             else None
         )
         self._has_recorder = bool(all(self.training_env.env_is_wrapped(TransitionRecorder)))
-        if self.source in ("recorded", "both") and not self._has_recorder:
+        if self.source in ("recorded", "both", "model") and not self._has_recorder:
             raise ValueError(
                 f"source={self.source!r} needs the training envs wrapped in TransitionRecorder"
             )
@@ -588,6 +607,16 @@ class RoACallback(BaseCallback):
             self.callback_on_new_best.update_locals(locals_)
 
     # ------------------------------------------------------------------ data
+    def _recorded_transitions(self) -> tuple[dict[str, np.ndarray] | None, int]:
+        """All sub-envs' recorded ``(x, u, x')`` (the most recent ``max_model_transitions``)."""
+        buffers = [b for b in self.training_env.env_method("get_transitions") if len(b["states"])]
+        if not buffers:
+            return None, 0
+        keys = ("states", "actions", "next_states", "terminated", "truncated", "dt")
+        out = {k: np.concatenate([b[k] for b in buffers]) for k in keys}
+        keep = slice(max(0, len(out["states"]) - self.max_model_transitions), None)
+        return {k: v[keep] for k, v in out.items()}, len(buffers)
+
     def _recorded_pairs(self) -> tuple[Pairs, int]:
         buffers = self.training_env.env_method("get_transitions")
         per_env = max(1, self.max_recorded_pairs // max(1, len(buffers)))
@@ -656,9 +685,11 @@ class RoACallback(BaseCallback):
         transform = None
         if vec_normalize is not None:
             transform = _frozen_normalizer(vec_normalize) if detach else vec_normalize.normalize_obs
-        recorded, envs_seen = None, 0
+        recorded, envs_seen, transitions = None, 0, None
         if self._has_recorder and self.source in ("recorded", "both"):
             recorded, envs_seen = self._recorded_pairs()
+        if self.source == "model":
+            transitions, envs_seen = self._recorded_transitions()
         self._last_policy_sha256 = policy_sha256(policy)
         return _Snapshot(
             timesteps=int(self.num_timesteps),
@@ -668,6 +699,7 @@ class RoACallback(BaseCallback):
             policy_sha256=self._last_policy_sha256,
             recorded=recorded,
             recorded_envs=envs_seen,
+            transitions=transitions,
         )
 
     def analyze_policy(self) -> dict[str, Any]:
@@ -685,8 +717,6 @@ class RoACallback(BaseCallback):
 
         Touches neither the model nor the logger, so it may run in the background worker.
         """
-        from rl_roa.refine import gpmg
-
         t0 = time.perf_counter()
         grid = self.grid
         grid.check_memory(self.memory_limit)
@@ -697,41 +727,11 @@ class RoACallback(BaseCallback):
             "timesteps": snap.timesteps,
             "policy_sha256": snap.policy_sha256,
         }
-        pairs = Pairs(np.empty((0, grid.ndim)), np.empty((0, grid.ndim)))
-        if self.source in ("probe", "both"):
-            pairs = pairs + rollout_pairs(phi, self._probe_x, grid)
-        n_rec = 0
-        if snap.recorded is not None:
-            n_rec = snap.recorded.n_pairs
-            pairs = pairs + snap.recorded
-        entry["recorded_pairs"] = n_rec
-        entry["recorded_envs"] = snap.recorded_envs
-        if pairs.n_pairs < grid.ndim + 1:
-            raise ValueError(
-                f"only {pairs.n_pairs} usable pairs for the GP fit (source={self.source!r}); "
-                f"need at least {grid.ndim + 1}"
-            )
-        holdout = rollout_pairs(phi, self._holdout_x, grid) if self._holdout_x is not None else None
         rng = np.random.default_rng([self.seed, snap.index])
-        # The paper's steps 2-4 on the pairs at hand; refinement rounds re-fit every round.
-        run = gpmg(
-            phi,
-            grid,
-            samples=0,
-            initial_pairs=pairs,
-            rounds=self.refine_rounds,
-            per_round=self.refine_points,
-            strategy="roa",
-            confidence=self.confidence,
-            goal_point=self.goal,
-            goal_halfwidth=self._goal_halfwidth,
-            seed=int(rng.integers(2**31)),
-            rule=self.rule,
-            fit_kwargs={"seed": self.seed, **self.gp_kwargs},
-            refit_every=1,
-            memory_limit=self.memory_limit,
-        )
-        result, gp, pairs = run.analysis, run.surrogate, run.pairs
+        if self.source == "model":
+            result, sigma, info = self._model_analysis(snap, controller, entry)
+        else:
+            result, sigma, info = self._gpmg_analysis(snap, phi, entry, rng)
         node = self._goal_node(result)
         entry["coverage"] = 0.0 if node is None else float(result.coverage(node))
         entry["goal_node"] = node
@@ -741,9 +741,6 @@ class RoACallback(BaseCallback):
         entry["morse_nodes"] = int(result.n_morse)
         entry["attractors"] = len(result.attractors)
         entry["confidence"] = self.confidence
-        entry["pairs"] = int(pairs.n_pairs)
-        if holdout is not None and holdout.n_pairs > 0:
-            entry["gp_rmse"] = float(gp.rmse(holdout.X, holdout.Y))
         propagations = phi.propagations
         truth = self._truth(phi)
         if truth is not None:
@@ -766,11 +763,95 @@ class RoACallback(BaseCallback):
             tau=self.tau,
             timesteps=snap.timesteps,
             goal_node=node,
-            gp=gp.info,
             policy_sha256=entry["policy_sha256"],
+            **info,
         )
         entry["seconds"] = time.perf_counter() - t0
-        return entry, result, run.sigma
+        return entry, result, sigma
+
+    def _gpmg_analysis(self, snap: _Snapshot, phi, entry: dict[str, Any], rng):
+        """GPMG on rollouts of the true closed loop (probes) and/or recorded segments."""
+        from rl_roa.refine import gpmg
+
+        grid = self.grid
+        pairs = Pairs(np.empty((0, grid.ndim)), np.empty((0, grid.ndim)))
+        if self.source in ("probe", "both"):
+            pairs = pairs + rollout_pairs(phi, self._probe_x, grid)
+        n_rec = 0
+        if snap.recorded is not None:
+            n_rec = snap.recorded.n_pairs
+            pairs = pairs + snap.recorded
+        entry["recorded_pairs"] = n_rec
+        entry["recorded_envs"] = snap.recorded_envs
+        if pairs.n_pairs < grid.ndim + 1:
+            raise ValueError(
+                f"only {pairs.n_pairs} usable pairs for the GP fit (source={self.source!r}); "
+                f"need at least {grid.ndim + 1}"
+            )
+        holdout = rollout_pairs(phi, self._holdout_x, grid) if self._holdout_x is not None else None
+        # The paper's steps 2-4 on the pairs at hand; refinement rounds re-fit every round.
+        run = gpmg(
+            phi,
+            grid,
+            samples=0,
+            initial_pairs=pairs,
+            rounds=self.refine_rounds,
+            per_round=self.refine_points,
+            strategy="roa",
+            confidence=self.confidence,
+            goal_point=self.goal,
+            goal_halfwidth=self._goal_halfwidth,
+            seed=int(rng.integers(2**31)),
+            rule=self.rule,
+            fit_kwargs={"seed": self.seed, **self.gp_kwargs},
+            refit_every=1,
+            memory_limit=self.memory_limit,
+        )
+        entry["pairs"] = int(run.pairs.n_pairs)
+        if holdout is not None and holdout.n_pairs > 0:
+            entry["gp_rmse"] = float(run.surrogate.rmse(holdout.X, holdout.Y))
+        return run.analysis, run.sigma, {"gp": run.surrogate.info}
+
+    def _model_analysis(self, snap: _Snapshot, controller, entry: dict[str, Any]):
+        """The current policy closed through a GP of the recorded one-step dynamics.
+
+        No propagation of the env: the recorder's transitions ``(x, u, x')`` of all sub-envs
+        (any behaviour policy) fit :class:`rl_roa.dynamics_model.DynamicsModel`, whose
+        posterior samples, closed with the policy, give the box map (its docstring states
+        the assumption behind the confidence).
+        """
+        from rl_roa.analysis import analyze
+        from rl_roa.dynamics_model import DynamicsModel
+
+        tr = snap.transitions
+        entry["recorded_pairs"] = 0 if tr is None else len(tr["states"])
+        entry["recorded_envs"] = snap.recorded_envs
+        if tr is None or len(tr["states"]) < self.grid.ndim + 2:
+            n = 0 if tr is None else len(tr["states"])
+            raise ValueError(f"source='model' needs recorded transitions, the recorders hold {n}")
+        space = getattr(self.system, "action_space", None)
+        bounds = None if space is None else (space.low, space.high)
+        model = DynamicsModel.fit(
+            tr["states"],
+            tr["actions"],
+            tr["next_states"],
+            self.grid,
+            float(tr["dt"][0]),
+            dones=tr["terminated"] | tr["truncated"],
+            max_pairs=self.model_pairs,
+            action_bounds=bounds,
+            seed=self.seed,
+            fit_kwargs=self.gp_kwargs or None,
+        )
+        mmap = model.closed_loop_map(
+            controller, self.tau, confidence=self.confidence, seed=self.seed + snap.index
+        )
+        result = analyze(mmap, self.grid, rule=self.rule, memory_limit=self.memory_limit)
+        diag = mmap.diagnostics
+        entry["pairs"] = int(model.info["n_fit"])
+        entry["model_rmse"] = float(diag["model_rmse"])
+        entry["extrapolating_share"] = float(diag["extrapolating_share"])
+        return result, None, {"model": {**model.info, **diag}}
 
     def _check_certificate(self, result, node: int, controller, rng) -> tuple[float, int]:
         """Simulate the true closed loop from certified cells: share that reach the goal.
@@ -1108,6 +1189,8 @@ class RoACallback(BaseCallback):
                 "n_probe": getattr(self, "_n_probe", None),
                 "n_holdout": self.n_holdout,
                 "max_recorded_pairs": self.max_recorded_pairs,
+                "model_pairs": self.model_pairs,
+                "max_model_transitions": self.max_model_transitions,
                 "refine_rounds": self.refine_rounds,
                 "refine_points": self.refine_points,
                 "gp_kwargs": self.gp_kwargs,

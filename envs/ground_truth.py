@@ -23,6 +23,7 @@ import json
 import os
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -157,6 +158,13 @@ def _simulate(system, controller, x, n_periods, substeps, hold_periods, exits_fa
     return success, steps
 
 
+def _simulate_cells(args, chunk):
+    """One chunk of cells (a parallel task): success flags of their samples and steps."""
+    sysobj, controller, grid, spc, n_periods, substeps, hold_periods, exits_fail = args
+    x = grid.sub_cell_points(spc, chunk)
+    return _simulate(sysobj, controller, x, n_periods, substeps, hold_periods, exits_fail)
+
+
 def ground_truth_roa(
     system,
     controller,
@@ -172,6 +180,8 @@ def ground_truth_roa(
     progress: bool = True,
     cells=None,
     exits_fail: bool = True,
+    ray_address: str | None = None,
+    num_cpus: int | None = None,
 ) -> GroundTruth:
     """Ground-truth RoA of the goal region by simulating the closed loop from sub-cell samples.
 
@@ -203,6 +213,14 @@ def ground_truth_roa(
         A trajectory that leaves X (along a non-periodic dimension) fails — the reading that
         matches the engine, which sends such images to its sink. False follows trajectories
         outside X (only non-finite states fail): the physical basin.
+    ray_address : str, optional
+        Simulate the chunks as Ray tasks (:func:`rl_roa.parallel.parallel_map`): ``"local"``
+        (a local instance of ``num_cpus`` workers, or this process when Ray is not
+        installed), ``"auto"`` or a cluster address. None (default): this process. The
+        chunks are the same either way, so the result is identical. Ray is an optional
+        extra (``rl-roa[ray]``).
+    num_cpus : int, optional
+        Workers of a local Ray instance started here.
 
     Returns
     -------
@@ -283,12 +301,29 @@ def ground_truth_roa(
 
         starts = tqdm(starts, desc="ground truth", unit="chunk", leave=False)
     total_steps = 0
-    for c0 in starts:
-        chunk = todo[c0 : c0 + cells_per_chunk]
-        x = grid.sub_cell_points(spc, chunk)
-        ok, steps = _simulate(sysobj, controller, x, n_periods, substeps, hold_periods, exits_fail)
-        inside[c0 * spc : c0 * spc + len(x)] = ok
-        total_steps += steps
+    if ray_address is None:
+        for c0 in starts:
+            chunk = todo[c0 : c0 + cells_per_chunk]
+            x = grid.sub_cell_points(spc, chunk)
+            ok, steps = _simulate(
+                sysobj, controller, x, n_periods, substeps, hold_periods, exits_fail
+            )
+            inside[c0 * spc : c0 * spc + len(x)] = ok
+            total_steps += steps
+    else:
+        from rl_roa.parallel import parallel_map
+
+        task = partial(
+            _simulate_cells,
+            (sysobj, controller, grid, spc, n_periods, substeps, hold_periods, exits_fail),
+        )
+        chunks = [todo[c0 : c0 + cells_per_chunk] for c0 in range(0, len(todo), cells_per_chunk)]
+        done = parallel_map(task, chunks, ray_address=ray_address, num_cpus=num_cpus)
+        c0 = 0
+        for chunk, (ok, steps) in zip(chunks, done, strict=True):
+            inside[c0 * spc : (c0 + len(chunk)) * spc] = ok
+            total_steps += steps
+            c0 += len(chunk)
     seconds = time.perf_counter() - t0
     if use_cache:
         cache.mkdir(parents=True, exist_ok=True)

@@ -187,7 +187,7 @@ ROWS: tuple[Row, ...] = (
 )
 
 
-def _truth(row: Row, controller, grid, *, quick: bool, show_progress: bool):
+def _truth(row: Row, controller, grid, *, quick: bool, show_progress: bool, ray_address=None):
     """The row's ground truth (on a random cell subset when ``row.truth_cells`` is set)."""
     from rl_roa.envs.ground_truth import ground_truth_roa
 
@@ -195,7 +195,14 @@ def _truth(row: Row, controller, grid, *, quick: bool, show_progress: bool):
     if row.truth_cells is not None and not quick and row.truth_cells < grid.n_cells:
         rng = np.random.default_rng(0)
         cells = rng.choice(grid.n_cells, size=row.truth_cells, replace=False)
-    return ground_truth_roa(row.env_id, controller, grid, progress=show_progress, cells=cells)
+    return ground_truth_roa(
+        row.env_id,
+        controller,
+        grid,
+        progress=show_progress,
+        cells=cells,
+        ray_address=ray_address,
+    )
 
 
 def _controller(row: Row, env_id: str):
@@ -281,6 +288,20 @@ def run_method(
     return out
 
 
+def _run_job(row: Row, job: tuple[str, int], **kwargs) -> dict[str, Any]:
+    """One (method, seed) of a row, as a parallel task; a failure is reported, not raised."""
+    method, seed = job
+    try:
+        return run_method(row, method, seed=seed, **kwargs)
+    except Exception as exc:  # a failed cell is reported, not fatal
+        return {
+            "row": row.key,
+            "method": method,
+            "seed": seed,
+            "error": f"{type(exc).__name__}: {exc}",
+        }
+
+
 def run_paper_suite(
     rows=None,
     methods=None,
@@ -289,9 +310,19 @@ def run_paper_suite(
     seeds=(0,),
     out_dir="out/benchmark",
     show_progress: bool = True,
+    ray_address: str | None = None,
 ) -> list[dict]:
-    """Run the suite; writes ``results.json`` and ``paper_tables.md`` into ``out_dir``."""
+    """Run the suite; writes ``results.json`` and ``paper_tables.md`` into ``out_dir``.
+
+    With ``ray_address`` (``"local"``, ``"auto"`` or a cluster address; Ray is the optional
+    extra ``rl-roa[ray]``) each row's ground truth is simulated in chunks and its
+    methods × seeds run as Ray tasks (:func:`rl_roa.parallel.parallel_map`); the results
+    are those of the single-process run, in the same order.
+    """
+    from functools import partial
+
     from rl_roa.envs.closed_loop import default_grid
+    from rl_roa.parallel import parallel_map
 
     chosen = [r for r in ROWS if rows is None or r.key in rows]
     unknown = set(rows or ()) - {r.key for r in ROWS}
@@ -306,32 +337,30 @@ def run_paper_suite(
             continue
         grid = default_grid(row.env_id, subdiv=row.quick_subdiv if quick else row.subdiv)
         truth = _truth(
-            row, _controller(row, row.env_id), grid, quick=quick, show_progress=show_progress
+            row,
+            _controller(row, row.env_id),
+            grid,
+            quick=quick,
+            show_progress=show_progress,
+            ray_address=ray_address,
         )
-        for method in row.methods:
-            if methods is not None and method not in methods:
-                continue
-            stochastic = method in ("gpmg", "lnn")
-            for seed in seeds if stochastic else seeds[:1]:
-                try:
-                    res = run_method(
-                        row,
-                        method,
-                        quick=quick,
-                        seed=seed,
-                        truth=truth,
-                        show_progress=show_progress,
-                    )
-                except Exception as exc:  # a failed cell is reported, not fatal
-                    res = {
-                        "row": row.key,
-                        "method": method,
-                        "seed": seed,
-                        "error": f"{type(exc).__name__}: {exc}",
-                    }
-                results.append(res)
-                if show_progress:
-                    print(json.dumps(res, default=str))
+        jobs = [
+            (method, seed)
+            for method in row.methods
+            if methods is None or method in methods
+            for seed in (seeds if method in ("gpmg", "lnn") else seeds[:1])
+        ]
+        task = partial(
+            _run_job,
+            row,
+            quick=quick,
+            truth=truth,
+            show_progress=show_progress and ray_address is None,
+        )
+        for res in parallel_map(task, jobs, ray_address=ray_address):
+            results.append(res)
+            if show_progress:
+                print(json.dumps(res, default=str))
     meta = {
         "quick": quick,
         "seeds": list(seeds),

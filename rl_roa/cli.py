@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["main", "parse_grid", "load_controller"]
+__all__ = ["main", "parse_grid", "load_controller", "load_transitions"]
 
 
 def parse_grid(text: str, ndim: int) -> dict:
@@ -97,6 +97,8 @@ def _analyze(args: argparse.Namespace) -> int:
         truth = ground_truth_roa(args.env, controller, grid, progress=True)
     t_truth = time.perf_counter() - t0
 
+    if args.source == "model":
+        return _analyze_model(args, system, grid, controller, truth, t_truth, out)
     if args.method in ("llqr", "lsos", "lnn"):
         return _baseline(args, phi, grid, truth, out)
 
@@ -165,6 +167,108 @@ def _analyze(args: argparse.Namespace) -> int:
     return 0
 
 
+def load_transitions(path) -> dict:
+    """Recorded transitions from an ``.npz``: ``states``, ``actions``, ``next_states``.
+
+    Optional: ``dones`` (or ``terminated`` / ``truncated``, combined) and ``dt`` (a scalar or
+    one value per row, which must all agree), as written by
+    ``np.savez(path, **TransitionRecorder.get_transitions())``.
+    """
+    with np.load(path, allow_pickle=False) as z:
+        missing = [k for k in ("states", "actions", "next_states") if k not in z]
+        if missing:
+            raise ValueError(f"{path} lacks {missing}; it holds {sorted(z.files)}")
+        data = {k: np.asarray(z[k]) for k in ("states", "actions", "next_states")}
+        if "dones" in z:
+            data["dones"] = np.asarray(z["dones"], dtype=bool)
+        elif "terminated" in z or "truncated" in z:
+            n = len(data["states"])
+            data["dones"] = np.zeros(n, dtype=bool)
+            for k in ("terminated", "truncated"):
+                if k in z:
+                    data["dones"] |= np.asarray(z[k], dtype=bool).reshape(-1)
+        if "dt" in z:
+            dt = np.unique(np.asarray(z["dt"], dtype=np.float64).reshape(-1))
+            if dt.size != 1:
+                raise ValueError(f"{path}: the transitions have several dt values {dt[:5]}")
+            data["dt"] = float(dt[0])
+    return data
+
+
+def _analyze_model(args, system, grid, controller, truth, t_truth, out: Path) -> int:
+    """``--source model``: the RoA through a GP of the recorded open-loop dynamics."""
+    from rl_roa import analyze
+    from rl_roa.dynamics_model import DynamicsModel
+    from rl_roa.refine import goal_attractor
+    from rl_roa.report import plot_morse_graph, plot_roa
+
+    if args.data is None:
+        raise SystemExit("--source model needs --data transitions.npz")
+    data = load_transitions(args.data)
+    dt = data.get("dt", float(system.dt))
+    tau = args.tau if args.tau is not None else float(getattr(system, "DEFAULT_TAU", 1.0))
+    t0 = time.perf_counter()
+    low = getattr(system, "action_space", None)
+    bounds = None if low is None else (low.low, low.high)
+    model = DynamicsModel.fit(
+        data["states"],
+        data["actions"],
+        data["next_states"],
+        grid,
+        dt,
+        dones=data.get("dones"),
+        max_pairs=args.max_pairs,
+        action_bounds=bounds,
+        seed=args.seed,
+    )
+    mmap = model.closed_loop_map(
+        controller,
+        tau,
+        confidence=args.confidence,
+        corners=args.corners,
+        outside=args.outside,
+        seed=args.seed,
+    )
+    result = analyze(mmap, grid, rule=args.rule, escape=args.escape, show_progress=True)
+    seconds = time.perf_counter() - t0
+    goal = getattr(getattr(system, "goal", None), "center", None)
+    halfwidth = getattr(getattr(system, "goal", None), "halfwidth", None)
+    node = goal_attractor(result, goal, halfwidth)
+    summary = {
+        "env": args.env,
+        "controller": args.controller,
+        "method": "gpmg",
+        "source": "model",
+        "tau": tau,
+        "grid": list(grid.shape),
+        "cells": grid.n_cells,
+        "morse_nodes": result.n_morse,
+        "attractors": len(result.attractors),
+        "goal_node": node,
+        "coverage": None if node is None else result.coverage(node),
+        "propagations": 0,
+        "recorded_transitions": int(model.info["n_input"]),
+        "model_pairs": int(model.info["n_fit"]),
+        "model_rmse": model.info["holdout_rmse"],
+        "extrapolating_share": mmap.diagnostics["extrapolating_share"],
+        "samples": mmap.n_samples,
+        "seconds": round(seconds, 3),
+        "seconds_ground_truth": round(t_truth, 3),
+        "stages": {k: round(v, 4) for k, v in result.seconds.items()},
+    }
+    if truth is not None and node is not None:
+        summary.update(result.compare(node, truth.true_fraction))
+    plot_roa(result, out / "roa.png").clf()
+    plot_morse_graph(result, out / "morse_graph.png").clf()
+    result.to_json(out / "analysis.json")
+    info = {"model": model.info, "map": mmap.diagnostics}
+    (out / "result.json").write_text(
+        json.dumps({"summary": summary, "history": [], "model": info}, default=str, indent=1)
+    )
+    _print_summary(summary, out)
+    return 0
+
+
 def _print_summary(summary: dict, out: Path) -> None:
     width = max(len(k) for k in summary)
     for k, v in summary.items():
@@ -206,7 +310,14 @@ def _benchmark(args: argparse.Namespace) -> int:
         rows = args.rows.split(",") if args.rows else None
         methods = args.methods.split(",") if args.methods else None
         seeds = tuple(range(args.seeds))
-        run_paper_suite(rows, methods, quick=args.quick, seeds=seeds, out_dir=args.out)
+        run_paper_suite(
+            rows,
+            methods,
+            quick=args.quick,
+            seeds=seeds,
+            out_dir=args.out,
+            ray_address=args.ray_address,
+        )
         print((Path(args.out) / "paper_tables.md").read_text())
         print(f"wrote {args.out}/paper_tables.md and results.json")
         return 0
@@ -248,6 +359,22 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--escape", choices=("conservative", "ignore"), default="conservative")
     a.add_argument("--ground-truth", action=argparse.BooleanOptionalAction, default=True)
     a.add_argument("--seed", type=int, default=0)
+    a.add_argument(
+        "--source",
+        choices=("probe", "model"),
+        default="probe",
+        help="probe: roll out the true closed loop (GPMG); model: a GP of the recorded "
+        "open-loop dynamics (--data), zero propagations",
+    )
+    a.add_argument("--data", default=None, help="transitions .npz for --source model")
+    a.add_argument("--max-pairs", type=int, default=200, help="model source: GP size")
+    a.add_argument("--corners", choices=("mean", "samples"), default="mean")
+    a.add_argument(
+        "--outside",
+        choices=("escape", "clip"),
+        default="escape",
+        help="model states beyond X: escape (sink) or clip (systems saturating at X)",
+    )
     a.add_argument("--out", default="out/analyze")
     a.set_defaults(func=_analyze)
 
@@ -258,6 +385,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--methods", default=None, help="comma-separated: gpmg,topmg,llqr,lsos,lnn")
     b.add_argument("--seeds", type=int, default=1, help="seeds per stochastic method")
     b.add_argument("--out", default="out/benchmark")
+    b.add_argument(
+        "--ray-address",
+        default=None,
+        help="run ground truths and rows x seeds on Ray (pip install 'rl-roa[ray]'): "
+        "'local', 'auto' or a cluster address; default: this process",
+    )
     b.set_defaults(func=_benchmark)
     return parser
 

@@ -33,8 +33,14 @@ GP per output dimension, batched over the outputs (``batch_shape = [M]``):
 - **Prediction** uses the cached factor ``L`` and ``alpha = K^-1 y``:
   ``mean = K_*^T alpha``, ``var = k_** - ||L^-1 K_*||^2`` (a batched triangular solve), in
   small chunks under ``torch.no_grad()``; ``return_std=False`` skips the O(N^2) part.
-- **Large data**: above ``inducing_threshold`` pairs the fit uses a random subsample of the
-  pairs (``info["model"] == "subsample"``); an inducing-point (SVGP) model is not used.
+- **Large data**: ``method="auto"`` (the default) fits an inducing-point variational GP,
+  :class:`rl_roa.svgp.SVGPSurrogate` (``info["model"] == "svgp"``, same ``predict``
+  interface), above ``svgp_above`` (5,000) pairs; ``method="exact"`` keeps the exact GP,
+  which above ``inducing_threshold`` pairs uses a random subsample of the pairs
+  (``info["model"] == "subsample"``). ``info["selected_by"]`` states the choice.
+- **Device**: ``device="cuda"`` (:meth:`predict`, or :meth:`fit` as the default of the
+  predictions) runs the prediction there; the exact ML-II stays on the CPU (scipy L-BFGS-B
+  on at most ``max_fit_pairs`` pairs). The SVGP trains and predicts on the device.
 - **Exogenous inputs** (``input_grid`` in :meth:`GPSurrogate.fit`): the inputs may carry
   ``D - M`` extra coordinates after the state (e.g. the action of a one-step dynamics model
   ``f(x, u)``, :mod:`rl_roa.dynamics_model`). Inputs are then scaled to ``input_grid``'s
@@ -323,6 +329,11 @@ class GPSurrogate:
         tie_periodic: bool = False,
         verbose: bool = False,
         input_grid: Grid | None = None,
+        method: str = "auto",
+        svgp_above: int | None = 5000,
+        n_inducing: int | None = None,
+        svgp_options: dict | None = None,
+        device=None,
     ) -> GPSurrogate:
         """Fit the GP to pairs ``(x_i, y_i = phi_tau(x_i))`` by ML-II.
 
@@ -385,10 +396,24 @@ class GPSurrogate:
             actions), scaled to the box of ``input_grid`` (D dimensions, its first M equal to
             ``grid``'s; only its bounds and periodic mask are used). ``Y`` stays (N, M).
             Default: the inputs are the state (``grid``).
+        method : {"auto", "exact", "svgp"}, default "auto"
+            ``"exact"``: this exact GP. ``"svgp"``: an inducing-point variational GP,
+            :meth:`rl_roa.svgp.SVGPSurrogate.fit`. ``"auto"``: SVGP when there are more than
+            ``svgp_above`` pairs, else exact. ``info["selected_by"]`` records the choice.
+        svgp_above : int, optional
+            Threshold of ``"auto"`` (default 5,000; None: never SVGP).
+        n_inducing : int, optional
+            Inducing points per output of the SVGP (default: see ``SVGPSurrogate.fit``).
+        svgp_options : dict, optional
+            Further keywords of :meth:`rl_roa.svgp.SVGPSurrogate.fit` (``batch_size``,
+            ``lr``, ``max_epochs``, ``rtol``, ``patience``, ``init_pairs``, ...).
+        device : str or torch.device, optional
+            ``"cuda"`` when torch sees one; default CPU. Exact GP: the default device of
+            :meth:`predict`; SVGP: training and prediction.
 
         Returns
         -------
-        GPSurrogate
+        GPSurrogate or rl_roa.svgp.SVGPSurrogate
 
         Raises
         ------
@@ -397,6 +422,35 @@ class GPSurrogate:
             distinct pairs.
         """
         t0 = time.perf_counter()
+        if method not in ("auto", "exact", "svgp"):
+            raise ValueError(f"method must be 'auto', 'exact' or 'svgp', got {method!r}")
+        n_given = len(np.asarray(X))
+        if method == "auto" and svgp_above is not None and n_given > svgp_above:
+            selected_by = f"method='auto': {n_given} pairs > svgp_above={svgp_above}"
+        elif method == "auto":
+            selected_by = f"method='auto': {n_given} pairs <= svgp_above={svgp_above}"
+        else:
+            selected_by = f"method={method!r}"
+        if method == "svgp" or selected_by.startswith(f"method='auto': {n_given} pairs >"):
+            from rl_roa.svgp import SVGPSurrogate
+
+            if tie_periodic:
+                raise ValueError("tie_periodic is not supported by the SVGP (method='svgp')")
+            return SVGPSurrogate.fit(
+                X,
+                Y,
+                grid,
+                nu=nu,
+                n_inducing=n_inducing,
+                seed=seed,
+                min_noise=min_noise,
+                periodic_targets=periodic_targets,
+                input_grid=input_grid,
+                device=device,
+                verbose=verbose,
+                selected_by=selected_by,
+                **(svgp_options or {}),
+            )
         if not isinstance(grid, Grid):
             raise TypeError(f"grid must be a Grid, got {type(grid).__name__}")
         if nu not in (1.5, 2.5):
@@ -544,6 +598,11 @@ class GPSurrogate:
             "loss": float(loss),
             "fit_seconds": time.perf_counter() - t0,
         }
+        gp.info["selected_by"] = selected_by
+        if device is not None:
+            from rl_roa.svgp import resolve_device
+
+            gp.device = resolve_device(device)
         return gp
 
     # ------------------------------------------------------------------ hyperparameters
@@ -632,6 +691,22 @@ class GPSurrogate:
             raise ValueError(f"points has non-finite rows {bad[:10].tolist()}")
         return pts
 
+    #: Default device of :meth:`predict` (None: the CPU); set by ``fit(device=...)``.
+    device = None
+
+    def _device_tensors(self, device):
+        """The prediction cache on ``device`` (copied once per device and kept)."""
+        from rl_roa.svgp import resolve_device
+
+        dev = resolve_device(self.device if device is None else device)
+        names = ("_train_scaled", "_ls_feat", "_alpha", "_L", "_outputscale", "_noise")
+        if dev.type == "cpu":
+            return dev, tuple(getattr(self, k) for k in names)
+        moved = self.__dict__.setdefault("_moved", {})
+        if dev not in moved:
+            moved[dev] = tuple(getattr(self, k).to(dev) for k in names)
+        return dev, moved[dev]
+
     def predict(
         self,
         points,
@@ -640,6 +715,7 @@ class GPSurrogate:
         *,
         return_std: bool = True,
         progress: bool | None = None,
+        device=None,
     ) -> tuple[np.ndarray, np.ndarray | None]:
         """Posterior mean image and standard deviation at ``points``.
 
@@ -657,6 +733,9 @@ class GPSurrogate:
             cheaper per point, e.g. for grid vertices.
         progress : bool, optional
             Show a tqdm progress bar; default: when ``P > 100,000``.
+        device : str or torch.device, optional
+            Where the arithmetic runs (default :attr:`device`: the CPU unless :meth:`fit` was
+            given one); the cached factor is copied there once. Results are numpy arrays.
 
         Returns
         -------
@@ -673,9 +752,10 @@ class GPSurrogate:
         if int(chunk_size) != chunk_size or chunk_size < 1:
             raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
         chunk_size = int(chunk_size)
-        feats = self._features(self.input_grid, pts)
-        disp = torch.empty((m, p), dtype=_DTYPE)
-        var = torch.empty((m, p), dtype=_DTYPE) if return_std else None
+        dev, (train, ls_feat, alpha, L, s2, noise) = self._device_tensors(device)
+        feats = self._features(self.input_grid, pts).to(dev)
+        disp = torch.empty((m, p), dtype=_DTYPE, device=dev)
+        var = torch.empty((m, p), dtype=_DTYPE, device=dev) if return_std else None
         starts = range(0, p, chunk_size)
         if progress is None:
             progress = p > 100_000
@@ -683,22 +763,21 @@ class GPSurrogate:
             from tqdm.auto import tqdm
 
             starts = tqdm(starts, desc="GP predict", unit="chunk", leave=False)
-        s2 = self._outputscale
         with torch.no_grad():
             for i in starts:
-                b = feats[None, i : i + chunk_size, :] / self._ls_feat[:, None, :]
-                ks = _matern_cross(self._train_scaled, b, self.nu, exact=False)
+                b = feats[None, i : i + chunk_size, :] / ls_feat[:, None, :]
+                ks = _matern_cross(train, b, self.nu, exact=False)
                 ks.mul_(s2[:, None, None])
-                disp[:, i : i + chunk_size] = (self._alpha[:, None, :] @ ks)[:, 0, :]
+                disp[:, i : i + chunk_size] = (alpha[:, None, :] @ ks)[:, 0, :]
                 if var is not None:
-                    v = torch.linalg.solve_triangular(self._L, ks, upper=False)
+                    v = torch.linalg.solve_triangular(L, ks, upper=False)
                     var[:, i : i + chunk_size] = (s2[:, None] - (v * v).sum(-2)).clamp_min(0.0)
-        mean = pts[:, :m] + disp.numpy().T * self._y_std + self._y_mean
+        mean = pts[:, :m] + disp.cpu().numpy().T * self._y_std + self._y_mean
         if var is None:
             return mean, None
         if include_noise:
-            var = var + self._noise[:, None]
-        std = np.sqrt(var.numpy().T) * self._y_std
+            var = var + noise[:, None]
+        std = np.sqrt(var.cpu().numpy().T) * self._y_std
         return mean, std
 
     def rmse(self, X, Y, *, per_dim: bool = False) -> float | np.ndarray:
@@ -752,6 +831,10 @@ class GPSurrogate:
     def load(cls, path: str | Path) -> GPSurrogate:
         """Load a surrogate written by :meth:`save`."""
         state = torch.load(Path(path), weights_only=True)
+        if state.get("model") == "svgp":  # written by rl_roa.svgp.SVGPSurrogate.save
+            from rl_roa.svgp import SVGPSurrogate
+
+            return SVGPSurrogate._from_state(state, path)
         if state.get("format") != _FORMAT_VERSION:
             raise ValueError(f"unknown GPSurrogate file format {state.get('format')!r} in {path}")
         g = state["grid"]

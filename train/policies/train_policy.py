@@ -3,16 +3,21 @@
     python train/policies/train_policy.py --env rl_roa/Ackermann-v0 --steps 60000 \
         --seed 1 --shaping 10 --termination-penalty -100 --save train/policies/ackermann_sac.zip
 
-``train/sac.py`` with two additions the harder systems need:
+``train/sac.py`` with the additions the harder systems need:
 
 * ``--shaping K``: the env's sparse reward (0 in the goal, -1 outside) plus
   ``-K * sum(((x - goal) / (high - low))**2)`` (wrapped angles) computed from
   ``info["state"]``; ``K = 1`` is the env's own ``reward="shaped"``.
+* ``--speed-penalty W [--speed-power P]``: ``-W * s**P`` with ``s = (a[0] + 1) / 2``
+  (Ackermann: the speed share) on every step.
+* ``--rest-penalty W [--rest-eps E]``: ``-W * sqrt(s)`` (or ``-W * log(1 + s / E)``) on
+  steps taken from a state in the goal region: stopping there pays (``GoalRestPenalty``).
 * ``--eval-every T``: every ``T`` timesteps the deterministic policy is scored on a small
   grid (``--eval-subdiv``): the share of X whose closed loop reaches and holds the goal
   (``ground_truth_roa``) times the TopMG ``roa_ratio`` of the goal attractor (zero when the
   policy's attractor misses the goal point, e.g. a mountain car pinned to the wall at full
-  speed). The best-scoring checkpoint is saved to ``--save``.
+  speed, or does not lie in the goal box grown as in the benchmark's ``goal_attractor``).
+  The best-scoring checkpoint is saved to ``--save``.
 """
 
 from __future__ import annotations
@@ -31,21 +36,60 @@ from rl_roa.callbacks.training import TerminationPenalty, seed_everything
 
 
 class SpeedPenalty(gym.Wrapper):
-    """Subtract ``weight * (a[0] + 1) / 2`` from the reward: a cost on the first action.
+    """Subtract ``weight * ((a[0] + 1) / 2) ** power`` from the reward: a cost on the first action.
 
     For ``rl_roa/Ackermann-v0`` ``a[0]`` is the normalised speed (-1 is standing still), so
     this teaches the car to stop in the goal instead of creeping around it.
     """
 
-    def __init__(self, env: gym.Env, weight: float) -> None:
+    def __init__(self, env: gym.Env, weight: float, power: float = 1.0) -> None:
         super().__init__(env)
         self.weight = float(weight)
+        self.power = float(power)
 
     def step(self, action):
         """Step; the reward pays for the first action component."""
         obs, reward, terminated, truncated, info = self.env.step(action)
         a0 = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -1.0, 1.0))
-        return obs, float(reward) - self.weight * (a0 + 1.0) / 2.0, terminated, truncated, info
+        cost = self.weight * ((a0 + 1.0) / 2.0) ** self.power
+        return obs, float(reward) - cost, terminated, truncated, info
+
+
+class GoalRestPenalty(gym.Wrapper):
+    """Charge the speed action of a step taken in the goal: ``weight * c(s)``, ``s = (a[0]+1)/2``.
+
+    ``c(s) = sqrt(s)`` by default; with ``eps > 0``, ``c(s) = log(1 + s / eps)``.
+
+    For ``rl_roa/Ackermann-v0`` ``a[0]`` is the normalised speed (-1: standing still). The
+    sparse reward is 0 anywhere in the goal box, so creeping around inside it pays as much as
+    stopping, and the closed loop has no rest point (no attractor at the goal). This cost,
+    charged only when the state *before* the step lies in the goal region, makes stopping
+    there strictly best without taxing the drive to the goal (a cost on the speed everywhere,
+    ``SpeedPenalty``, did). Near ``a[0] = -1`` SAC's tanh squashing and entropy bonus push
+    the mean action back from the bound with a constant force in the pre-tanh variable; the
+    square root's pull fades there (the car kept creeping at about 0.3 m/s), while the log's
+    pull in the pre-tanh variable stays about ``2 * weight`` until ``s`` is near ``eps``.
+    """
+
+    def __init__(self, env: gym.Env, weight: float, eps: float = 0.0) -> None:
+        super().__init__(env)
+        self.weight = float(weight)
+        self.eps = float(eps)
+        self.goal = env.unwrapped.goal
+
+    def cost(self, s: float) -> float:
+        """The cost of the speed share ``s`` in [0, 1]."""
+        return float(np.log1p(s / self.eps)) if self.eps > 0 else float(np.sqrt(s))
+
+    def step(self, action):
+        """Step; the reward pays for the speed action when starting from the goal."""
+        before = np.asarray(self.env.unwrapped.state, dtype=np.float64)
+        in_goal = bool(self.goal.contains(before[None])[0])
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if in_goal:
+            a0 = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -1.0, 1.0))
+            reward = float(reward) - self.weight * self.cost((a0 + 1.0) / 2.0)
+        return obs, reward, terminated, truncated, info
 
 
 class GoalShaping(gym.Wrapper):
@@ -83,7 +127,7 @@ def score(model, env_id: str, subdiv: int) -> dict[str, float]:
     truth = ground_truth_roa(env_id, controller, grid, use_cache=False, progress=False)
     phi = closed_loop_map(env_id, controller)
     res = analyze(TrueMap(phi, padding=1.0), grid, show_progress=False)
-    node = goal_attractor(res, system.goal.center)
+    node = goal_attractor(res, system.goal.center, system.goal.halfwidth)
     est = res.labels == node if node is not None else np.zeros(grid.n_cells, bool)
     share = float(truth.true_fraction.mean())
     ratio = float(roa_ratio(est, truth.true_fraction)) if share > 0 else 0.0
@@ -92,7 +136,19 @@ def score(model, env_id: str, subdiv: int) -> dict[str, float]:
     for _ in range(int(round(30.0 / system.dt))):
         x = system.step_batch(x, controller(x))
     rest = float(np.max(np.abs(system.goal.difference(x)[0]) / grid.period))
-    return {"share": share, "topmg_ratio": ratio, "rest": rest, "score": share * min(ratio, 1.0)}
+    # Largest first action (normalised) after 30 s from the corners and centre of the goal box.
+    corners = np.array(np.meshgrid(*[(-1.0, 0.0, 1.0)] * grid.ndim)).reshape(grid.ndim, -1).T
+    x = system.goal.center + corners * system.goal.halfwidth
+    for _ in range(int(round(30.0 / system.dt))):
+        x = system.step_batch(x, controller(x))
+    a_rest = float(np.max(controller(x)[:, 0]))
+    return {
+        "share": share,
+        "topmg_ratio": ratio,
+        "rest": rest,
+        "rest_a0": a_rest,
+        "score": share * min(ratio, 1.0),
+    }
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -109,6 +165,19 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--termination-penalty", type=float, default=0.0)
     p.add_argument(
         "--speed-penalty", type=float, default=0.0, help="cost on a[0] (Ackermann: speed)"
+    )
+    p.add_argument("--speed-power", type=float, default=1.0, help="exponent of --speed-penalty")
+    p.add_argument(
+        "--rest-penalty",
+        type=float,
+        default=0.0,
+        help="cost on sqrt of the speed action in the goal (Ackermann: stop there)",
+    )
+    p.add_argument(
+        "--rest-eps",
+        type=float,
+        default=0.0,
+        help="with --rest-penalty: cost log(1 + s/eps) instead of sqrt(s), s = speed share",
     )
     p.add_argument("--net-arch", default="64,64")
     p.add_argument("--gamma", type=float, default=0.99)
@@ -135,7 +204,9 @@ def main(argv: list[str] | None = None) -> None:
         if args.shaping:
             env = GoalShaping(env, args.shaping)
         if args.speed_penalty:
-            env = SpeedPenalty(env, args.speed_penalty)
+            env = SpeedPenalty(env, args.speed_penalty, args.speed_power)
+        if args.rest_penalty:
+            env = GoalRestPenalty(env, args.rest_penalty, args.rest_eps)
         if args.termination_penalty:
             env = TerminationPenalty(env, args.termination_penalty)
         return env

@@ -1,0 +1,260 @@
+"""Model source vs probe source: the RoA of the current policy at zero extra propagations.
+
+For ``rl_roa/Pendulum-v0`` and Gymnasium's ``Pendulum-v1`` (through its adapter):
+
+- **model source** — transitions of a noisy random behaviour policy (uniform random states
+  and actions, one env step each: the only propagations), a :class:`DynamicsModel` fitted
+  to them, closed with the LQR controller (the "current policy") through
+  :meth:`DynamicsModel.closed_loop_map`, analysed on a 2^14 grid;
+- **probe source** — GPMG with rollouts of the true closed loop (:func:`rl_roa.refine.gpmg`,
+  Sobol initial states, the paper's budget of 1,200 pairs x tau / sim_dt propagations);
+- **TopMG** — the true map, for reference.
+
+Scores against the simulated ground truth (:func:`rl_roa.envs.ground_truth.ground_truth_roa`)
+and, for Pendulum-v1, against TopMG's RoA (see the notes in the results file). Writes
+``benchmarks/results_model_source.md``.
+
+Usage: ``python benchmarks/bench_model_source.py [--subdiv 14] [--quick]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import scipy.linalg
+import torch
+from rl_roa.envs.closed_loop import as_system, closed_loop_map, default_grid
+from rl_roa.envs.controllers import get_controller
+from rl_roa.envs.ground_truth import ground_truth_roa
+
+from rl_roa import analyze
+from rl_roa.dynamics_model import DynamicsModel
+from rl_roa.refine import goal_attractor, gpmg
+
+OUT = Path(__file__).resolve().parent / "results_model_source.md"
+
+
+class StockPendulumLQR:
+    """Saturated discrete-time LQR (Q = I, R = 1) of stock ``Pendulum-v1``, torque units."""
+
+    name = "lqr"
+
+    def __init__(self, adapter) -> None:
+        dt, a, b = adapter.dt, 3 * adapter.g / (2 * adapter.l), 3 / (adapter.m * adapter.l**2)
+        A = np.array([[1 + a * dt**2, dt], [a * dt, 1.0]])
+        B = np.array([[b * dt**2], [b * dt]])
+        P = scipy.linalg.solve_discrete_are(A, B, np.eye(2), np.eye(1))
+        self.K = np.linalg.solve(np.eye(1) + B.T @ P @ B, B.T @ P @ A)
+        self.u_max = adapter.max_torque
+
+    def __call__(self, states):
+        x = np.array(states, dtype=np.float64)
+        x[:, 0] = np.mod(x[:, 0] + np.pi, 2 * np.pi) - np.pi
+        return np.clip(-x @ self.K.T, -self.u_max, self.u_max)
+
+    def config(self):
+        return {"name": "stock-pendulum-lqr", "K": self.K.tolist()}
+
+
+def random_transitions(system, grid, n, action_low, action_high, seed):
+    """One env step from uniform random states under uniform random actions."""
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(grid.lower, grid.upper, (n, grid.ndim))
+    u = rng.uniform(action_low, action_high, (n, len(np.atleast_1d(action_low))))
+    return x, u, system.step_batch(x, u)
+
+
+def score(res, system, truth):
+    node = goal_attractor(res, system.goal.center, system.goal.halfwidth)
+    if node is None:
+        return None, {"roa_ratio": 0.0, "false_positive": 0.0, "coverage": 0.0}
+    out = res.compare(node, truth)
+    out["coverage"] = res.coverage(node)
+    return node, out
+
+
+def run_env(env_id, subdiv, n_transitions, max_pairs, n_features, corners, quick):
+    system = as_system(env_id)
+    grid = default_grid(system, subdiv=subdiv)
+    if env_id == "Pendulum-v1":
+        ctrl = StockPendulumLQR(system)
+        a_lo, a_hi = -system.max_torque, system.max_torque
+        outside = "clip"  # the stock env clips the speed to exactly X's bound
+    else:
+        ctrl = get_controller(env_id, "lqr")
+        a_lo, a_hi = -1.0, 1.0
+        outside = "escape"
+    tau = 1.0
+    rows = {}
+    t = time.perf_counter()
+    gt = ground_truth_roa(env_id, ctrl, grid, progress=False)
+    truth = gt.true_fraction
+    t_gt = time.perf_counter() - t
+
+    # TopMG (true map, no padding): what the engine gives with perfect knowledge.
+    phi = closed_loop_map(env_id, ctrl, tau=tau)
+    t = time.perf_counter()
+    res_top = analyze(phi, grid)
+    node_top, s_top = score(res_top, system, truth)
+    top_mask = res_top.labels == node_top if node_top is not None else np.zeros(grid.n_cells)
+    rows["TopMG (true map)"] = s_top | {
+        "propagations": phi.propagations,
+        "seconds": time.perf_counter() - t,
+    }
+
+    # Probe source: GPMG with rollouts at the paper's budget.
+    phi = closed_loop_map(env_id, ctrl, tau=tau)
+    t = time.perf_counter()
+    run = gpmg(
+        phi,
+        grid,
+        samples=300 if quick else 1200,
+        goal_point=system.goal.center,
+        goal_halfwidth=system.goal.halfwidth,
+        true_fraction=truth,
+        seed=0,
+    )
+    _, s_probe = score(run.analysis, system, truth)
+    rows["probe (GPMG rollouts)"] = s_probe | {
+        "propagations": run.propagations,
+        "seconds": time.perf_counter() - t,
+        "pairs": run.pairs.n_pairs,
+    }
+
+    # Model source: recorded random transitions only.
+    x, u, y = random_transitions(system, grid, n_transitions, a_lo, a_hi, seed=1)
+    t = time.perf_counter()
+    model = DynamicsModel.fit(
+        x, u, y, grid, system.dt, max_pairs=max_pairs, action_bounds=([a_lo], [a_hi]), seed=0
+    )
+    t_fit = time.perf_counter() - t
+    mmap = model.closed_loop_map(
+        ctrl, tau, n_features=n_features, corners=corners, outside=outside, seed=0
+    )
+    calls = {"n": 0}
+    original = system.step_batch
+
+    def counting(*a, **k):  # any call here would be a propagation beyond the recording
+        calls["n"] += 1
+        return original(*a, **k)
+
+    system.step_batch = counting
+    try:
+        t = time.perf_counter()
+        res = analyze(mmap, grid)
+        t_map = time.perf_counter() - t
+    finally:
+        system.step_batch = original
+    node, s_model = score(res, system, truth)
+    est = res.labels == node if node is not None else np.zeros(grid.n_cells, dtype=bool)
+    rows["model source"] = s_model | {
+        "propagations": n_transitions * getattr(system, "n_substeps", 1),
+        "extra_propagations": calls["n"],
+        "seconds": t_fit + t_map,
+        "fit_seconds": t_fit,
+        "pairs": model.info["n_fit"],
+        "holdout_rmse_per_dim": model.info["holdout_rmse_per_dim"],
+        "extrapolating_share": mmap.diagnostics["extrapolating_share"],
+        "n_samples": mmap.n_samples,
+    }
+    if node_top is not None:
+        inter = np.count_nonzero(est & top_mask)
+        rows["model source"]["ratio_vs_topmg"] = inter / max(1, np.count_nonzero(top_mask))
+        rows["model source"]["beyond_topmg"] = np.count_nonzero(est & ~top_mask) / grid.n_cells
+    return {
+        "env": env_id,
+        "grid": grid.n_cells,
+        "true_share": gt.volume_fraction,
+        "ground_truth_seconds": t_gt,
+        "rows": rows,
+        "corners": corners,
+        "n_transitions": n_transitions,
+    }
+
+
+def fmt(v):
+    if isinstance(v, float):
+        return f"{v:.3f}" if abs(v) < 1e3 else f"{v:,.0f}"
+    if isinstance(v, int):
+        return f"{v:,}"
+    return str(v)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--subdiv", type=int, default=14)
+    p.add_argument("--transitions", type=int, default=5000)
+    p.add_argument("--max-pairs", type=int, default=200)
+    p.add_argument("--features", type=int, default=128, help="anchor points")
+    p.add_argument("--corners", default="mean", choices=("samples", "mean"))
+    p.add_argument("--envs", default="rl_roa/Pendulum-v0,Pendulum-v1")
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--out", default=str(OUT))
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    results = []
+    for env_id in args.envs.split(","):
+        r = run_env(
+            env_id,
+            args.subdiv,
+            args.transitions,
+            args.max_pairs,
+            args.features,
+            args.corners,
+            args.quick,
+        )
+        results.append(r)
+        print(json.dumps(r, default=str, indent=1))
+    lines = [
+        "# Model source vs probe source (issue 10)",
+        "",
+        f"`benchmarks/bench_model_source.py --subdiv {args.subdiv}` (1 torch thread, "
+        f"{time.strftime('%Y-%m-%d %H:%M')}). Model source: {args.transitions:,} one-step "
+        "transitions of a uniform random behaviour policy from uniform random states, "
+        f"{args.max_pairs} of them in the GP (farthest-point), S samples "
+        f"(prior exact at the training inputs + {args.features} anchors), "
+        f"corners = `{args.corners}`, tau = 1 s; "
+        "its propagations are the recorded steps only, and `extra` counts calls of the true "
+        "dynamics during the analysis (must be 0). Probe source: GPMG with 1,200 Sobol "
+        "rollout pairs. Ground truth: `ground_truth_roa` (20 s horizon, 1 s hold, 4 samples "
+        "a cell).",
+        "",
+    ]
+    for r in results:
+        lines += [
+            f"## {r['env']} — {r['grid']:,} cells, true RoA share {r['true_share']:.3f}",
+            "",
+            "| source | roa_ratio | false positive (of X) | coverage | propagations | "
+            "extra | seconds |",
+            "|---|---:|---:|---:|---:|---:|---:|",
+        ]
+        for name, row in r["rows"].items():
+            lines.append(
+                f"| {name} | {fmt(row['roa_ratio'])} | {fmt(row['false_positive'])} | "
+                f"{fmt(row['coverage'])} | {fmt(int(row['propagations']))} | "
+                f"{fmt(row.get('extra_propagations', '—'))} | {fmt(row['seconds'])} |"
+            )
+        m = r["rows"]["model source"]
+        lines += [
+            "",
+            f"Model: held-out one-step RMSE per dim {np.round(m['holdout_rmse_per_dim'], 6)}, "
+            f"S = {m['n_samples']}, fit {m['fit_seconds']:.1f} s, extrapolating cells "
+            f"{m['extrapolating_share']:.3f}"
+            + (
+                f"; against TopMG's RoA: ratio {m['ratio_vs_topmg']:.3f}, beyond it "
+                f"{m['beyond_topmg']:.4f} of X."
+                if "ratio_vs_topmg" in m
+                else "."
+            ),
+            "",
+        ]
+    Path(args.out).write_text("\n".join(lines) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,112 @@
+"""Exact GP against the inducing-point SVGP: fit time, prediction time and held-out RMSE.
+
+Both through :meth:`rl_roa.surrogate.GPSurrogate.fit` (``method="exact"`` /
+``method="svgp"``) on the damped-pendulum map of ``bench_gp.py`` (2-D, angle periodic,
+images lifted), N = 2,000 … 20,000 pairs (scrambled Sobol), held-out RMSE and the share of
+held-out truths inside mu ± 1.96 sigma on 4,000 uniform states, prediction time on 65,536
+points (a 2^16 grid's cell centres). The exact GP runs ML-II on 1,000 pairs and conditions on
+all of them (above 5,000 pairs it subsamples 5,000: ``inducing_threshold``); the exact column
+is skipped above ``--exact-max``. One torch thread.
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_svgp.py --out benchmarks/results_svgp.md
+    .venv/bin/python benchmarks/bench_svgp.py --sizes 2000,8000 --inducing 256
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+import warnings
+
+import numpy as np
+import torch
+
+from rl_roa.data import sample_states
+from rl_roa.grid import Grid
+from rl_roa.surrogate import GPFitWarning, GPSurrogate
+
+GRID = Grid([-np.pi, -2 * np.pi], [np.pi, 2 * np.pi], (256, 256), periodic=[True, False])
+
+
+def pendulum_map(x: np.ndarray) -> np.ndarray:
+    th, w = x[:, 0].copy(), x[:, 1].copy()
+    for _ in range(40):
+        u = np.clip(-2.0 * th - 1.0 * w, -2.5, 2.5)
+        w = w + 0.025 * (3.0 * np.sin(th) + u - 0.5 * w)
+        th = th + 0.025 * w
+    return np.stack([th, w], axis=1)
+
+
+def run(method: str, n: int, Xt, Yt, P, n_inducing: int) -> dict:
+    X = sample_states(GRID, n, seed=0)
+    Y = pendulum_map(X)
+    t = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GPFitWarning)
+        gp = GPSurrogate.fit(X, Y, GRID, method=method, n_inducing=n_inducing)
+    fit = time.perf_counter() - t
+    mean, std = gp.predict(Xt)
+    err = GRID.wrap_difference(Yt - mean)
+    t = time.perf_counter()
+    gp.predict(P)
+    pred = time.perf_counter() - t
+    return {
+        "model": gp.info["model"],
+        "pairs_in_gp": gp.info["n_pairs"],
+        "fit": fit,
+        "predict": pred,
+        "rmse": float(np.sqrt(np.mean(err**2))),
+        "covered": float(np.mean(np.abs(err) <= 1.96 * std)),
+        "epochs": gp.info.get("epochs"),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sizes", default="2000,5000,10000,20000")
+    ap.add_argument("--inducing", type=int, default=256)
+    ap.add_argument("--exact-max", type=int, default=20000)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    Xt = sample_states(GRID, 4000, method="uniform", seed=123)
+    Yt = pendulum_map(Xt)
+    P = GRID.cell_centers()
+    lines = [
+        "| pairs | model | pairs in GP | fit s | predict 65,536 s | RMSE | in mu ± 1.96 sigma |",
+        "|---:|---|---:|---:|---:|---:|---:|",
+    ]
+    for n in (int(s) for s in args.sizes.split(",")):
+        for method in ("exact", "svgp"):
+            if method == "exact" and n > args.exact_max:
+                continue
+            r = run(method, n, Xt, Yt, P, args.inducing)
+            name = r["model"] + (
+                f" (m={args.inducing}, {r['epochs']} epochs)" if method == "svgp" else ""
+            )
+            line = (
+                f"| {n:,} | {name} | {r['pairs_in_gp']:,} | {r['fit']:.1f} | {r['predict']:.1f} "
+                f"| {r['rmse']:.2e} | {r['covered']:.3f} |"
+            )
+            print(line, flush=True)
+            lines.append(line)
+    head = (
+        f"# Exact GP vs SVGP (`benchmarks/bench_svgp.py`)\n\n"
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores (shared, "
+        f"load {os.getloadavg()[0]:.1f} at the end), torch {torch.__version__}, one thread, "
+        f"{time.strftime('%Y-%m-%d')}. Damped-pendulum map of bench_gp.py, held-out RMSE and "
+        f"coverage on 4,000 uniform states.\n\n"
+    )
+    text = head + "\n".join(lines) + "\n"
+    print(text)
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write(text)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,45 @@
+"""RoACallback(source="model"): certificates from the recorded transitions alone."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import rl_roa.envs  # noqa: F401  (registers rl_roa/... ids)
+import torch
+from _sb3 import events, tiny_model
+from rl_roa.callbacks import RoACallback, TransitionRecorder, resolve_system
+
+torch.set_num_threads(1)
+ENV_ID = "rl_roa/Pendulum-v0"
+
+
+def test_model_source_spends_no_propagation_and_logs_every_evaluation(tmp_path):
+    env = TransitionRecorder(gym.make(ENV_ID))
+    grid = resolve_system(ENV_ID).default_grid(16)
+    cb = RoACallback(
+        eval_freq=200, grid=grid, source="model", model_pairs=60, figure_every=0, strict=True
+    )
+    model = tiny_model("SAC", env, tmp_path)
+    model.learn(400, callback=cb)
+    ea = events(tmp_path)
+    coverage = ea.Scalars("roa/coverage")
+    assert [e.step for e in coverage] == [200, 400]
+    assert all(0.0 <= e.value <= 1.0 for e in coverage)
+    assert [e.value for e in ea.Scalars("roa/propagations")] == [0.0, 0.0]
+    rmse = [e.value for e in ea.Scalars("roa/model_rmse")]
+    assert len(rmse) == 2 and all(np.isfinite(rmse)) and all(r > 0 for r in rmse)
+    share = [e.value for e in ea.Scalars("roa/extrapolating_share")]
+    assert all(0.0 <= v <= 1.0 for v in share)
+    # The model saw the transitions recorded so far: 200, then 400 of them.
+    assert [h["recorded_pairs"] for h in cb.history] == [200, 400]
+    assert cb.total_propagations == 0
+    assert cb.last_result.metadata["source"] == "model"
+    assert cb.last_result.metadata["model"]["n_fit"] == 60
+
+
+def test_model_source_needs_the_recorder(tmp_path):
+    model = tiny_model("SAC", gym.make(ENV_ID), tmp_path)
+    cb = RoACallback(eval_freq=100, source="model")
+    with pytest.raises(ValueError, match="TransitionRecorder"):
+        model.learn(100, callback=cb)

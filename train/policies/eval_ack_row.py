@@ -1,0 +1,41 @@
+"""Score a candidate Ackermann policy on the ``ack-learned`` benchmark row (without installing it).
+
+    python train/policies/eval_ack_row.py runs/ack_rest/log_ckpt/step50000.zip --methods topmg
+
+Runs ``rl_roa.benchmark.run_method`` on the ``ack-learned`` row with its controller replaced
+by the given zip (same grid, ground truth, GPMG budget and escape rule) and prints one JSON
+line per method. Used to pick the committed ``ackermann_sac.zip`` among checkpoints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+
+import torch
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Parse the arguments and print the row's results for the candidate policy."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("policy")
+    p.add_argument("--methods", default="topmg,gpmg")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--gpmg", default=None, help="override the row's GPMG budget: S,R,P")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    from rl_roa.benchmark import ROWS, run_method
+
+    row = next(r for r in ROWS if r.key == "ack-learned")
+    changes = {"controller": args.policy}
+    if args.gpmg:
+        changes["gpmg"] = tuple(int(n) for n in args.gpmg.split(","))
+    row = dataclasses.replace(row, **changes)
+    for method in args.methods.split(","):
+        res = run_method(row, method, seed=args.seed)
+        print(json.dumps({"policy": args.policy, **res}, default=str), flush=True)
+
+
+if __name__ == "__main__":
+    main()
