@@ -32,7 +32,7 @@ from rl_roa.envs.closed_loop import as_system
 
 __all__ = ["GroundTruth", "ground_truth_roa", "default_cache_dir"]
 
-_FORMAT = 1
+_FORMAT = 2  # 2: controller fingerprint probes the goal box too
 
 
 def default_cache_dir() -> Path:
@@ -105,10 +105,19 @@ class GroundTruth:
 
 
 def _fingerprint(controller, system) -> str:
-    """Hash of the controller's outputs on fixed probe states of X (plus its config)."""
+    """Hash of the controller's outputs on fixed probe states (plus its config).
+
+    The probes cover X and, densely, the goal box: controllers that differ only near the
+    goal (a car told to stop there) must not share a cached truth.
+    """
     rng = np.random.default_rng(12345)
     low, high = system.state_space.low, system.state_space.high
-    probes = rng.uniform(low, high, size=(256, low.size))
+    probes = [rng.uniform(low, high, size=(2048, low.size))]
+    goal = getattr(system, "goal", None)
+    if goal is not None:
+        c, w = np.asarray(goal.center, float), np.asarray(goal.halfwidth, float)
+        probes.append(rng.uniform(np.maximum(c - w, low), np.minimum(c + w, high), (512, c.size)))
+    probes = np.concatenate(probes)
     with np.errstate(all="ignore"):
         out = np.asarray(controller(probes), dtype=np.float64)
     h = hashlib.sha256(np.ascontiguousarray(out).tobytes())

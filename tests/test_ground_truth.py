@@ -33,6 +33,32 @@ def test_pendulum_lqr_upright_in_roa_hanging_not(pend_gt):
     assert gt.propagations > 0 and not gt.from_cache
 
 
+def test_a_controller_changed_only_in_the_goal_box_is_not_served_the_cached_truth(tmp_path):
+    grid = default_grid(PEND, shape=(16, 16))
+    lqr = get_controller(PEND, "lqr")
+
+    def ctrl(x):  # the LQR as a plain function (no config to tell it apart)
+        return np.array(lqr(x), dtype=float)
+
+    cache = tmp_path / "gt"
+    first = ground_truth_roa(PEND, ctrl, grid, horizon=10.0, cache_dir=cache, progress=False)
+    assert not first.from_cache
+    from rl_roa.envs import make_env
+
+    goal = make_env(PEND).goal
+
+    def lazy_near_goal(x):  # the LQR, but no torque in the middle third of the goal box
+        u = np.array(ctrl(x), dtype=float)
+        u[np.all(np.abs(x - goal.center) <= goal.halfwidth / 3, axis=1)] = 0.0
+        return u
+
+    other = ground_truth_roa(
+        PEND, lazy_near_goal, grid, horizon=10.0, cache_dir=cache, progress=False
+    )
+    assert not other.from_cache
+    assert len(list(cache.glob("*.npz"))) == 2
+
+
 def test_cold_cache_equals_warm_cache(pend_gt):
     grid, ctrl, cache, cold = pend_gt
     warm = ground_truth_roa(PEND, ctrl, grid, horizon=10.0, cache_dir=cache, progress=False)
