@@ -167,7 +167,57 @@ def _merge(X: np.ndarray, Y: np.ndarray, in_grid: Grid, lifted: bool):
     return Xu, Yu[:, :m], n_dup
 
 
-class GPSurrogate:
+class SurrogateBase:
+    """What the exact and the inducing-point GP share: shapes, input checks and the RMSE.
+
+    Subclasses set ``grid`` (the state grid), ``input_grid`` (state plus exogenous inputs)
+    and implement ``predict(points, return_std=...)``.
+    """
+
+    grid: Grid
+    input_grid: Grid
+
+    @property
+    def ndim(self) -> int:
+        """State dimension M."""
+        return self.grid.ndim
+
+    @property
+    def n_inputs(self) -> int:
+        """Input dimension D (M, plus the exogenous inputs of ``input_grid``)."""
+        return self.input_grid.ndim
+
+    def _check_points(self, points) -> np.ndarray:
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != self.n_inputs:
+            raise ValueError(f"points must have shape (N, {self.n_inputs}), got {pts.shape}")
+        if not np.all(np.isfinite(pts)):
+            bad = np.flatnonzero(~np.all(np.isfinite(pts), axis=1))
+            raise ValueError(f"points has non-finite rows {bad[:10].tolist()}")
+        return pts
+
+    def rmse(self, X, Y, *, per_dim: bool = False) -> float | np.ndarray:
+        """Root mean squared error of the predicted images against ``Y`` (wrapped difference).
+
+        Parameters
+        ----------
+        X, Y : array_like, shape (N, M)
+            Held-out pairs.
+        per_dim : bool, default False
+            Return the RMSE of each output, shape (M,), instead of the overall one.
+        """
+        X = self._check_points(X)
+        Y = np.asarray(Y, dtype=np.float64)
+        if Y.shape != (len(X), self.ndim):
+            raise ValueError(f"Y must have shape ({len(X)}, {self.ndim}), got {Y.shape}")
+        mean, _ = self.predict(X, return_std=False)
+        err = self.grid.wrap_difference(Y - mean)
+        if per_dim:
+            return np.sqrt(np.mean(err**2, axis=0))
+        return float(np.sqrt(np.mean(err**2)))
+
+
+class GPSurrogate(SurrogateBase):
     """Independent exact GPs of the displacement ``phi_tau(x) - x``, one per state dimension.
 
     Build one with :meth:`fit` (or :meth:`load`); the constructor is internal.
@@ -239,16 +289,6 @@ class GPSurrogate:
         self._build_cache()
 
     # ------------------------------------------------------------------ features
-    @property
-    def ndim(self) -> int:
-        """State dimension M."""
-        return self.grid.ndim
-
-    @property
-    def n_inputs(self) -> int:
-        """Input dimension D (M, plus the exogenous inputs of ``input_grid``)."""
-        return self.input_grid.ndim
-
     @staticmethod
     def _feature_dims(grid: Grid) -> np.ndarray:
         """State dimension of each input feature (periodic dims give two features)."""
@@ -682,15 +722,6 @@ class GPSurrogate:
         return lml.numpy()
 
     # ------------------------------------------------------------------ prediction
-    def _check_points(self, points) -> np.ndarray:
-        pts = np.asarray(points, dtype=np.float64)
-        if pts.ndim != 2 or pts.shape[1] != self.n_inputs:
-            raise ValueError(f"points must have shape (N, {self.n_inputs}), got {pts.shape}")
-        if not np.all(np.isfinite(pts)):
-            bad = np.flatnonzero(~np.all(np.isfinite(pts), axis=1))
-            raise ValueError(f"points has non-finite rows {bad[:10].tolist()}")
-        return pts
-
     #: Default device of :meth:`predict` (None: the CPU); set by ``fit(device=...)``.
     device = None
 
@@ -779,26 +810,6 @@ class GPSurrogate:
             var = var + noise[:, None]
         std = np.sqrt(var.cpu().numpy().T) * self._y_std
         return mean, std
-
-    def rmse(self, X, Y, *, per_dim: bool = False) -> float | np.ndarray:
-        """Root mean squared error of the predicted images against ``Y`` (wrapped difference).
-
-        Parameters
-        ----------
-        X, Y : array_like, shape (N, M)
-            Held-out pairs.
-        per_dim : bool, default False
-            Return the RMSE of each output, shape (M,), instead of the overall one.
-        """
-        X = self._check_points(X)
-        Y = np.asarray(Y, dtype=np.float64)
-        if Y.shape != (len(X), self.ndim):
-            raise ValueError(f"Y must have shape ({len(X)}, {self.ndim}), got {Y.shape}")
-        mean, _ = self.predict(X, return_std=False)
-        err = self.grid.wrap_difference(Y - mean)
-        if per_dim:
-            return np.sqrt(np.mean(err**2, axis=0))
-        return float(np.sqrt(np.mean(err**2)))
 
     # ------------------------------------------------------------------ persistence
     def save(self, path: str | Path) -> None:

@@ -50,6 +50,7 @@ import numpy as np
 import torch
 
 from rl_roa.grid import Grid
+from rl_roa.surrogate import SurrogateBase
 
 __all__ = ["SVGPSurrogate", "resolve_device"]
 
@@ -194,7 +195,7 @@ def _build_model(Z: torch.Tensor, nu: float, min_noise: float):
     return model, likelihood
 
 
-class SVGPSurrogate:
+class SVGPSurrogate(SurrogateBase):
     """Independent variational (inducing-point) GPs of the displacement, one per output.
 
     Build one with :meth:`fit` (or :meth:`load`, or ``GPSurrogate.fit(..., method="svgp")``);
@@ -256,16 +257,6 @@ class SVGPSurrogate:
         self._build_cache()
 
     # ------------------------------------------------------------------ basics
-    @property
-    def ndim(self) -> int:
-        """State dimension M."""
-        return self.grid.ndim
-
-    @property
-    def n_inputs(self) -> int:
-        """Input dimension D (M, plus the exogenous inputs of ``input_grid``)."""
-        return self.input_grid.ndim
-
     @property
     def n_inducing(self) -> int:
         """Inducing points per output."""
@@ -710,15 +701,6 @@ class SVGPSurrogate:
         }
 
     # ------------------------------------------------------------------ prediction
-    def _check_points(self, points) -> np.ndarray:
-        pts = np.asarray(points, dtype=np.float64)
-        if pts.ndim != 2 or pts.shape[1] != self.n_inputs:
-            raise ValueError(f"points must have shape (N, {self.n_inputs}), got {pts.shape}")
-        if not np.all(np.isfinite(pts)):
-            bad = np.flatnonzero(~np.all(np.isfinite(pts), axis=1))
-            raise ValueError(f"points has non-finite rows {bad[:10].tolist()}")
-        return pts
-
     def predict(
         self,
         points,
@@ -776,18 +758,6 @@ class SVGPSurrogate:
             var = var + torch.exp(self._log_noise).to(dev)[:, None]
         std = np.sqrt(var.cpu().numpy().T) * self._y_std
         return mean, std
-
-    def rmse(self, X, Y, *, per_dim: bool = False) -> float | np.ndarray:
-        """Root mean squared error of the predicted images against ``Y`` (wrapped difference)."""
-        X = self._check_points(X)
-        Y = np.asarray(Y, dtype=np.float64)
-        if Y.shape != (len(X), self.ndim):
-            raise ValueError(f"Y must have shape ({len(X)}, {self.ndim}), got {Y.shape}")
-        mean, _ = self.predict(X, return_std=False)
-        err = self.grid.wrap_difference(Y - mean)
-        if per_dim:
-            return np.sqrt(np.mean(err**2, axis=0))
-        return float(np.sqrt(np.mean(err**2)))
 
     # ------------------------------------------------------------------ persistence
     def save(self, path: str | Path) -> None:
