@@ -274,7 +274,10 @@ def run_method(
     else:
         from rl_roa.baselines import estimate_roa
 
-        estimate = estimate_roa(method, phi, grid, **row.baseline_kwargs)
+        kwargs = dict(row.baseline_kwargs)
+        if method in ("lnn", "lsos"):  # their training / sampling is seeded
+            kwargs.setdefault("seed", seed)
+        estimate = estimate_roa(method, phi, grid, **kwargs)
         est = estimate.inside
     out["seconds"] = time.perf_counter() - t0
     out["propagations"] = int(phi.propagations)
