@@ -154,7 +154,11 @@ def propose_states(
     grid = result.grid
     cells = np.arange(0)
     if strategy == "roa" and goal is not None:
-        inside = result.labels == goal
+        if goal in result.attractors:
+            inside = result.labels == goal
+        else:  # a Morse set holding the goal that is no attractor yet: split it
+            inside = np.zeros(grid.n_cells, dtype=bool)
+            inside[result.morse_set_cells(goal)] = True
         cells = np.r_[np.flatnonzero(inside), _boundary_cells(grid, inside)]
     elif strategy == "sigma" and sigma is not None:
         undecided = result.labels < 0
@@ -265,8 +269,12 @@ def gpmg(
     for r in progress(range(rounds + 1), desc="GPMG rounds", disable=not show_progress):
         entry: dict[str, Any] = {"round": r}
         if r > 0:
+            # Without a goal attractor yet, refine the Morse set that holds the goal point.
+            target = goal
+            if target is None and goal_point is not None:
+                target = result.node_containing(goal_point)
             new_x = propose_states(
-                result, per_round, strategy=strategy, goal=goal, sigma=gmap.center_sigma, rng=rng
+                result, per_round, strategy=strategy, goal=target, sigma=gmap.center_sigma, rng=rng
             )
             new = rollout_pairs(step, new_x, grid)
             if budget is not None and pairs.propagations + new.propagations > budget:

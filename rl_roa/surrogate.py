@@ -345,6 +345,10 @@ class GPSurrogate(SurrogateBase):
                 raise _CholeskyFailure(f"posterior Cholesky failed with jitter {self.jitter:g}")
             self._alpha = torch.cholesky_solve(y[..., None], L)[..., 0]  # (M, N)
             self._L = L
+            # Leave-one-out residuals over their predictive sd, in closed form:
+            # r_i / s_i = [K^-1 y]_i / sqrt([K^-1]_ii) (standardisation cancels).
+            inv_diag = torch.cholesky_inverse(L).diagonal(dim1=-2, dim2=-1)
+            self._loo = (self._alpha.abs() / inv_diag.clamp_min(1e-300).sqrt()).T.numpy()
             self._log_det = 2.0 * torch.log(L.diagonal(dim1=-2, dim2=-1)).sum(-1)
 
     # ------------------------------------------------------------------ fitting
@@ -722,6 +726,15 @@ class GPSurrogate(SurrogateBase):
         return lml.numpy()
 
     # ------------------------------------------------------------------ prediction
+    def loo_scores(self) -> np.ndarray:
+        """Leave-one-out standardised errors ``|y_i - μ_{-i}(x_i)| / σ_{-i}(x_i)``, (N, M).
+
+        Exact for the fitted hyperparameters (closed form from the Cholesky factor). Were the
+        GP calibrated, each column would be half-normal; :class:`rl_roa.GPMap` uses their
+        quantile to widen σ where it is not (``calibrate=True``).
+        """
+        return self._loo.copy()
+
     #: Default device of :meth:`predict` (None: the CPU); set by ``fit(device=...)``.
     device = None
 
