@@ -167,6 +167,48 @@ def _merge(X: np.ndarray, Y: np.ndarray, in_grid: Grid, lifted: bool):
     return Xu, Yu[:, :m], n_dup
 
 
+def _prepare_pairs(X, Y, grid: Grid, nu, periodic_targets, input_grid):
+    """Validated, merged training pairs: ``(X, Y, input_grid, lifted, n_given, n_merged)``.
+
+    The checks and conventions every GP of this package fits under (exact and SVGP).
+    """
+    if not isinstance(grid, Grid):
+        raise TypeError(f"grid must be a Grid, got {type(grid).__name__}")
+    if nu not in (1.5, 2.5):
+        raise ValueError(f"nu must be 1.5 or 2.5 (Matérn with nu > 1), got {nu!r}")
+    m = grid.ndim
+    in_grid = _check_input_grid(grid, input_grid)
+    X = np.asarray(X, dtype=np.float64)
+    Y = np.asarray(Y, dtype=np.float64)
+    if X.ndim != 2 or X.shape[1] != in_grid.ndim:
+        raise ValueError(f"X must have shape (N, {in_grid.ndim}), got {X.shape}")
+    if Y.shape != (len(X), m):
+        raise ValueError(f"Y must have shape ({len(X)}, {m}), got {Y.shape}")
+    bad = ~(np.all(np.isfinite(X), axis=1) & np.all(np.isfinite(Y), axis=1))
+    if bad.any():
+        raise ValueError(
+            f"{int(bad.sum())} pairs are not finite (rows {np.flatnonzero(bad)[:10].tolist()});"
+            " drop them first (rl_roa.data.rollout_pairs does)"
+        )
+    if periodic_targets == "auto":
+        per = grid.periodic
+        lifted = bool(np.any((Y[:, per] < grid.lower[per]) | (Y[:, per] > grid.upper[per])))
+    elif periodic_targets in ("wrap", "lifted"):
+        lifted = periodic_targets == "lifted"
+    else:
+        raise ValueError(
+            f"periodic_targets must be 'auto', 'wrap' or 'lifted', got {periodic_targets!r}"
+        )
+    n_input = len(X)
+    X, Y, n_dup = _merge(X, Y, in_grid, lifted)
+    if len(X) < m + 1:
+        raise ValueError(
+            f"need at least M + 1 = {m + 1} distinct pairs to fit a GP in {m} dimensions, "
+            f"got {len(X)} (of {n_input} given)"
+        )
+    return X, Y, in_grid, lifted, n_input, int(n_dup)
+
+
 class SurrogateBase:
     """What the exact and the inducing-point GP share: shapes, input checks and the RMSE.
 
@@ -495,46 +537,14 @@ class GPSurrogate(SurrogateBase):
                 selected_by=selected_by,
                 **(svgp_options or {}),
             )
-        if not isinstance(grid, Grid):
-            raise TypeError(f"grid must be a Grid, got {type(grid).__name__}")
-        if nu not in (1.5, 2.5):
-            raise ValueError(f"nu must be 1.5 or 2.5 (Matérn with nu > 1), got {nu!r}")
-        m = grid.ndim
-        in_grid = _check_input_grid(grid, input_grid)
-        d_in = in_grid.ndim
-        X = np.asarray(X, dtype=np.float64)
-        Y = np.asarray(Y, dtype=np.float64)
-        if X.ndim != 2 or X.shape[1] != d_in:
-            raise ValueError(f"X must have shape (N, {d_in}), got {X.shape}")
-        if Y.shape != (len(X), m):
-            raise ValueError(f"Y must have shape ({len(X)}, {m}), got {Y.shape}")
-        bad = ~(np.all(np.isfinite(X), axis=1) & np.all(np.isfinite(Y), axis=1))
-        if bad.any():
-            raise ValueError(
-                f"{int(bad.sum())} pairs are not finite (rows {np.flatnonzero(bad)[:10].tolist()});"
-                " drop them first (rl_roa.data.rollout_pairs does)"
-            )
         if not (0 < min_noise < _NOISE_MAX):
             raise ValueError(f"min_noise must be in (0, {_NOISE_MAX}), got {min_noise!r}")
         if int(max_iter) != max_iter or max_iter < 1:
             raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
-        if periodic_targets == "auto":
-            per = grid.periodic
-            outside = (Y[:, per] < grid.lower[per]) | (Y[:, per] > grid.upper[per])
-            lifted = bool(np.any(outside))
-        elif periodic_targets in ("wrap", "lifted"):
-            lifted = periodic_targets == "lifted"
-        else:
-            raise ValueError(
-                f"periodic_targets must be 'auto', 'wrap' or 'lifted', got {periodic_targets!r}"
-            )
-        n_input = len(X)
-        X, Y, n_dup = _merge(X, Y, in_grid, lifted)
-        if len(X) < m + 1:
-            raise ValueError(
-                f"need at least M + 1 = {m + 1} distinct pairs to fit a GP in {m} dimensions, "
-                f"got {len(X)} (of {n_input} given)"
-            )
+        X, Y, in_grid, lifted, n_input, n_dup = _prepare_pairs(
+            X, Y, grid, nu, periodic_targets, input_grid
+        )
+        m = grid.ndim
         rng = np.random.default_rng(seed)
         notes: list[str] = []
         kind = "exact"

@@ -123,44 +123,10 @@ def _kmeans(F: np.ndarray, k: int, rng: np.random.Generator, iters: int = 10) ->
 
 
 def _prepare(X, Y, grid: Grid, nu, periodic_targets, input_grid):
-    """Validated, merged pairs (the same checks and conventions as ``GPSurrogate.fit``)."""
-    from rl_roa.surrogate import _check_input_grid, _merge
+    """Validated, merged pairs: :func:`rl_roa.surrogate._prepare_pairs`."""
+    from rl_roa.surrogate import _prepare_pairs
 
-    if not isinstance(grid, Grid):
-        raise TypeError(f"grid must be a Grid, got {type(grid).__name__}")
-    if nu not in (1.5, 2.5):
-        raise ValueError(f"nu must be 1.5 or 2.5 (Matérn with nu > 1), got {nu!r}")
-    m = grid.ndim
-    in_grid = _check_input_grid(grid, input_grid)
-    X = np.asarray(X, dtype=np.float64)
-    Y = np.asarray(Y, dtype=np.float64)
-    if X.ndim != 2 or X.shape[1] != in_grid.ndim:
-        raise ValueError(f"X must have shape (N, {in_grid.ndim}), got {X.shape}")
-    if Y.shape != (len(X), m):
-        raise ValueError(f"Y must have shape ({len(X)}, {m}), got {Y.shape}")
-    bad = ~(np.all(np.isfinite(X), axis=1) & np.all(np.isfinite(Y), axis=1))
-    if bad.any():
-        raise ValueError(
-            f"{int(bad.sum())} pairs are not finite (rows {np.flatnonzero(bad)[:10].tolist()});"
-            " drop them first (rl_roa.data.rollout_pairs does)"
-        )
-    if periodic_targets == "auto":
-        per = grid.periodic
-        lifted = bool(np.any((Y[:, per] < grid.lower[per]) | (Y[:, per] > grid.upper[per])))
-    elif periodic_targets in ("wrap", "lifted"):
-        lifted = periodic_targets == "lifted"
-    else:
-        raise ValueError(
-            f"periodic_targets must be 'auto', 'wrap' or 'lifted', got {periodic_targets!r}"
-        )
-    n_input = len(X)
-    X, Y, n_dup = _merge(X, Y, in_grid, lifted)
-    if len(X) < m + 1:
-        raise ValueError(
-            f"need at least M + 1 = {m + 1} distinct pairs to fit a GP in {m} dimensions, "
-            f"got {len(X)} (of {n_input} given)"
-        )
-    return X, Y, in_grid, lifted, n_input, int(n_dup)
+    return _prepare_pairs(X, Y, grid, nu, periodic_targets, input_grid)
 
 
 def _build_model(Z: torch.Tensor, nu: float, min_noise: float):
