@@ -481,7 +481,6 @@ class RoACallback(BaseCallback):
         self._in_flight: tuple[_Snapshot, Future] | None = None
         self._queued: _Snapshot | None = None
         self._logger: Logger | None = None
-        self._last_eval_timestep = -1
         self._last_policy_sha256: str | None = None
         self._deferred = False
         self._next_eval_timestep = 0
@@ -676,7 +675,6 @@ class RoACallback(BaseCallback):
         otherwise the live policy (the training loop waits).
         """
         self._n_evals += 1
-        self._last_eval_timestep = self.num_timesteps
         policy = self.model.policy
         if detach:
             policy = copy.deepcopy(policy).to("cpu")
