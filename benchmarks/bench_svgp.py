@@ -24,21 +24,10 @@ import warnings
 
 import numpy as np
 import torch
+from bench_gp import GRID, pendulum_map
 
 from rl_roa.data import sample_states
-from rl_roa.grid import Grid
 from rl_roa.surrogate import GPFitWarning, GPSurrogate
-
-GRID = Grid([-np.pi, -2 * np.pi], [np.pi, 2 * np.pi], (256, 256), periodic=[True, False])
-
-
-def pendulum_map(x: np.ndarray) -> np.ndarray:
-    th, w = x[:, 0].copy(), x[:, 1].copy()
-    for _ in range(40):
-        u = np.clip(-2.0 * th - 1.0 * w, -2.5, 2.5)
-        w = w + 0.025 * (3.0 * np.sin(th) + u - 0.5 * w)
-        th = th + 0.025 * w
-    return np.stack([th, w], axis=1)
 
 
 def run(method: str, n: int, Xt, Yt, P, n_inducing: int) -> dict:

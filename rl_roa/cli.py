@@ -77,7 +77,6 @@ def _analyze(args: argparse.Namespace) -> int:
     from rl_roa import analyze
     from rl_roa.envs.closed_loop import as_system, closed_loop_map, default_grid
     from rl_roa.refine import gpmg
-    from rl_roa.report import plot_history, plot_morse_graph, plot_roa, plot_sigma
 
     system = as_system(args.env)
     ndim = len(system.periodic)
@@ -135,36 +134,19 @@ def _analyze(args: argparse.Namespace) -> int:
         propagations = run.propagations
     seconds = time.perf_counter() - t0
 
-    summary = {
-        "env": args.env,
-        "controller": args.controller,
-        "method": args.method,
-        "tau": phi.tau,
-        "grid": list(grid.shape),
-        "cells": grid.n_cells,
-        "morse_nodes": result.n_morse,
-        "attractors": len(result.attractors),
-        "goal_node": node,
-        "coverage": None if node is None else result.coverage(node),
-        "propagations": int(propagations),
-        "seconds": round(seconds, 3),
-        "seconds_ground_truth": round(t_truth, 3),
-        "stages": {k: round(v, 4) for k, v in result.seconds.items()},
-    }
-    if truth is not None and node is not None:
-        summary.update(result.compare(node, truth.true_fraction))
-    plot_roa(result, out / "roa.png").clf()
-    plot_morse_graph(result, out / "morse_graph.png").clf()
-    if sigma is not None:
-        plot_sigma(grid, sigma, out / "sigma.png").clf()
-    if history:
-        plot_history(history, out / "coverage.png").clf()
-    result.to_json(out / "analysis.json")
-    (out / "result.json").write_text(
-        json.dumps({"summary": summary, "history": history}, default=str, indent=1)
+    head = {"env": args.env, "controller": args.controller, "method": args.method, "tau": phi.tau}
+    return _report(
+        result,
+        node,
+        truth,
+        out,
+        head,
+        {"propagations": int(propagations)},
+        seconds,
+        t_truth,
+        sigma=sigma,
+        history=history,
     )
-    _print_summary(summary, out)
-    return 0
 
 
 def load_transitions(path) -> dict:
@@ -200,7 +182,6 @@ def _analyze_model(args, system, grid, controller, truth, t_truth, out: Path) ->
     from rl_roa import analyze
     from rl_roa.dynamics_model import DynamicsModel
     from rl_roa.refine import goal_attractor
-    from rl_roa.report import plot_morse_graph, plot_roa
 
     if args.data is None:
         raise SystemExit("--source model needs --data transitions.npz")
@@ -234,24 +215,52 @@ def _analyze_model(args, system, grid, controller, truth, t_truth, out: Path) ->
     goal = getattr(getattr(system, "goal", None), "center", None)
     halfwidth = getattr(getattr(system, "goal", None), "halfwidth", None)
     node = goal_attractor(result, goal, halfwidth)
-    summary = {
+    head = {
         "env": args.env,
         "controller": args.controller,
         "method": "gpmg",
         "source": "model",
         "tau": tau,
-        "grid": list(grid.shape),
-        "cells": grid.n_cells,
-        "morse_nodes": result.n_morse,
-        "attractors": len(result.attractors),
-        "goal_node": node,
-        "coverage": None if node is None else result.coverage(node),
+    }
+    middle = {
         "propagations": 0,
         "recorded_transitions": int(model.info["n_input"]),
         "model_pairs": int(model.info["n_fit"]),
         "model_rmse": model.info["holdout_rmse"],
         "extrapolating_share": mmap.diagnostics["extrapolating_share"],
         "samples": mmap.n_samples,
+    }
+    info = {"model": model.info, "map": mmap.diagnostics}
+    return _report(result, node, truth, out, head, middle, seconds, t_truth, extra={"model": info})
+
+
+def _report(
+    result,
+    node,
+    truth,
+    out: Path,
+    head: dict,
+    middle: dict,
+    seconds: float,
+    t_truth: float,
+    *,
+    sigma=None,
+    history=(),
+    extra: dict | None = None,
+) -> int:
+    """Summary table, figures, ``analysis.json`` and ``result.json`` of one analysis."""
+    from rl_roa.report import plot_history, plot_morse_graph, plot_roa, plot_sigma
+
+    grid = result.grid
+    summary = {
+        **head,
+        "grid": list(grid.shape),
+        "cells": grid.n_cells,
+        "morse_nodes": result.n_morse,
+        "attractors": len(result.attractors),
+        "goal_node": node,
+        "coverage": None if node is None else result.coverage(node),
+        **middle,
         "seconds": round(seconds, 3),
         "seconds_ground_truth": round(t_truth, 3),
         "stages": {k: round(v, 4) for k, v in result.seconds.items()},
@@ -260,11 +269,14 @@ def _analyze_model(args, system, grid, controller, truth, t_truth, out: Path) ->
         summary.update(result.compare(node, truth.true_fraction))
     plot_roa(result, out / "roa.png").clf()
     plot_morse_graph(result, out / "morse_graph.png").clf()
+    if sigma is not None:
+        plot_sigma(grid, sigma, out / "sigma.png").clf()
+    history = list(history)
+    if history:
+        plot_history(history, out / "coverage.png").clf()
     result.to_json(out / "analysis.json")
-    info = {"model": model.info, "map": mmap.diagnostics}
-    (out / "result.json").write_text(
-        json.dumps({"summary": summary, "history": [], "model": info}, default=str, indent=1)
-    )
+    payload = {"summary": summary, "history": history, **(extra or {})}
+    (out / "result.json").write_text(json.dumps(payload, default=str, indent=1))
     _print_summary(summary, out)
     return 0
 

@@ -41,3 +41,11 @@ def rotation_field(x):
 bistable = rk4_flow(bistable_field, tau=1.5, dt=0.05)
 spiral = rk4_flow(spiral_field, tau=1.0, dt=0.05)
 rotation = rk4_flow(rotation_field, tau=1.0, dt=0.05)
+
+
+def smooth_map(x):
+    """A contracting, rotating smooth map of the square, like a time-tau map."""
+    a, b = x[:, 0], x[:, 1]
+    return np.stack(
+        [0.8 * a + 0.3 * np.sin(2.0 * b), 0.7 * b - 0.4 * np.sin(1.5 * a) * np.cos(b)], axis=1
+    )

@@ -36,12 +36,7 @@ V1 = "Pendulum-v1"
 FAST = {"n_features": 64, "corners": "mean"}
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def random_transitions(system, grid, n, low, high, seed=0):

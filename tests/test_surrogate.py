@@ -8,23 +8,9 @@ import torch
 from rl_roa.data import rollout_pairs, sample_states
 from rl_roa.grid import Grid
 from rl_roa.surrogate import GPFitWarning, GPSurrogate, _Fitter
+from tests.systems import smooth_map
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # 2 shared cores: one torch thread avoids OpenMP barrier stalls under contention.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-def smooth_map(x):
-    """A contracting, rotating smooth map of the square, like a time-tau map."""
-    a, b = x[:, 0], x[:, 1]
-    return np.stack(
-        [0.8 * a + 0.3 * np.sin(2.0 * b), 0.7 * b - 0.4 * np.sin(1.5 * a) * np.cos(b)], axis=1
-    )
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -7,27 +7,14 @@ import torch
 
 from rl_roa import GPMap, GPSurrogate, Grid, analyze, rollout_pairs, sample_states
 from rl_roa.svgp import SVGPSurrogate, resolve_device
-from tests.systems import bistable
+from tests.systems import bistable, smooth_map
 from tests.test_gpmg import GRID as BISTABLE_GRID
 from tests.test_gpmg import _morse_signature
 
 FAST = {"max_epochs": 2, "patience": 1}  # Adam barely moves a good initialisation here
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-def smooth_map(x):
-    """The smooth contracting map of tests/test_surrogate.py."""
-    a, b = x[:, 0], x[:, 1]
-    return np.stack(
-        [0.8 * a + 0.3 * np.sin(2.0 * b), 0.7 * b - 0.4 * np.sin(1.5 * a) * np.cos(b)], axis=1
-    )
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 SQUARE = Grid([-2.0, -2.0], [2.0, 2.0], (16, 16))
