@@ -62,6 +62,8 @@ LOGGED_KEYS = (
     "roa_ratio",
     "false_positive",
     "empirical_precision",
+    "precision_bound",
+    "counterexamples",
     "model_rmse",
     "extrapolating_share",
 )
@@ -270,6 +272,14 @@ class RoACallback(BaseCallback):
         goal's RoA and log ``roa/empirical_precision``, the share that really reach the goal
         (their propagations count in ``roa/propagations``); below ``confidence`` it is
         flagged (``certificate_flag`` in the history, a :class:`RoAAnalysisWarning`).
+    audit : int, default 0
+        Probe sources: test each certificate with this many trajectories of the current
+        policy from the goal's RoA on the env itself (:func:`rl_roa.refine.search_counterexamples`,
+        any env, no ground truth needed); failures become data and the map is recomputed
+        (``gpmg(audit=...)``). Logs ``roa/precision_bound`` (the share of the certified
+        region that reaches the goal's Morse set is at least this, at ``confidence``) and
+        ``roa/counterexamples``; the spent propagations count. The pointwise confidence of
+        the map alone does not bound false certificates (README, "How sound is it").
     final_analysis : bool, default True
         Evaluate once more at the end of training unless the last evaluation saw the final
         weights (compared by hash). An evaluation due on the last call of ``learn`` is always
@@ -366,6 +376,7 @@ class RoACallback(BaseCallback):
         best_model_save_path: str | Path | None = None,
         report_dir: str | Path | None = None,
         certificate_checks: int = 0,
+        audit: int = 0,
         final_analysis: bool = True,
         background: bool = False,
         strict: bool = False,
@@ -459,6 +470,9 @@ class RoACallback(BaseCallback):
                 f"certificate_checks must be an integer >= 0, got {certificate_checks!r}"
             )
         self.certificate_checks = int(certificate_checks)
+        if int(audit) != audit or audit < 0:
+            raise ValueError(f"audit must be an integer >= 0, got {audit!r}")
+        self.audit = int(audit)
         self.log_path = None if log_path is None else Path(log_path)
         self.best_model_save_path = (
             None if best_model_save_path is None else Path(best_model_save_path)
@@ -803,9 +817,13 @@ class RoACallback(BaseCallback):
             rule=self.rule,
             fit_kwargs={"seed": self.seed, **self.gp_kwargs},
             refit_every=1,
+            audit=self.audit,
             memory_limit=self.memory_limit,
         )
         entry["pairs"] = int(run.pairs.n_pairs)
+        if run.audit is not None:
+            entry["precision_bound"] = run.audit.precision_bound(self.confidence)
+            entry["counterexamples"] = int(run.audit.failed)
         if holdout is not None and holdout.n_pairs > 0:
             entry["gp_rmse"] = float(run.surrogate.rmse(holdout.X, holdout.Y))
         return run.analysis, run.sigma, {"gp": run.surrogate.info}

@@ -49,6 +49,8 @@ class Row:
     # (car at its speed limit, landed lander): the authors' labelling.
     escape: str = "conservative"
     baseline_kwargs: dict[str, Any] = field(default_factory=dict)
+    # Passed to gpmg (e.g. counterexample checks and the final audit).
+    gpmg_kwargs: dict[str, Any] = field(default_factory=dict)
     # Ground truth on this many random cells only (None: every cell): 4-D grids of 2^20
     # cells would need ~10^10 simulated steps for all of them. Scores are then the subset
     # estimates of GroundTruth.scores.
@@ -86,7 +88,10 @@ ROWS: tuple[Row, ...] = (
             "topmg": (0.97, 6.6e6),
             "gpmg": (0.91, 120_000),
         },
-        gpmg=(300, 30, 10),
+        # Counterexample checks replace the LOO calibration as the guard against false
+        # certificates (calibrated, 1 seed of 3 certified a third of X falsely; RESULTS §4).
+        gpmg=(200, 25, 6),
+        gpmg_kwargs={"checks": 4, "audit": 40, "calibrate": False},
     ),
     Row(
         "pend-learned",
@@ -261,8 +266,15 @@ def run_method(
             seed=seed,
             escape=row.escape,
             show_progress=show_progress,
+            **row.gpmg_kwargs,
         )
         node = run.goal
+        if run.audit is not None:
+            out.update(
+                audit_checked=run.audit.checked,
+                counterexamples=run.audit.failed,
+                precision_bound=run.audit.precision_bound(),
+            )
         res = run.analysis
         est = res.labels == node if node is not None else np.zeros(grid.n_cells, bool)
         out.update(

@@ -104,6 +104,7 @@ def _analyze(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     history: list[dict] = []
     sigma = None
+    extra: dict = {}
     if args.method == "topmg":
         result = analyze(
             phi, grid, padding=args.padding, rule=args.rule, escape=args.escape, show_progress=True
@@ -128,10 +129,17 @@ def _analyze(args: argparse.Namespace) -> int:
             seed=args.seed,
             rule=args.rule,
             escape=args.escape,
+            calibrate=args.calibrate,
+            checks=args.checks,
+            audit=args.audit,
             show_progress=True,
         )
         result, node, history, sigma = run.analysis, run.goal, run.history, run.sigma
         propagations = run.propagations
+        if run.audit is not None:
+            extra["audit_checked"] = run.audit.checked
+            extra["counterexamples"] = run.audit.failed
+            extra["precision_bound"] = run.audit.precision_bound(args.confidence)
     seconds = time.perf_counter() - t0
 
     head = {"env": args.env, "controller": args.controller, "method": args.method, "tau": phi.tau}
@@ -141,7 +149,7 @@ def _analyze(args: argparse.Namespace) -> int:
         truth,
         out,
         head,
-        {"propagations": int(propagations)},
+        {"propagations": int(propagations), **extra},
         seconds,
         t_truth,
         sigma=sigma,
@@ -364,6 +372,18 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--per-round", type=int, default=10)
     a.add_argument("--strategy", choices=("roa", "sigma", "uniform"), default="roa")
     a.add_argument("--budget", type=int, default=None, help="propagation budget")
+    a.add_argument(
+        "--checks", type=int, default=0, help="GPMG: test trajectories per round (counterexamples)"
+    )
+    a.add_argument(
+        "--audit", type=int, default=0, help="GPMG: test trajectories for the final certificate"
+    )
+    a.add_argument(
+        "--calibrate",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="GPMG: widen σ by the GP's leave-one-out errors",
+    )
     a.add_argument("--grid", default="2^14")
     a.add_argument("--tau", type=float, default=None, help="seconds (default: the env's)")
     a.add_argument("--padding", type=float, default=1.0, help="TopMG padding in cells")

@@ -35,6 +35,8 @@ from rl_roa.grid import Grid
 __all__ = [
     "Pairs",
     "merge_duplicates",
+    "pairs_from_images",
+    "propagate",
     "rollout_pairs",
     "sample_states",
     "segment_trajectories",
@@ -254,6 +256,18 @@ def rollout_pairs(
     (2, 20)
     """
     X = _as_states("X", X, None if grid is None else grid.ndim)
+    Y, propagations = propagate(step, X, steps_per_pair=steps_per_pair)
+    return _filter(X, Y, grid, propagations)
+
+
+def propagate(
+    step: Callable[[np.ndarray], np.ndarray], X: np.ndarray, *, steps_per_pair: int | None = None
+) -> tuple[np.ndarray, int]:
+    """All images ``step(X)`` (non-finite and outside-X ones included) and their cost.
+
+    The counting rules of :func:`rollout_pairs`, for callers that follow trajectories
+    and need every image, not only the kept pairs.
+    """
     counter = getattr(step, "propagations", None)
     before = int(counter) if counter is not None else None
     Y = np.asarray(step(X.copy()), dtype=np.float64)
@@ -271,6 +285,13 @@ def rollout_pairs(
         propagations = int(steps_per_pair) * len(X)
     else:
         propagations = len(X)
+    return Y, propagations
+
+
+def pairs_from_images(X, Y, grid: Grid | None, propagations: int = 0) -> Pairs:
+    """Pairs from states and their images, dropping (and counting) non-finite and escaped ones."""
+    X = _as_states("X", X, None if grid is None else grid.ndim)
+    Y = np.asarray(Y, dtype=np.float64)
     return _filter(X, Y, grid, propagations)
 
 

@@ -15,13 +15,21 @@ from typing import Any
 import numpy as np
 
 from rl_roa.analysis import AnalysisResult, analyze
-from rl_roa.data import Pairs, rollout_pairs, sample_states
+from rl_roa.data import Pairs, pairs_from_images, propagate, rollout_pairs, sample_states
 from rl_roa.grid import Grid
 from rl_roa.maps import GPMap
 from rl_roa.progress import progress
 from rl_roa.surrogate import GPSurrogate
 
-__all__ = ["STRATEGIES", "GPMGResult", "gpmg", "propose_states", "goal_attractor"]
+__all__ = [
+    "STRATEGIES",
+    "Counterexamples",
+    "GPMGResult",
+    "goal_attractor",
+    "gpmg",
+    "propose_states",
+    "search_counterexamples",
+]
 
 STRATEGIES = ("roa", "sigma", "uniform")
 
@@ -36,7 +44,8 @@ class GPMGResult:
         Morse graph and RoA of the final confidence map.
     surrogate : GPSurrogate
     pairs : Pairs
-        All data used, with the propagations spent.
+        All data gathered, with every propagation spent; the final test's segments (and a
+        batch that crossed the budget) come after the last fit and are not in it.
     goal : int or None
         Morse node of the attractor of interest in ``analysis``.
     history : list of dict
@@ -45,6 +54,9 @@ class GPMGResult:
         were added), seconds, and ``roa_ratio``/``false_positive`` when a truth was given.
     sigma : ndarray, shape (n_cells, M)
         GP σ at the cell centres of the final map.
+    audit : Counterexamples or None
+        The test of the final certificate on the true map (``gpmg(audit=...)``), None when
+        the final map was never tested.
     """
 
     analysis: AnalysisResult
@@ -53,6 +65,7 @@ class GPMGResult:
     goal: int | None
     history: list[dict[str, Any]] = field(default_factory=list)
     sigma: np.ndarray | None = None
+    audit: Counterexamples | None = None
 
     @property
     def propagations(self) -> int:
@@ -177,6 +190,101 @@ def propose_states(
     return lo + rng.random((n, grid.ndim)) * grid.width
 
 
+@dataclass
+class Counterexamples:
+    """Outcome of :func:`search_counterexamples` on one certificate.
+
+    Attributes
+    ----------
+    pairs : Pairs
+        Every τ-segment of the simulated trajectories (the data they add to the GP).
+    checked : int
+        Trajectories started in the certified RoA.
+    failed : int
+        Those that did not reach the attractor's Morse set (or left X) within the horizon.
+    starts : ndarray, shape (failed, M)
+        Initial states of the failed trajectories.
+    """
+
+    pairs: Pairs
+    checked: int
+    failed: int
+    starts: np.ndarray
+
+    def precision_bound(self, confidence: float = 0.95) -> float:
+        """One-sided Clopper–Pearson lower bound on the share of the RoA that really reaches.
+
+        With ``checked`` uniform draws from the certified region and ``failed`` failures,
+        the true share is at least this with probability ``confidence`` (0 with no checks).
+        """
+        from scipy.stats import beta
+
+        n, f = self.checked, self.failed
+        if n == 0 or f == n:
+            return 0.0
+        return float(beta.ppf(1.0 - confidence, n - f, f + 1))
+
+
+def search_counterexamples(
+    step: Callable[[np.ndarray], np.ndarray],
+    result: AnalysisResult,
+    goal: int,
+    n: int,
+    *,
+    horizon: int = 20,
+    hold: int = 1,
+    rng: np.random.Generator,
+) -> Counterexamples:
+    """Test the certificate of ``goal`` on the true map, and keep what the test shows.
+
+    The certificate claims that every state of RoA(goal) enters the goal's Morse set and
+    stays there. ``n`` states drawn uniformly from RoA(goal) are iterated through ``step``
+    (the true time-τ map) until they have been in the Morse set for ``hold`` consecutive
+    τ-steps (passed), leave X, rest in one cell outside the Morse set, or run ``horizon``
+    τ-steps (failed).
+
+    Why it matters: a confidence box that misses the true image near a stable equilibrium
+    of the true system can erase that attractor from the Morse graph and hand its whole
+    basin to the goal (Pendulum-LQR, seed 1: a third of X). A true trajectory from that
+    basin runs into the missed equilibrium and keeps sampling exactly there, so its
+    segments are the data that repair the map; trajectories that pass cost ``hold`` + the
+    time to reach.
+    """
+    grid = result.grid
+    target = np.zeros(grid.n_cells, dtype=bool)
+    target[result.morse_set_cells(goal)] = True
+    certified = np.flatnonzero(result.labels == goal)
+    empty = Pairs(np.empty((0, grid.ndim)), np.empty((0, grid.ndim)))
+    if n <= 0 or certified.size == 0:
+        return Counterexamples(empty, 0, 0, np.empty((0, grid.ndim)))
+    cells = rng.choice(certified, size=n, replace=certified.size < n)
+    lo, _ = grid.cell_box(cells)
+    starts = lo + rng.random((n, grid.ndim)) * grid.width
+    x = starts.copy()
+    alive = np.arange(n)  # trajectories still running
+    streak = np.zeros(n, dtype=np.int64)
+    failed = np.zeros(n, dtype=bool)
+    pairs = empty
+    for _ in range(horizon):
+        if alive.size == 0:
+            break
+        y, cost = propagate(step, x[alive])
+        pairs = pairs + pairs_from_images(x[alive], y, grid, cost)
+        cell = grid.point_to_cell(np.where(np.isfinite(y), y, np.inf))
+        lost = cell < 0  # blew up or left X: the certificate promised otherwise
+        failed[alive[lost]] = True
+        alive, y, cell = alive[~lost], y[~lost], cell[~lost]
+        # A trajectory resting in one cell outside the Morse set sits at an equilibrium
+        # the certificate missed: confirmed, and further segments there add nothing.
+        stalled = (grid.point_to_cell(x[alive]) == cell) & ~target[cell]
+        x[alive] = y
+        streak[alive] = np.where(target[cell], streak[alive] + 1, 0)
+        failed[alive[stalled]] = True
+        alive = alive[(streak[alive] < hold) & ~stalled]
+    failed[alive] = True
+    return Counterexamples(pairs, n, int(failed.sum()), starts[failed])
+
+
 def gpmg(
     step: Callable[[np.ndarray], np.ndarray],
     grid: Grid,
@@ -186,6 +294,7 @@ def gpmg(
     per_round: int = 10,
     strategy: str = "roa",
     confidence: float = 0.95,
+    calibrate: bool = True,
     goal_point=None,
     goal_halfwidth=None,
     budget: int | None = None,
@@ -197,6 +306,10 @@ def gpmg(
     escape: str = "conservative",
     fit_kwargs: dict | None = None,
     refit_every: int = 10,
+    checks: int = 0,
+    audit: int = 0,
+    audit_rounds: int = 5,
+    check_horizon: int = 20,
     initial_pairs: Pairs | None = None,
     memory_limit: int | None = None,
     show_progress: bool = False,
@@ -219,6 +332,8 @@ def gpmg(
         Where refinement samples go (see :func:`propose_states`).
     confidence : float, default 0.95
         Pointwise confidence 1 − δ of the map.
+    calibrate : bool, default True
+        Widen σ by the GP's leave-one-out errors (:class:`rl_roa.GPMap`).
     goal_point : array_like, shape (M,), optional
         A state in the attractor of interest (the goal).
     goal_halfwidth : array_like, shape (M,), optional
@@ -239,6 +354,20 @@ def gpmg(
         Hyperparameters are re-fitted (ML-II) every this many rounds; in between the GP is
         only conditioned on the new pairs (:meth:`GPSurrogate.condition`), which costs one
         Cholesky factor instead of an optimisation.
+    checks : int, default 0
+        Trajectories per refinement round that test the current certificate on the true
+        map (:func:`search_counterexamples`); every segment they run joins the data.
+    audit : int, default 0
+        After the rounds, test the final certificate with this many trajectories; while
+        some fail (at most ``audit_rounds`` times, within ``budget``) their segments join
+        the data, the map is recomputed and tested again. The last test is
+        ``GPMGResult.audit``: with zero failures, a statement on the certified region
+        itself (:meth:`Counterexamples.precision_bound`) that the pointwise confidence of
+        the map does not give.
+    audit_rounds : int, default 5
+        Re-analyses the audit may trigger; the map after the last one is tested once more.
+    check_horizon : int, default 20
+        τ-steps a test trajectory may take to reach the goal's Morse set.
     initial_pairs : Pairs, optional
         Pairs already at hand (e.g. the callback's probes and recorded segments); the
         ``samples`` new initial states are added to them (``samples=0``: none).
@@ -265,30 +394,52 @@ def gpmg(
     history: list[dict[str, Any]] = []
     previous = None
     unchanged = 0
-    result = gp = gmap = goal = None
-    for r in progress(range(rounds + 1), desc="GPMG rounds", disable=not show_progress):
+    result = gp = gmap = goal = tested = None
+    audit_round = 0
+    r = 0
+    bar = progress(None, total=rounds + 1, desc="GPMG rounds", disable=not show_progress)
+    while True:
         entry: dict[str, Any] = {"round": r}
         if r > 0:
-            # Without a goal attractor yet, refine the Morse set that holds the goal point.
-            target = goal
-            if target is None and goal_point is not None:
-                target = result.node_containing(goal_point)
-            new_x = propose_states(
-                result, per_round, strategy=strategy, goal=target, sigma=gmap.center_sigma, rng=rng
-            )
-            new = rollout_pairs(step, new_x, grid)
+            new = Pairs(np.empty((0, grid.ndim)), np.empty((0, grid.ndim)))
+            if r <= rounds:
+                # Without a goal attractor yet, refine the Morse set that holds the goal.
+                target = goal
+                if target is None and goal_point is not None:
+                    target = result.node_containing(goal_point)
+                new_x = propose_states(
+                    result,
+                    per_round,
+                    strategy=strategy,
+                    goal=target,
+                    sigma=gmap.center_sigma,
+                    rng=rng,
+                )
+                new = rollout_pairs(step, new_x, grid)
+            n_checks = checks if r <= rounds else audit
+            if n_checks and goal is not None:
+                tested = search_counterexamples(
+                    step, result, goal, n_checks, horizon=check_horizon, rng=rng
+                )
+                history[-1].update(checked=tested.checked, counterexamples=tested.failed)
+                new = new + tested.pairs
+                if r > rounds and (tested.failed == 0 or audit_round > audit_rounds):
+                    pairs = pairs + new  # spent and kept, but not in the final fit
+                    break  # the final certificate passed its audit, or no re-analysis left
             if budget is not None and pairs.propagations + new.propagations > budget:
+                pairs = pairs + new
                 break
             if new.n_pairs:
                 entry["gp_rmse"] = float(gp.rmse(new.X, new.Y))
             pairs = pairs + new
+            tested = None  # the map changes: the last test no longer describes it
         t = time.perf_counter()
         if gp is None or r % max(1, refit_every) == 0:
             gp = GPSurrogate.fit(pairs.X, pairs.Y, grid, **fit_kwargs)
         else:
             gp = gp.condition(pairs.X, pairs.Y)
         t_fit = time.perf_counter() - t
-        gmap = GPMap(gp, confidence=confidence, escaped=pairs.escaped)
+        gmap = GPMap(gp, confidence=confidence, calibrate=calibrate, escaped=pairs.escaped)
         result = analyze(
             gmap,
             grid,
@@ -307,18 +458,33 @@ def gpmg(
             attractors=len(result.attractors),
             seconds=dict(result.seconds),
         )
+        if r > rounds:
+            entry["audit"] = True
         if true_fraction is not None and goal is not None:
             entry.update(result.compare(goal, true_fraction))
         history.append(entry)
         if callback is not None:
             callback(entry)
+        bar.update(1)
         mask = result.labels == goal if goal is not None else result.labels >= 0
         if previous is not None and np.array_equal(mask, previous):
             unchanged += 1
         else:
             unchanged = 0
         previous = mask
-        if patience is not None and unchanged >= patience:
+        stop = patience is not None and unchanged >= patience
+        if (r >= rounds or stop) and (audit <= 0 or goal is None):
             break
+        if r >= rounds or stop:
+            audit_round += 1
+            r = max(r, rounds)
+        r += 1
+    bar.close()
     result.metadata.update(method="gpmg", confidence=confidence, gp=gp.info)
-    return GPMGResult(result, gp, pairs, goal, history, gmap.center_sigma)
+    if tested is not None:
+        result.metadata["audit"] = {
+            "checked": tested.checked,
+            "failed": tested.failed,
+            "precision_bound": tested.precision_bound(confidence),
+        }
+    return GPMGResult(result, gp, pairs, goal, history, gmap.center_sigma, tested)

@@ -51,3 +51,24 @@ def test_precision_is_one_where_the_goal_attractor_is_certified(tmp_path):
     else:
         assert entry["empirical_precision"] >= cb.confidence
     assert np.isfinite(entry["propagations"])
+
+
+def test_audit_logs_a_precision_bound_and_pays_for_it(tmp_path):
+    # The hanging state as the goal: an untrained policy lets the pendulum hang, so there
+    # is a certificate for the audit (reach the certified attractor's Morse set) to test.
+    grid = default_grid(ENV_ID, subdiv=10)
+    hanging = [np.pi, 0.0]
+    plain = RoACallback(eval_freq=300, grid=grid, goal=hanging, **FAST)
+    audited = RoACallback(eval_freq=300, grid=grid, goal=hanging, audit=16, **FAST)
+    for cb, sub in ((plain, "plain"), (audited, "audited")):
+        tiny_model("SAC", gym.make(ENV_ID), tmp_path / sub).learn(300, callback=cb)
+    (a,) = [h for h in audited.history if "error" not in h]
+    (p,) = [h for h in plain.history if "error" not in h]
+    assert a["goal_node"] is not None
+    assert 0.0 <= a["precision_bound"] <= 0.05 ** (1 / 16) + 1e-12
+    assert 0 <= a["counterexamples"] <= 16
+    assert a["propagations"] > p["propagations"]
+    assert "precision_bound" not in p
+    logged = events(tmp_path / "audited").Scalars("roa/precision_bound")
+    assert [e.step for e in logged] == [300]
+    assert logged[0].value == pytest.approx(a["precision_bound"])

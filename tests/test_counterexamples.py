@@ -1,0 +1,101 @@
+"""Testing a certificate on the true map: counterexample search and GPMG's audit."""
+
+import numpy as np
+import pytest
+
+from rl_roa import Grid, Pairs, analyze, gpmg
+from rl_roa.refine import Counterexamples, search_counterexamples
+from tests.systems import bistable, rk4_flow
+
+GRID = Grid([-2.05, -2.05], [1.95, 1.95], (32, 32))
+
+# A wrong model of the bistable system: one attractor at (1, 0) that draws in all of X.
+# Its Morse graph certifies the whole grid, half of which really goes to (−1, 0).
+one_attractor = rk4_flow(lambda x: np.stack([1.0 - x[:, 0], -x[:, 1]], axis=1), 1.5, 0.05)
+
+
+class Counted:
+    """A map that counts its calls in ``propagations`` (one per state)."""
+
+    def __init__(self, step):
+        self.step, self.propagations = step, 0
+
+    def __call__(self, x):
+        self.propagations += len(x)
+        return self.step(x)
+
+
+def _right_certificate(step):
+    result = analyze(step, GRID)
+    return result, result.attractor_of([1.0, 0.0])
+
+
+def test_a_false_certificate_is_caught_where_it_is_false():
+    result, goal = _right_certificate(one_attractor)
+    assert result.coverage(goal) == 1.0  # the wrong model certifies everything
+    found = search_counterexamples(bistable, result, goal, 200, rng=np.random.default_rng(0))
+    assert found.checked == 200
+    # Half of X is the basin of (−1, 0): about half the draws fail, all of them from x < 0.
+    assert 70 <= found.failed <= 130
+    assert np.all(found.starts[:, 0] < 0.0)
+    assert found.precision_bound(0.95) < 0.6
+    # Every segment the trajectories ran is data, with the image of the true map.
+    np.testing.assert_allclose(bistable(found.pairs.X), found.pairs.Y)
+
+
+def test_a_true_certificate_passes_and_bounds_its_precision():
+    result, goal = _right_certificate(bistable)
+    step = Counted(bistable)
+    found = search_counterexamples(step, result, goal, 100, rng=np.random.default_rng(1))
+    assert found.failed == 0
+    assert found.pairs.propagations == step.propagations >= 100  # at least one step each
+    # Clopper–Pearson with no failure in n draws: the bound p solves p^n = 1 − c.
+    assert found.precision_bound(0.95) == pytest.approx(0.05 ** (1 / 100), rel=1e-9)
+    assert np.all(result.labels[GRID.point_to_cell(found.pairs.X)] == goal)
+
+
+def test_escaping_trajectories_fail():
+    grid = Grid([-1.0, -1.0], [1.0, 1.0], (16, 16))
+    result = analyze(lambda x: 0.5 * x, grid)
+    goal = result.attractor_of([0.0, 0.0])
+    found = search_counterexamples(
+        lambda x: 3.0 * x, result, goal, 50, rng=np.random.default_rng(2)
+    )
+    assert found.failed == 50 and found.precision_bound() == 0.0
+    assert len(found.pairs.escaped) >= 1
+
+
+def test_precision_bound_of_no_checks_is_zero():
+    none = Pairs(np.empty((0, 2)), np.empty((0, 2)))
+    empty = Counterexamples(none, checked=0, failed=0, starts=np.empty((0, 2)))
+    assert empty.precision_bound() == 0.0
+
+
+def test_gpmg_audit_tests_the_final_certificate_and_counts_its_cost():
+    step = Counted(bistable)
+    run = gpmg(
+        step,
+        GRID,
+        samples=60,
+        rounds=2,
+        per_round=10,
+        checks=5,
+        audit=40,
+        goal_point=[1.0, 0.0],
+        seed=0,
+        fit_kwargs={"max_iter": 40},
+    )
+    assert run.goal is not None
+    assert run.pairs.propagations == step.propagations
+    # Each round's checks are logged on the entry of the map they tested.
+    tested = [h["checked"] for h in run.history if "checked" in h]
+    assert tested[:2] == [5, 5] and all(n == 40 for n in tested[2:])
+    if run.audit is not None:  # the final map passed its test (or was tested last)
+        assert run.audit.checked == 40
+        meta = run.analysis.metadata["audit"]
+        assert meta["failed"] == run.audit.failed
+        assert meta["precision_bound"] == pytest.approx(run.audit.precision_bound(0.95))
+    # Sound on this system: nothing of the left basin is certified for the right attractor.
+    centers = GRID.cell_centers()
+    certified = run.analysis.labels == run.goal
+    assert not np.any(certified & (centers[:, 0] < -0.2))
