@@ -279,7 +279,8 @@ class RoACallback(BaseCallback):
         (``gpmg(audit=...)``). Logs ``roa/precision_bound`` (the share of the certified
         region that reaches the goal's Morse set is at least this, at ``confidence``) and
         ``roa/counterexamples``; the spent propagations count. The pointwise confidence of
-        the map alone does not bound false certificates (README, "How sound is it").
+        the map alone does not bound false certificates (README, "How sound is a GPMG
+        certificate?").
     final_analysis : bool, default True
         Evaluate once more at the end of training unless the last evaluation saw the final
         weights (compared by hash). An evaluation due on the last call of ``learn`` is always

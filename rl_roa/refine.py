@@ -240,7 +240,8 @@ def search_counterexamples(
     The certificate claims that every state of RoA(goal) enters the goal's Morse set and
     stays there. ``n`` states drawn uniformly from RoA(goal) are iterated through ``step``
     (the true time-τ map) until they have been in the Morse set for ``hold`` consecutive
-    τ-steps (passed), leave X, rest in one cell outside the Morse set, or run ``horizon``
+    τ-steps (passed), leave X (whatever the analysis's ``escape`` rule: the certificate
+    claims the Morse set is reached), come to rest outside the Morse set, or run ``horizon``
     τ-steps (failed).
 
     Why it matters: a confidence box that misses the true image near a stable equilibrium
@@ -257,7 +258,7 @@ def search_counterexamples(
     empty = Pairs(np.empty((0, grid.ndim)), np.empty((0, grid.ndim)))
     if n <= 0 or certified.size == 0:
         return Counterexamples(empty, 0, 0, np.empty((0, grid.ndim)))
-    cells = rng.choice(certified, size=n, replace=certified.size < n)
+    cells = rng.choice(certified, size=n)  # i.i.d. draws, as the bound assumes
     lo, _ = grid.cell_box(cells)
     starts = lo + rng.random((n, grid.ndim)) * grid.width
     x = starts.copy()
@@ -274,10 +275,11 @@ def search_counterexamples(
         lost = cell < 0  # blew up or left X: the certificate promised otherwise
         failed[alive[lost]] = True
         alive, y, cell = alive[~lost], y[~lost], cell[~lost]
-        # A trajectory resting in one cell outside the Morse set sits at an equilibrium
-        # the certificate missed: confirmed, and further segments there add nothing.
-        stalled = (grid.point_to_cell(x[alive]) == cell) & ~target[cell]
-        x[alive] = y
+        # At rest outside the Morse set: an equilibrium the certificate missed. Confirmed,
+        # and further segments there add nothing. (Slow but moving trajectories run on.)
+        moved = np.abs(grid.wrap_difference(y - x[alive])) / grid.width
+        stalled = np.all(moved < 1e-3, axis=1) & ~target[cell]
+        x[alive] = grid.wrap(y)
         streak[alive] = np.where(target[cell], streak[alive] + 1, 0)
         failed[alive[stalled]] = True
         alive = alive[(streak[alive] < hold) & ~stalled]
@@ -340,7 +342,9 @@ def gpmg(
         Half-widths of the goal box: the goal attractor must lie in it (up to two cells,
         see :func:`goal_attractor`).
     budget : int, optional
-        Stop before a round would exceed this many propagations.
+        Stop at the first round whose data would cross this many propagations; that data
+        is kept in ``pairs`` (its propagations were spent) but not fitted, so
+        ``propagations`` may end above the budget by one round.
     patience : int, optional
         Stop when the goal's RoA has not changed for this many rounds.
     true_fraction : ndarray, shape (n_cells,), optional
@@ -421,13 +425,16 @@ def gpmg(
                 tested = search_counterexamples(
                     step, result, goal, n_checks, horizon=check_horizon, rng=rng
                 )
+                # Logged on the entry of the map tested (after its callback was called).
                 history[-1].update(checked=tested.checked, counterexamples=tested.failed)
                 new = new + tested.pairs
-                if r > rounds and (tested.failed == 0 or audit_round > audit_rounds):
+                if r <= rounds:
+                    tested = None  # a round's checks are no audit of the final map
+                elif tested.failed == 0 or audit_round > audit_rounds:
                     pairs = pairs + new  # spent and kept, but not in the final fit
                     break  # the final certificate passed its audit, or no re-analysis left
             if budget is not None and pairs.propagations + new.propagations > budget:
-                pairs = pairs + new
+                pairs = pairs + new  # spent and kept, but not in the final fit
                 break
             if new.n_pairs:
                 entry["gp_rmse"] = float(gp.rmse(new.X, new.Y))

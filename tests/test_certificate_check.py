@@ -65,8 +65,9 @@ def test_audit_logs_a_precision_bound_and_pays_for_it(tmp_path):
     (a,) = [h for h in audited.history if "error" not in h]
     (p,) = [h for h in plain.history if "error" not in h]
     assert a["goal_node"] is not None
-    assert 0.0 <= a["precision_bound"] <= 0.05 ** (1 / 16) + 1e-12
-    assert 0 <= a["counterexamples"] <= 16
+    # All 16 trajectories reach the hanging Morse set: a clean audit's bound.
+    assert a["counterexamples"] == 0
+    assert a["precision_bound"] == pytest.approx(0.05 ** (1 / 16))
     assert a["propagations"] > p["propagations"]
     assert "precision_bound" not in p
     logged = events(tmp_path / "audited").Scalars("roa/precision_bound")

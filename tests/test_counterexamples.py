@@ -90,12 +90,68 @@ def test_gpmg_audit_tests_the_final_certificate_and_counts_its_cost():
     # Each round's checks are logged on the entry of the map they tested.
     tested = [h["checked"] for h in run.history if "checked" in h]
     assert tested[:2] == [5, 5] and all(n == 40 for n in tested[2:])
-    if run.audit is not None:  # the final map passed its test (or was tested last)
-        assert run.audit.checked == 40
-        meta = run.analysis.metadata["audit"]
-        assert meta["failed"] == run.audit.failed
-        assert meta["precision_bound"] == pytest.approx(run.audit.precision_bound(0.95))
+    assert len(tested) >= 3
+    assert run.audit is not None and run.audit.checked == 40
+    meta = run.analysis.metadata["audit"]
+    assert meta["failed"] == run.audit.failed
+    assert meta["precision_bound"] == pytest.approx(run.audit.precision_bound(0.95))
     # Sound on this system: nothing of the left basin is certified for the right attractor.
     centers = GRID.cell_centers()
     certified = run.analysis.labels == run.goal
     assert not np.any(certified & (centers[:, 0] < -0.2))
+
+
+def test_slow_contraction_is_no_counterexample():
+    # A true certificate whose trajectories crawl: each τ-step stays in its cell for a
+    # while. Crawling is not resting; only a horizon too short could fail them.
+    grid = Grid([-1.0, -1.0], [1.0, 1.0], (64, 64))
+    step = lambda x: 0.8 * x  # noqa: E731
+    result = analyze(step, grid)
+    goal = result.attractor_of([0.0, 0.0])
+    found = search_counterexamples(
+        step, result, goal, 300, horizon=40, rng=np.random.default_rng(3)
+    )
+    assert found.failed == 0
+
+
+@pytest.mark.filterwarnings("ignore:the map moves the median cell")  # slow on purpose
+def test_a_failing_audit_recomputes_the_map_within_audit_rounds():
+    # One τ-step is too short for 0.9 x to bring a state into the Morse set at the origin:
+    # every audit fails, so exactly audit_rounds re-analyses, then the last map's test.
+    grid = Grid([-1.0, -1.0], [1.0, 1.0], (32, 32))
+    step = Counted(lambda x: 0.9 * x)
+    run = gpmg(
+        step,
+        grid,
+        samples=40,
+        audit=30,
+        audit_rounds=2,
+        check_horizon=1,
+        goal_point=[0.0, 0.0],
+        seed=1,
+        fit_kwargs={"max_iter": 30},
+    )
+    assert [h["round"] for h in run.history if h.get("audit")] == [1, 2]
+    assert [h["checked"] for h in run.history] == [30, 30, 30]
+    assert run.audit is not None and run.audit.failed > 15
+    assert run.audit.precision_bound() < 0.5
+    assert run.pairs.propagations == step.propagations
+
+
+def test_a_budget_stop_reports_no_audit():
+    step = Counted(bistable)
+    run = gpmg(
+        step,
+        GRID,
+        samples=60,
+        rounds=5,
+        per_round=10,
+        checks=4,
+        audit=40,
+        budget=60 + 15,
+        goal_point=[1.0, 0.0],
+        seed=0,
+        fit_kwargs={"max_iter": 30},
+    )
+    assert run.audit is None and "audit" not in run.analysis.metadata
+    assert run.pairs.propagations == step.propagations
