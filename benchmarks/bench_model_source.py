@@ -25,8 +25,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-import scipy.linalg
 import torch
+from rl_roa.envs.adapters import StockPendulumLQR
 from rl_roa.envs.closed_loop import as_system, closed_loop_map, default_grid
 from rl_roa.envs.controllers import get_controller
 from rl_roa.envs.ground_truth import ground_truth_roa
@@ -36,28 +36,6 @@ from rl_roa.dynamics_model import DynamicsModel
 from rl_roa.refine import goal_attractor, gpmg
 
 OUT = Path(__file__).resolve().parent / "results_model_source.md"
-
-
-class StockPendulumLQR:
-    """Saturated discrete-time LQR (Q = I, R = 1) of stock ``Pendulum-v1``, torque units."""
-
-    name = "lqr"
-
-    def __init__(self, adapter) -> None:
-        dt, a, b = adapter.dt, 3 * adapter.g / (2 * adapter.l), 3 / (adapter.m * adapter.l**2)
-        A = np.array([[1 + a * dt**2, dt], [a * dt, 1.0]])
-        B = np.array([[b * dt**2], [b * dt]])
-        P = scipy.linalg.solve_discrete_are(A, B, np.eye(2), np.eye(1))
-        self.K = np.linalg.solve(np.eye(1) + B.T @ P @ B, B.T @ P @ A)
-        self.u_max = adapter.max_torque
-
-    def __call__(self, states):
-        x = np.array(states, dtype=np.float64)
-        x[:, 0] = np.mod(x[:, 0] + np.pi, 2 * np.pi) - np.pi
-        return np.clip(-x @ self.K.T, -self.u_max, self.u_max)
-
-    def config(self):
-        return {"name": "stock-pendulum-lqr", "K": self.K.tolist()}
 
 
 def random_transitions(system, grid, n, action_low, action_high, seed):

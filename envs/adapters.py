@@ -21,6 +21,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import scipy.linalg
 from gymnasium import spaces
 from rl_roa.envs.base import BoxGoal, in_box, wrap_states
 from rl_roa.envs.mountain_car import MAX_SPEED, mountain_car_update
@@ -28,6 +29,7 @@ from rl_roa.envs.mountain_car import MAX_SPEED, mountain_car_update
 __all__ = [
     "StateAdapter",
     "PendulumV1Adapter",
+    "StockPendulumLQR",
     "MountainCarContinuousAdapter",
     "StateAccessWrapper",
     "ObservationPolicy",
@@ -169,6 +171,36 @@ class PendulumV1Adapter(StateAdapter):
     def params(self):
         """Stock physical parameters."""
         return {"g": self.g, "m": self.m, "l": self.l, "dt": self.dt, "max_speed": self.max_speed}
+
+
+class StockPendulumLQR:
+    """Saturated discrete-time LQR (Q = I, R = 1) of stock ``Pendulum-v1``, torque units.
+
+    From the Euler linearisation of the stock update at the upright state; no controller
+    ships with Gymnasium, and this is the analytic reference the model-source benchmark and
+    the tests use.
+    """
+
+    name = "lqr"
+
+    def __init__(self, adapter: PendulumV1Adapter | None = None) -> None:
+        ad = PendulumV1Adapter() if adapter is None else adapter
+        dt, a, b = ad.dt, 3 * ad.g / (2 * ad.l), 3 / (ad.m * ad.l**2)
+        A = np.array([[1 + a * dt**2, dt], [a * dt, 1.0]])
+        B = np.array([[b * dt**2], [b * dt]])
+        P = scipy.linalg.solve_discrete_are(A, B, np.eye(2), np.eye(1))
+        self.K = np.linalg.solve(np.eye(1) + B.T @ P @ B, B.T @ P @ A)
+        self.u_max = ad.max_torque
+
+    def __call__(self, states) -> np.ndarray:
+        """Torques (N, 1) for states (N, 2), the angle wrapped first."""
+        x = np.array(states, dtype=np.float64)
+        x[:, 0] = np.mod(x[:, 0] + np.pi, 2 * np.pi) - np.pi
+        return np.clip(-x @ self.K.T, -self.u_max, self.u_max)
+
+    def config(self) -> dict[str, Any]:
+        """What identifies the controller (the ground-truth cache key uses it)."""
+        return {"name": "stock-pendulum-lqr", "K": self.K.tolist()}
 
 
 class MountainCarContinuousAdapter(StateAdapter):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import networkx as nx
@@ -122,6 +122,13 @@ class AnalysisResult:
             "roa_ratio": roa_ratio(est, true_fraction),
             "false_positive": false_positive(est, true_fraction),
         }
+
+    def relabel(self, rule: str) -> AnalysisResult:
+        """The same Morse graph labelled by another RoA ``rule`` (needs ``keep=True``)."""
+        if self.decomposition is None:
+            raise ValueError("relabel needs the decomposition: analyze(..., keep=True)")
+        labels = roa_labels(self.decomposition, rule=rule, escape=self.escape)
+        return replace(self, labels=labels, rule=rule, metadata=dict(self.metadata))
 
     def summary(self) -> dict[str, Any]:
         """JSON-ready summary (no per-cell arrays)."""

@@ -112,6 +112,21 @@ def _analyze(args: argparse.Namespace) -> int:
         from rl_roa.refine import goal_attractor
 
         node = goal_attractor(result, goal, halfwidth)
+        if args.audit and node is not None:  # the true map's certificate, tested
+            from rl_roa.refine import search_counterexamples, strict_fallback
+
+            rng = np.random.default_rng(args.seed)
+            found = search_counterexamples(phi, result, node, args.audit, rng=rng)
+            if found.failed and args.rule == "downset":
+                result, found, _ = strict_fallback(
+                    phi, result, node, found, args.audit, confidence=args.confidence, rng=rng
+                )
+                extra["rule_fallback"] = result.rule
+            extra.update(
+                audit_checked=found.checked,
+                counterexamples=found.failed,
+                precision_bound=found.precision_bound(args.confidence),
+            )
         propagations = phi.propagations
     else:
         run = gpmg(
@@ -376,7 +391,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--checks", type=int, default=0, help="GPMG: test trajectories per round (counterexamples)"
     )
     a.add_argument(
-        "--audit", type=int, default=0, help="GPMG: test trajectories for the final certificate"
+        "--audit",
+        type=int,
+        default=0,
+        help="GPMG/TopMG: test trajectories for the final certificate",
     )
     a.add_argument(
         "--calibrate",

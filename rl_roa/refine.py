@@ -29,6 +29,7 @@ __all__ = [
     "gpmg",
     "propose_states",
     "search_counterexamples",
+    "strict_fallback",
 ]
 
 STRATEGIES = ("roa", "sigma", "uniform")
@@ -287,6 +288,34 @@ def search_counterexamples(
     return Counterexamples(pairs, n, int(failed.sum()), starts[failed])
 
 
+def strict_fallback(
+    step: Callable[[np.ndarray], np.ndarray],
+    result: AnalysisResult,
+    goal: int,
+    tested: Counterexamples,
+    n: int,
+    *,
+    horizon: int = 20,
+    confidence: float = 0.95,
+    rng: np.random.Generator,
+) -> tuple[AnalysisResult, Counterexamples, Pairs]:
+    """After a failed test of a ``downset`` certificate, test its ``strict`` reading.
+
+    A failure that no data repairs: a recurrent set of positive volume that the outer
+    approximation shows as non-attracting (an undamped pendulum's oscillations) is passed
+    through by the ``downset`` rule (DESIGN §1.6 assumes such sets have measure zero). The
+    strict rule excludes every cell that can reach it. Returns the labelling with the
+    higher precision bound (the strict one marked ``metadata["rule_fallback"]``), its test,
+    and the pairs the second test ran.
+    """
+    strict = result.relabel("strict")
+    second = search_counterexamples(step, strict, goal, n, horizon=horizon, rng=rng)
+    if second.precision_bound(confidence) > tested.precision_bound(confidence):
+        strict.metadata["rule_fallback"] = "strict"
+        return strict, second, second.pairs
+    return result, tested, second.pairs
+
+
 def gpmg(
     step: Callable[[np.ndarray], np.ndarray],
     grid: Grid,
@@ -370,6 +399,9 @@ def gpmg(
         the map does not give.
     audit_rounds : int, default 5
         Re-analyses the audit may trigger; the map after the last one is tested once more.
+        If that test still fails under ``rule="downset"``, the ``strict`` labelling of the
+        same Morse graph is tested too and kept when its precision bound is higher
+        (``result.metadata["rule_fallback"]``).
     check_horizon : int, default 20
         τ-steps a test trajectory may take to reach the goal's Morse set.
     initial_pairs : Pairs, optional
@@ -487,6 +519,22 @@ def gpmg(
             r = max(r, rounds)
         r += 1
     bar.close()
+    if tested is not None and tested.failed and rule == "downset" and goal is not None:
+        result, tested, spent = strict_fallback(
+            step,
+            result,
+            goal,
+            tested,
+            audit,
+            horizon=check_horizon,
+            confidence=confidence,
+            rng=rng,
+        )
+        pairs = pairs + spent
+        if result.rule == "strict":
+            history[-1].update(rule_fallback="strict", coverage=result.coverage(goal))
+            if true_fraction is not None:
+                history[-1].update(result.compare(goal, true_fraction))
     result.metadata.update(method="gpmg", confidence=confidence, gp=gp.info)
     if tested is not None:
         result.metadata["audit"] = {

@@ -133,8 +133,12 @@ def test_a_failing_audit_recomputes_the_map_within_audit_rounds():
     )
     assert [h["round"] for h in run.history if h.get("audit")] == [1, 2]
     assert [h["checked"] for h in run.history] == [30, 30, 30]
-    assert run.audit is not None and run.audit.failed > 15
-    assert run.audit.precision_bound() < 0.5
+    # The last downset map still failed, so its strict reading was tested too: it certifies
+    # only cells that reach nothing but the attractor, here the Morse set itself, and passes.
+    assert run.analysis.rule == "strict"
+    assert run.analysis.metadata["rule_fallback"] == "strict"
+    assert run.history[-1]["rule_fallback"] == "strict"
+    assert run.audit is not None and run.audit.checked == 30 and run.audit.failed == 0
     assert run.pairs.propagations == step.propagations
 
 
@@ -155,3 +159,32 @@ def test_a_budget_stop_reports_no_audit():
     )
     assert run.audit is None and "audit" not in run.analysis.metadata
     assert run.pairs.propagations == step.propagations
+
+
+def test_a_recurrent_set_passed_through_by_downset_falls_back_to_strict():
+    # Gymnasium's undamped Pendulum-v1 under a saturated LQR keeps oscillating for ever near
+    # the hanging state: a recurrent set of positive volume that the outer approximation
+    # shows as non-attracting, so `downset` certifies it for the upright goal (DESIGN §1.6).
+    from rl_roa.envs.adapters import StockPendulumLQR
+    from rl_roa.envs.closed_loop import as_system, closed_loop_map, default_grid
+    from rl_roa.envs.ground_truth import ground_truth_roa
+    from rl_roa.refine import goal_attractor, strict_fallback
+
+    system = as_system("Pendulum-v1")
+    grid = default_grid(system, subdiv=10)
+    ctrl = StockPendulumLQR(system)
+    truth = ground_truth_roa("Pendulum-v1", ctrl, grid, use_cache=False, progress=False)
+    phi = closed_loop_map("Pendulum-v1", ctrl, tau=1.0)
+    result = analyze(phi, grid)
+    goal = goal_attractor(result, system.goal.center, system.goal.halfwidth)
+    assert result.compare(goal, truth.true_fraction)["false_positive"] > 0.2
+    rng = np.random.default_rng(0)
+    found = search_counterexamples(phi, result, goal, 100, rng=rng)
+    assert found.failed >= 10  # the audit sees it without any ground truth
+    strict, second, _ = strict_fallback(phi, result, goal, found, 100, rng=rng)
+    assert strict.rule == "strict" and strict.metadata["rule_fallback"] == "strict"
+    assert second.failed == 0 and second.precision_bound() > found.precision_bound()
+    assert strict.compare(goal, truth.true_fraction)["false_positive"] < 0.01
+    # The strict certificate is a subset of the downset one, and still a large share of it.
+    assert np.all(result.labels[strict.labels == goal] == goal)
+    assert strict.compare(goal, truth.true_fraction)["roa_ratio"] > 0.5

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import scipy.linalg
 import torch
 
 from rl_roa import GPSurrogate, Grid, analyze
@@ -24,7 +23,7 @@ from rl_roa.dynamics_model import (
 from rl_roa.refine import goal_attractor
 
 envs = pytest.importorskip("rl_roa.envs")
-from rl_roa.envs.adapters import PendulumV1Adapter  # noqa: E402
+from rl_roa.envs.adapters import PendulumV1Adapter, StockPendulumLQR  # noqa: E402
 from rl_roa.envs.closed_loop import as_system, closed_loop_map, default_grid  # noqa: E402
 from rl_roa.envs.controllers import get_controller  # noqa: E402
 from rl_roa.envs.ground_truth import ground_truth_roa  # noqa: E402
@@ -45,23 +44,6 @@ def random_transitions(system, grid, n, low, high, seed=0):
     x = rng.uniform(grid.lower, grid.upper, (n, grid.ndim))
     u = rng.uniform(low, high, (n, 1))
     return x, u, system.step_batch(x, u)
-
-
-class StockLQR:
-    """Saturated discrete LQR (Q = I, R = 1) of stock Pendulum-v1, in torque units."""
-
-    def __init__(self, ad) -> None:
-        dt, a, b = ad.dt, 3 * ad.g / (2 * ad.l), 3 / (ad.m * ad.l**2)
-        A = np.array([[1 + a * dt**2, dt], [a * dt, 1.0]])
-        B = np.array([[b * dt**2], [b * dt]])
-        P = scipy.linalg.solve_discrete_are(A, B, np.eye(2), np.eye(1))
-        self.K = np.linalg.solve(np.eye(1) + B.T @ P @ B, B.T @ P @ A)
-        self.u_max = ad.max_torque
-
-    def __call__(self, states):
-        x = np.array(states, dtype=np.float64)
-        x[:, 0] = np.mod(x[:, 0] + np.pi, 2 * np.pi) - np.pi
-        return np.clip(-x @ self.K.T, -self.u_max, self.u_max)
 
 
 @pytest.fixture(scope="module")
@@ -223,7 +205,7 @@ def test_pendulum_v1_model_source_matches_the_true_map(monkeypatch):
     """
     ad = PendulumV1Adapter()
     grid = ad.default_grid((32, 32))
-    ctrl = StockLQR(ad)
+    ctrl = StockPendulumLQR(ad)
     rng = np.random.default_rng(0)
     x = rng.uniform(grid.lower, grid.upper, (3000, 2))
     u = rng.uniform(-2.0, 2.0, (3000, 1))
