@@ -13,8 +13,9 @@ RoA boundaries stay at the coarse level; here they end at the fine level.
 
 The partition is a set of *leaves*, cells of different levels. The cell graph lives on the
 leaves: the image boxes of a leaf (computed once, on its own level's grid, at its own
-vertices and centre) are covered by cells of the finest grid, and each fine cell stands for
-the leaf holding it. The result is reported on the uniform grid of ``2**k_max`` cells:
+vertices and centre) reach the leaves that hold a fine cell of their cover (found coarse
+cells first, fine cells only inside split ones, so a 4-D grid's boxes are never expanded
+into millions of fine cells). The result is reported on the uniform grid of ``2**k_max`` cells:
 labels per fine cell (a leaf's label on all its fine cells) and Morse sets as fine cells, so
 every metric reads it like a uniform result.
 """
@@ -28,7 +29,7 @@ import networkx as nx
 import numpy as np
 import scipy.sparse as sp
 
-from rl_roa.grid import Grid
+from rl_roa.grid import Grid, GridTooLargeError
 from rl_roa.maps import GPMap, confidence_z
 from rl_roa.morse import MAX_IMAGE_CELLS, CellGraph, morse_decomposition
 from rl_roa.roa import roa_labels
@@ -102,19 +103,74 @@ def _images(box_map, grid: Grid, cells: np.ndarray, show_progress: bool):
     return images, sigma
 
 
-def _leaf_graph(leaves: _Leaves, leaf_of_fine, escape, cap_cells) -> CellGraph:
-    """Cell graph on the leaves: a leaf's boxes, covered by fine cells, map to their leaves."""
+def _enumerate(first: np.ndarray, count: np.ndarray, max_pairs: int):
+    """Every index tuple of the ranges ``first[i] + [0, count[i])`` (C order).
+
+    Returns the range (box) of each tuple and the tuples, lifted (not wrapped).
+    """
+    per = np.prod(count, axis=1)
+    total = int(per.sum())
+    if total > max_pairs:
+        raise GridTooLargeError(
+            f"{total:,} box-cell pairs (~{total * 8 * (first.shape[1] + 2) / 2**30:.1f} GiB) "
+            f"exceed max_pairs={max_pairs:,}: the image boxes are too large for this grid"
+        )
+    owner = np.repeat(np.arange(len(first)), per)
+    local = np.arange(total) - (np.cumsum(per) - per)[owner]
+    multi = np.empty((total, first.shape[1]), dtype=np.int64)
+    for d in range(first.shape[1] - 1, -1, -1):
+        c = count[owner, d]
+        multi[:, d] = first[owner, d] + local % c
+        local //= c
+    return owner, multi
+
+
+def _flat(grid: Grid, multi: np.ndarray) -> np.ndarray:
+    """Flat indices of lifted multi-indices (periodic dimensions wrapped)."""
+    n = np.asarray(grid.shape, dtype=np.int64)
+    return np.where(grid.periodic, np.mod(multi, n), multi) @ grid.strides
+
+
+def _leaf_graph(leaves: _Leaves, leaf_of_fine, coarse: Grid, escape, cap_cells) -> CellGraph:
+    """Cell graph on the leaves: each image box reaches the leaves it meets.
+
+    The box's cover is exactly its cover by fine cells (the uniform rule), found level-wise
+    so that no box is expanded into fine cells where a coarse leaf stands for them: first
+    the coarse cells it meets (index ranges derived from the fine ones), then, only inside
+    coarse cells that were split, the fine cells of the box clipped to them. A coarse box of
+    a 4-D grid meets millions of fine cells but only its coarse ones where nothing is split.
+    """
     fine = leaves.fine
     n, k, m = leaves.lo.shape
     lo = leaves.lo.reshape(-1, m)
     hi = leaves.hi.reshape(-1, m)
-    ptr, cells, escapes, too_wide = fine.boxes_to_cells(
-        lo,
-        hi,
-        max_pairs=max(2**26, 64 * fine.n_cells),
-        max_cells=cap_cells,
-        dtype=fine.index_dtype,
-    )
+    max_pairs = max(2**26, 64 * fine.n_cells)
+    first, count, _ = fine.box_index_ranges(lo, hi)
+    too_wide = np.zeros(len(lo), dtype=bool)
+    if cap_cells is not None:
+        too_wide = np.prod(count, axis=1) > cap_cells
+        count[too_wide] = 0
+    ratio = np.asarray(fine.shape, dtype=np.int64) // np.asarray(coarse.shape, dtype=np.int64)
+    c_first = np.floor_divide(first, ratio)
+    c_count = np.where(count > 0, np.floor_divide(first + count - 1, ratio) - c_first + 1, 0)
+    c_count[np.any(count == 0, axis=1)] = 0
+    box, c_multi = _enumerate(c_first, c_count, max_pairs)
+    coarse_leaf = np.full(coarse.n_cells, -1, dtype=np.int64)  # leaf id, or -1 if split
+    at_coarse = np.flatnonzero(leaves.level == round(np.log2(coarse.n_cells)))
+    coarse_leaf[leaves.cell[at_coarse]] = at_coarse
+    leaf = coarse_leaf[_flat(coarse, c_multi)]
+    whole = leaf >= 0
+    rows, cols = [box[whole]], [leaf[whole]]
+    split = ~whole
+    if split.any():  # split coarse cells: the box clipped to them, in fine cells
+        b, kk = box[split], c_multi[split]
+        s_first = np.maximum(first[b], kk * ratio)
+        s_count = np.minimum(first[b] + count[b], (kk + 1) * ratio) - s_first
+        sub, f_multi = _enumerate(s_first, s_count, max_pairs)
+        rows.append(b[sub])
+        cols.append(leaf_of_fine[_flat(fine, f_multi)].astype(np.int64))
+    rows = np.concatenate(rows) // k
+    cols = np.concatenate(cols)
     # Escapes are decided on the unpadded boxes (BoxImages.padding), per leaf's own padding.
     pad = np.repeat(leaves.pad, k, axis=0)
     out = ~fine.periodic & ((lo + pad < fine.lower) | (hi - pad > fine.upper))
@@ -124,8 +180,6 @@ def _leaf_graph(leaves: _Leaves, leaf_of_fine, escape, cap_cells) -> CellGraph:
     to_sink = leaves.invalid | wide
     if escape == "conservative":
         to_sink |= escapes.reshape(n, k).any(axis=1)
-    rows = np.repeat(np.arange(n * k, dtype=np.int64) // k, np.diff(ptr))
-    cols = leaf_of_fine[cells]
     adj = sp.csr_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(n, n))
     adj.sum_duplicates()
     adj.data[:] = 1
@@ -231,7 +285,7 @@ def analyze_adaptive(
         cap = None
         if not exact and max_image_cells is not None:
             cap = int(max_image_cells * fine.n_cells / grids[int(leaves.level.min())].n_cells)
-        graph = _leaf_graph(leaves, leaf_of_fine, escape, cap)
+        graph = _leaf_graph(leaves, leaf_of_fine, grids[k_min], escape, cap)
         seconds["graph"] += time.perf_counter() - t
         t = time.perf_counter()
         dec = morse_decomposition(graph, fine)

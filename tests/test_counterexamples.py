@@ -168,6 +168,7 @@ def test_a_recurrent_set_passed_through_by_downset_falls_back_to_strict():
     from rl_roa.envs.adapters import StockPendulumLQR
     from rl_roa.envs.closed_loop import as_system, closed_loop_map, default_grid
     from rl_roa.envs.ground_truth import ground_truth_roa
+
     from rl_roa.refine import goal_attractor, strict_fallback
 
     system = as_system("Pendulum-v1")

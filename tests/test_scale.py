@@ -169,3 +169,45 @@ def test_acrobot_torch_trigonometry_matches_numpy():
     finally:
         torch.set_num_threads(threads)
     np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-12)
+
+
+@settings(max_examples=40, deadline=None)
+@given(data=st.data())
+def test_leaf_graph_is_the_fine_cover_of_every_box(data):
+    # Mixed-level leaves (a random set of coarse cells split down to the finest level) and
+    # random boxes, wrapping periodic dimensions and leaving X: the level-wise cover must
+    # give exactly the leaves that the boxes' cover by fine cells reaches.
+    import scipy.sparse as sp
+
+    from rl_roa.adaptive import _leaf_graph, _Leaves
+    from rl_roa.maps import BoxImages
+
+    m = data.draw(st.integers(1, 3))
+    periodic = data.draw(st.lists(st.booleans(), min_size=m, max_size=m))
+    k_min = data.draw(st.integers(m, 2 * m))
+    k_max = k_min + data.draw(st.integers(0, 3))
+    lower, upper = -np.ones(m), np.ones(m)
+    grids = {k: Grid.from_subdiv(lower, upper, k, periodic) for k in range(k_min, k_max + 1)}
+    coarse, fine = grids[k_min], grids[k_max]
+    rng = np.random.default_rng(data.draw(st.integers(0, 2**31)))
+    split = rng.random(coarse.n_cells) < 0.4
+    leaves = _Leaves(grids, fine)
+
+    def add(level, cells):
+        n = len(cells)
+        lo = rng.uniform(-1.6, 1.4, (n, 2, m))
+        hi = lo + rng.uniform(0, 0.8, (n, 2, m))
+        images = BoxImages(lo, hi, np.zeros(n, bool), evaluations=0, exact=True)
+        leaves.add(level, cells, images, np.zeros(m), np.zeros((n, m)))
+
+    add(k_min, np.flatnonzero(~split))
+    if split.any():
+        add(k_max, coarse.child_cells(np.flatnonzero(split), fine).reshape(-1))
+    leaf_of_fine = leaves.fine_map()
+    graph = _leaf_graph(leaves, leaf_of_fine, coarse, "conservative", None)
+    n = len(leaves.level)
+    ptr, cells, _, _ = fine.boxes_to_cells(leaves.lo.reshape(-1, m), leaves.hi.reshape(-1, m))
+    rows = np.repeat(np.arange(2 * n) // 2, np.diff(ptr))
+    want = sp.csr_matrix((np.ones(len(rows)), (rows, leaf_of_fine[cells])), shape=(n, n))
+    got = graph.adjacency.astype(bool)
+    assert (want.astype(bool) != got).nnz == 0
