@@ -15,7 +15,8 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/python -m rl_roa.demo
 
-test: $(STAMP)
+# Lint first: a lint error fails CI like a failing test.
+test: lint
 	$(BIN)/python -m pytest -n 2 -q
 
 lint: $(STAMP)
