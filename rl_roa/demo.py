@@ -2,7 +2,8 @@
 
 1. A closed-form bistable system (two attractors and a saddle) with its exact time-τ map.
 2. The damped pendulum under a saturated LQR controller: TopMG (true dynamics) on 2^14
-   cells, then GPMG from 300 short rollouts, both against the simulated ground truth.
+   cells, then GPMG from 350 short rollouts with counterexample checks and a final audit,
+   both against the simulated ground truth.
 3. A short SAC run on ``rl_roa/Pendulum-v0`` with the recorder and :class:`RoACallback`,
    logging ``roa/*`` to TensorBoard and writing a verification report.
 
@@ -87,14 +88,22 @@ def analyse_examples(out: Path) -> None:
 
     phi = closed_loop_map(env_id, "lqr", tau=1.0)
     t = time.perf_counter()
+    # The benchmark row's setting: each round tests the certificate on the true map
+    # (counterexamples become data), and the final certificate is audited.
     run = gpmg(
         phi,
         grid,
-        samples=300,
+        samples=200,
+        rounds=25,
+        per_round=6,
+        checks=4,
+        audit=40,
+        calibrate=False,
         goal_point=[0.0, 0.0],
         goal_halfwidth=phi.system.goal.halfwidth,
         seed=0,
         true_fraction=truth.true_fraction,
+        show_progress=True,
     )
     _print_result(
         f"pendulum, saturated LQR, GPMG ({run.propagations:,} propagations, "
@@ -103,6 +112,12 @@ def analyse_examples(out: Path) -> None:
         run.goal,
         truth.true_fraction,
     )
+    if run.audit is not None:
+        print(
+            f"  audit: {run.audit.failed} of {run.audit.checked} trajectories from the "
+            f"certified RoA missed the goal's Morse set; at least "
+            f"{run.audit.precision_bound(0.95):.1%} of it reaches (95 % confidence)"
+        )
     plot_roa(run.analysis, out / "pendulum_gpmg_roa.png", names=["theta", "theta_dot"]).clf()
     plot_morse_graph(run.analysis, out / "pendulum_gpmg_morse_graph.png").clf()
     print(f"\nfigures in {out}/")
