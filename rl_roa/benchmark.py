@@ -101,7 +101,8 @@ ROWS: tuple[Row, ...] = (
         14,
         ("gpmg", "topmg"),
         {},
-        gpmg=(300, 30, 10),
+        gpmg=(400, 30, 10),
+        gpmg_kwargs={"checks": 4, "audit": 40, "calibrate": False},
     ),
     Row(
         "car-learned",
