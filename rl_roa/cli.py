@@ -357,7 +357,7 @@ def _benchmark(args: argparse.Namespace) -> int:
         print(f"wrote {args.out}/paper_tables.md and results.json")
         return 0
     root = Path(__file__).resolve().parents[1] / "benchmarks"
-    script = root / "bench_morse.py"
+    script = root / "bench_perf.py"
     if not script.is_file():
         print(f"the perf suite needs the repository's benchmarks/ ({script})", file=sys.stderr)
         return 2

@@ -1,0 +1,265 @@
+"""The perf suite (``rl-roa benchmark --suite perf``): every engine figure as a same-run ratio.
+
+1. Morse graph + RoA, rl-roa against cmgdb on the same box maps and grids, in 2-D (the
+   pendulum-LQR map of ``bench_morse.py``), 3-D and 4-D (linear rotating contractions, whose
+   exact time-τ map costs almost nothing, so the engines themselves are compared), with the
+   identity of the two Morse graphs checked at every size.
+2. GP surrogate: fit time against pairs and prediction time against points, ours against
+   gpytorch (``bench_gp.py``'s functions).
+3. Callback overhead: SAC on ``rl_roa/Pendulum-v0`` with and without ``RoACallback``, time
+   inside the callback against the rest of the same run (``bench_callback.py``'s functions).
+
+Writes ``benchmarks/results_perf.md`` and the plots ``perf_morse.png`` (time vs cells) and
+``perf_gp.png`` (time vs pairs). ``--quick`` keeps to small sizes (a few minutes).
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_perf.py [--quick] [--skip-callback]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import scipy.linalg
+import torch
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+import bench_morse as BM  # noqa: E402
+
+from rl_roa.grid import Grid  # noqa: E402
+
+
+def linear_map(blocks: list[np.ndarray], tau: float = 1.0):
+    """Exact time-τ map of ``ẋ = A x`` with block-diagonal ``A`` (a matrix exponential)."""
+    a = scipy.linalg.block_diag(*blocks)
+    phi = scipy.linalg.expm(tau * a)
+
+    def step(x: np.ndarray) -> np.ndarray:
+        return np.asarray(x, dtype=np.float64) @ phi.T
+
+    return step
+
+
+ROTATION = np.array([[-0.3, -1.5], [1.5, -0.3]])
+SYSTEMS = {
+    # name: (map, lower, upper, subdivisions (full), subdivisions (quick))
+    "2-D pendulum LQR": (None, None, None, range(12, 21, 2), range(12, 17, 2)),
+    "3-D spiral × decay": (
+        linear_map([ROTATION, np.array([[-0.5]])]),
+        [-1.03, -1.03, -1.03],
+        [0.97, 0.97, 0.97],
+        (12, 15, 18),
+        (12, 15),
+    ),
+    "4-D two spirals": (
+        linear_map([ROTATION, 0.7 * ROTATION]),
+        [-1.03] * 4,
+        [0.97] * 4,
+        # Padded 4-D boxes meet ~230 cells each: 2^18 cells would pass 60 M edges.
+        (12, 14, 16),
+        (12, 16),
+    ),
+}
+
+
+def bench_engines(quick: bool) -> list[dict]:
+    """Our ``analyze`` against cmgdb (2,048 rectangles a batch call) on each system and size."""
+    rows = []
+    for name, (step, lower, upper, full, small) in SYSTEMS.items():
+        for subdiv in small if quick else full:
+            if step is None:
+                step_, _ = BM.S.pendulum_lqr_map(tau=1.0)
+                grid = BM.S.pendulum_grid(subdiv)
+            else:
+                step_ = step
+                grid = Grid.from_subdiv(lower, upper, subdiv)
+            res, t_ours = BM.run_ours(step_, grid)
+            mg, t_cm = BM.run_cmgdb(step_, grid, subdiv, 2048)
+            same = BM.compare_morse_graphs(grid, res.morse_graph, mg)
+            row = {
+                "system": name,
+                "cells": grid.n_cells,
+                "subdiv": subdiv,
+                "ours": t_ours["total"],
+                "cmgdb": t_cm["total"],
+                "ratio": t_cm["total"] / t_ours["total"],
+                "evaluations": res.evaluations,
+                "cmgdb_evaluations": (2**grid.ndim + 1) * grid.n_cells,
+                "morse_sets": res.n_morse,
+                "same": same,
+            }
+            rows.append(row)
+            print(row, flush=True)
+    return rows
+
+
+def bench_gps(quick: bool) -> tuple[list[dict], list[dict], int]:
+    import bench_gp as BG
+
+    torch.set_num_threads(1)
+    sizes = (250, 500, 1000) if quick else (250, 500, 1000, 2000, 4000)
+    fit = BG.bench_fit(sizes, gpy_full_max=1000, gpy_steps=100, seed=0)
+    points = (4096, 16384) if quick else (4096, 16384, 65536)
+    n_pairs = 500 if quick else 1000
+    pred = BG.bench_predict(n_pairs, points, gpy_full_max=16384, seed=0)
+    return fit, pred, n_pairs
+
+
+def bench_callback(quick: bool) -> dict:
+    import bench_callback as BC
+
+    torch.set_num_threads(1)
+    steps, every = (3000, 1000) if quick else (20_000, 5_000)
+    arch = [64, 64] if quick else [256, 256]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        _, t_plain, _ = BC.train(steps, 0, arch, None)
+        cb = BC.TimedRoACallback(eval_freq=every)
+        _, t_cb, _ = BC.train(steps, 0, arch, cb)
+    return {
+        "steps": steps,
+        "eval_freq": every,
+        "evaluations": len(cb.history),
+        "plain": t_plain,
+        "with": t_cb,
+        "inside": cb.inside,
+        "overhead_wall": (t_cb - t_plain) / t_plain,
+        "overhead_inside": cb.inside / (t_cb - cb.inside),
+    }
+
+
+def plot(engines: list[dict], fit: list[dict], out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for i, name in enumerate(SYSTEMS):
+        rows = [r for r in engines if r["system"] == name]
+        if not rows:
+            continue
+        cells = [r["cells"] for r in rows]
+        ax.loglog(cells, [r["ours"] for r in rows], "o-", color=f"C{i}", label=f"{name}: rl-roa")
+        ax.loglog(cells, [r["cmgdb"] for r in rows], "s--", color=f"C{i}", label="cmgdb")
+    ax.set_xlabel("cells")
+    ax.set_ylabel("Morse graph + RoA, end to end (s)")
+    ax.legend(fontsize=7)
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "perf_morse.png", dpi=120)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    n = [r["n"] for r in fit]
+    ax.loglog(n, [r["ours"] for r in fit], "o-", label="rl-roa GPSurrogate.fit (ML-II, L-BFGS-B)")
+    ax.loglog(n, [r["gpy"] for r in fit], "s--", label="gpytorch ExactGP, 100 Adam steps")
+    ax.set_xlabel("pairs")
+    ax.set_ylabel("fit (s)")
+    ax.legend(fontsize=8)
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "perf_gp.png", dpi=120)
+    plt.close(fig)
+
+
+def report(engines, fit, pred, n_pairs, callback, quick: bool, wall: float) -> str:
+    lines = [
+        "# Perf suite (`rl-roa benchmark --suite perf`" + (" --quick)" if quick else ")"),
+        "",
+        f"`benchmarks/bench_perf.py`, {time.strftime('%Y-%m-%d %H:%M')}, 2 cores (load average "
+        f"at the end {os.getloadavg()[0]:.1f}), one torch thread; whole run {wall:.0f} s. Every "
+        "ratio is measured in the same run. Plots: [perf_morse.png](perf_morse.png) (time vs "
+        "cells), [perf_gp.png](perf_gp.png) (time vs pairs).",
+        "",
+        "## Engine vs cmgdb: Morse graph + RoA on the same box map and grid",
+        "",
+        'Corners + centre box, one-cell padding, `escape="ignore"` (cmgdb\'s rule); cmgdb 1.5.2 '
+        "with 2,048 rectangles a batch call (its faster setting here). 3-D: a spiral in "
+        "(x1, x2) times a decay in x3; 4-D: two spirals; exact linear maps (`scipy.linalg.expm`)"
+        ", X = [−1.03, 0.97]^M so that the equilibrium lies inside a cell.",
+        "",
+        "| system | cells | ours (s) | cmgdb (s) | cmgdb / ours | map evaluations, ours / cmgdb "
+        "| Morse sets | identical Morse graph |",
+        "|---|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    for r in engines:
+        lines.append(
+            f"| {r['system']} | 2^{r['subdiv']} | {r['ours']:.3f} | {r['cmgdb']:.3f} | "
+            f"**{r['ratio']:.2f}×** | {r['evaluations']:,} / {r['cmgdb_evaluations']:,} | "
+            f"{r['morse_sets']} | {r['same']} |"
+        )
+    lines += [
+        "",
+        "## GP surrogate: ours vs gpytorch",
+        "",
+        "| pairs | ours fit (s) | gpytorch, 100 Adam steps (s) | gpytorch / ours | ours RMSE "
+        "| cover of ±1.96σ |",
+        "|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in fit:
+        star = "*" if r["gpy_extrapolated"] else ""
+        lines.append(
+            f"| {r['n']:,} | {r['ours']:.2f} | {r['gpy']:.1f}{star} | "
+            f"**{r['gpy'] / r['ours']:.1f}×** | {r['ours_rmse']:.4f} | {r['cover']:.3f} |"
+        )
+    lines += [
+        "",
+        f"Prediction, {n_pairs:,} pairs (`*`: gpytorch timed on 2 chunks, extrapolated):",
+        "",
+        "| points | ours mean + σ (s) | gpytorch, chunks of 4,096, fast_pred_var (s) "
+        "| gpytorch / ours |",
+        "|---:|---:|---:|---:|",
+    ]
+    for r in pred:
+        star = "*" if r["gpy_extrapolated"] else ""
+        lines.append(
+            f"| {r['points']:,} | {r['ours']:.2f} | {r['gpy']:.1f}{star} | "
+            f"**{r['gpy'] / r['ours']:.1f}×** |"
+        )
+    if callback is not None:
+        c = callback
+        lines += [
+            "",
+            "## Callback overhead (SAC, rl_roa/Pendulum-v0, callback defaults)",
+            "",
+            f"{c['steps']:,} steps, `eval_freq={c['eval_freq']}` ({c['evaluations']} "
+            f"evaluations): without {c['plain']:.1f} s, with {c['with']:.1f} s; inside the "
+            f"callback {c['inside']:.1f} s. Overhead within the run (inside / rest): "
+            f"**{c['overhead_inside']:+.1%}** (target < 10 %); wall difference between the two "
+            f"runs {c['overhead_wall']:+.1%} (noisier: other jobs).",
+        ]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="small sizes (a few minutes)")
+    ap.add_argument("--skip-callback", action="store_true")
+    ap.add_argument("--out", type=Path, default=HERE)
+    args = ap.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    engines = bench_engines(args.quick)
+    fit, pred, n_pairs = bench_gps(args.quick)
+    callback = None if args.skip_callback else bench_callback(args.quick)
+    plot(engines, fit, args.out)
+    name = "results_perf_quick.md" if args.quick else "results_perf.md"
+    text = report(engines, fit, pred, n_pairs, callback, args.quick, time.perf_counter() - t0)
+    (args.out / name).write_text(text, encoding="utf-8")
+    print(text)
+    print(f"wrote {args.out / name}, perf_morse.png, perf_gp.png")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
