@@ -198,34 +198,14 @@ def report(engines, fit, pred, n_pairs, callback, quick: bool, wall: float) -> s
             f"**{r['ratio']:.2f}×** | {r['evaluations']:,} / {r['cmgdb_evaluations']:,} | "
             f"{r['morse_sets']} | {r['same']} |"
         )
+    import bench_gp as BG
+
+    # bench_gp's own tables, one heading level down (one renderer for both scripts).
+    gp_text = BG.table(fit, pred, n_pairs, 1, wall).splitlines()[1:]
+    lines += ["", "## GP surrogate: ours vs gpytorch (`bench_gp.py`'s tables)"]
     lines += [
-        "",
-        "## GP surrogate: ours vs gpytorch",
-        "",
-        "| pairs | ours fit (s) | gpytorch, 100 Adam steps (s) | gpytorch / ours | ours RMSE "
-        "| cover of ±1.96σ |",
-        "|---:|---:|---:|---:|---:|---:|",
+        line.replace("## ", "### ", 1) if line.startswith("## ") else line for line in gp_text
     ]
-    for r in fit:
-        star = "*" if r["gpy_extrapolated"] else ""
-        lines.append(
-            f"| {r['n']:,} | {r['ours']:.2f} | {r['gpy']:.1f}{star} | "
-            f"**{r['gpy'] / r['ours']:.1f}×** | {r['ours_rmse']:.4f} | {r['cover']:.3f} |"
-        )
-    lines += [
-        "",
-        f"Prediction, {n_pairs:,} pairs (`*`: gpytorch timed on 2 chunks, extrapolated):",
-        "",
-        "| points | ours mean + σ (s) | gpytorch, chunks of 4,096, fast_pred_var (s) "
-        "| gpytorch / ours |",
-        "|---:|---:|---:|---:|",
-    ]
-    for r in pred:
-        star = "*" if r["gpy_extrapolated"] else ""
-        lines.append(
-            f"| {r['points']:,} | {r['ours']:.2f} | {r['gpy']:.1f}{star} | "
-            f"**{r['gpy'] / r['ours']:.1f}×** |"
-        )
     if callback is not None:
         c = callback
         lines += [
