@@ -393,8 +393,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument(
         "--audit",
         type=int,
-        default=0,
-        help="GPMG/TopMG: test trajectories for the final certificate",
+        default=40,
+        help="GPMG/TopMG: trajectories that test the final certificate (0: none)",
     )
     a.add_argument(
         "--calibrate",
