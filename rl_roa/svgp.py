@@ -667,6 +667,23 @@ class SVGPSurrogate(SurrogateBase):
         }
 
     # ------------------------------------------------------------------ prediction
+    def loo_scores(self, max_points: int = 4096) -> np.ndarray:
+        """Standardised errors ``|y_i - μ(x_i)| / σ(x_i)`` on (up to ``max_points``) pairs, (n, M).
+
+        In-sample, not leave-one-out: an SVGP with m ≪ N inducing points does not interpolate
+        its data, so these errors are close to held-out ones, and they show what matters —
+        its σ shrinks as N grows while the fit error does not (coverage of the 95 % band
+        0.85 at 10k pairs, 0.73 at 20k; ``benchmarks/results_svgp.md``). The name is
+        :class:`rl_roa.GPMap`'s calibration hook (``calibrate=True``), shared with the
+        exact GP.
+        """
+        idx = np.arange(len(self.X))
+        if len(idx) > max_points:
+            idx = np.random.default_rng(0).choice(idx, max_points, replace=False)
+        mean, std = self.predict(self.X[idx])
+        err = np.abs(self.grid.wrap_difference(self.Y[idx] - mean))
+        return err / np.maximum(std, 1e-300)
+
     def predict(
         self,
         points,

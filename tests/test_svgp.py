@@ -149,3 +149,24 @@ def test_cpu_and_gpu_agree_to_1e_6():
     # A CPU-trained SVGP predicted on the GPU.
     for a, b in zip(cpu.predict(P), cpu.predict(P, device="cuda"), strict=True):
         np.testing.assert_allclose(b, a, rtol=0, atol=1e-6)
+
+
+def test_an_overconfident_svgp_is_widened_by_gpmap_calibration():
+    # Too few inducing points for the map: the SVGP's mean is off by more than its σ says
+    # (the bench's 20k-pair pendulum SVGP: 73 % inside its 95 % band). GPMap's calibration
+    # reads the SVGP's standardised errors and widens σ until the stated level holds.
+    from rl_roa.maps import confidence_z
+
+    X = sample_states(SQUARE, 6000, method="uniform", seed=0)
+    gp = GPSurrogate.fit(X, smooth_map(X), SQUARE, method="svgp", n_inducing=16, svgp_options=FAST)
+    Xt = sample_states(SQUARE, 2000, method="uniform", seed=11)
+    Yt = smooth_map(Xt)
+    mean, std = gp.predict(Xt)
+    z = confidence_z(0.95, 2)
+    raw = np.mean(np.all(np.abs(Yt - mean) <= z * std, axis=1))
+    gmap = GPMap(gp, confidence=0.95)
+    widened = np.mean(np.all(np.abs(Yt - mean) <= z * std * gmap.sigma_scale, axis=1))
+    assert raw < 0.8  # measured 0.51
+    assert np.all(gmap.sigma_scale > 1.0)
+    assert widened >= 0.93  # measured 0.95
+    assert np.all(GPMap(gp, confidence=0.95, calibrate=False).sigma_scale == 1.0)
