@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import time
 import warnings
@@ -127,8 +128,16 @@ class AnalysisResult:
         """The same Morse graph labelled by another RoA ``rule`` (needs ``keep=True``)."""
         if self.decomposition is None:
             raise ValueError("relabel needs the decomposition: analyze(..., keep=True)")
+        if "adaptive" in self.metadata:
+            raise ValueError("relabel of an adaptive result is not supported (leaf-indexed)")
         labels = roa_labels(self.decomposition, rule=rule, escape=self.escape)
-        return replace(self, labels=labels, rule=rule, metadata=dict(self.metadata))
+        return replace(
+            self,
+            labels=labels,
+            rule=rule,
+            seconds=dict(self.seconds),
+            metadata=copy.deepcopy(self.metadata),
+        )
 
     def summary(self) -> dict[str, Any]:
         """JSON-ready summary (no per-cell arrays)."""

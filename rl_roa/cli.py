@@ -112,22 +112,25 @@ def _analyze(args: argparse.Namespace) -> int:
         from rl_roa.refine import goal_attractor
 
         node = goal_attractor(result, goal, halfwidth)
+        propagations = phi.propagations  # the analysis; the audit's are reported apart
         if args.audit and node is not None:  # the true map's certificate, tested
             from rl_roa.refine import search_counterexamples, strict_fallback
 
             rng = np.random.default_rng(args.seed)
+            before = phi.propagations
             found = search_counterexamples(phi, result, node, args.audit, rng=rng)
             if found.failed and args.rule == "downset":
                 result, found, _ = strict_fallback(
                     phi, result, node, found, args.audit, confidence=args.confidence, rng=rng
                 )
-                extra["rule_fallback"] = result.rule
+                if result.rule == "strict":
+                    extra["rule_fallback"] = "strict"
+            extra["audit_propagations"] = int(phi.propagations - before)
             extra.update(
                 audit_checked=found.checked,
                 counterexamples=found.failed,
                 precision_bound=found.precision_bound(args.confidence),
             )
-        propagations = phi.propagations
     else:
         run = gpmg(
             phi,
@@ -361,11 +364,12 @@ def _benchmark(args: argparse.Namespace) -> int:
     if not script.is_file():
         print(f"the perf suite needs the repository's benchmarks/ ({script})", file=sys.stderr)
         return 2
-    import runpy
+    import importlib.util
 
-    sys.argv = [str(script)] + (["--quick"] if args.quick else [])
-    runpy.run_path(str(script), run_name="__main__")
-    return 0
+    spec = importlib.util.spec_from_file_location("bench_perf", script)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    return bench.main((["--quick"] if args.quick else []) + ["--out", str(args.out)])
 
 
 def build_parser() -> argparse.ArgumentParser:

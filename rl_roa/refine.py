@@ -432,6 +432,7 @@ def gpmg(
     unchanged = 0
     result = gp = gmap = goal = tested = None
     audit_round = 0
+    over_budget = False
     r = 0
     bar = progress(None, total=rounds + 1, desc="GPMG rounds", disable=not show_progress)
     while True:
@@ -467,6 +468,7 @@ def gpmg(
                     break  # the final certificate passed its audit, or no re-analysis left
             if budget is not None and pairs.propagations + new.propagations > budget:
                 pairs = pairs + new  # spent and kept, but not in the final fit
+                over_budget = True
                 break
             if new.n_pairs:
                 entry["gp_rmse"] = float(gp.rmse(new.X, new.Y))
@@ -519,7 +521,9 @@ def gpmg(
             r = max(r, rounds)
         r += 1
     bar.close()
-    if tested is not None and tested.failed and rule == "downset" and goal is not None:
+    fallback = tested is not None and tested.failed and not over_budget
+    if fallback and rule == "downset" and goal is not None:
+        downset_failed = tested.failed
         result, tested, spent = strict_fallback(
             step,
             result,
@@ -532,7 +536,13 @@ def gpmg(
         )
         pairs = pairs + spent
         if result.rule == "strict":
-            history[-1].update(rule_fallback="strict", coverage=result.coverage(goal))
+            history[-1].update(
+                rule_fallback="strict",
+                coverage=result.coverage(goal),
+                downset_counterexamples=downset_failed,
+                checked=tested.checked,
+                counterexamples=tested.failed,
+            )
             if true_fraction is not None:
                 history[-1].update(result.compare(goal, true_fraction))
     result.metadata.update(method="gpmg", confidence=confidence, gp=gp.info)

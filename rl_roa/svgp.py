@@ -681,8 +681,12 @@ class SVGPSurrogate(SurrogateBase):
         if len(idx) > max_points:
             idx = np.random.default_rng(0).choice(idx, max_points, replace=False)
         mean, std = self.predict(self.X[idx])
-        err = np.abs(self.grid.wrap_difference(self.Y[idx] - mean))
-        return err / np.maximum(std, 1e-300)
+        err = self.Y[idx] - mean
+        if not self.lifted_targets:  # the rule of the targets themselves
+            err = self.grid.wrap_difference(err)
+        # A σ clamped to 0 would give an unbounded score: floor it far below any real σ.
+        floor = 1e-9 * np.maximum(np.std(self.Y - self.X[:, : self.ndim], axis=0), 1e-12)
+        return np.abs(err) / np.maximum(std, floor)
 
     def predict(
         self,

@@ -174,9 +174,10 @@ def test_acrobot_torch_trigonometry_matches_numpy():
 @settings(max_examples=40, deadline=None)
 @given(data=st.data())
 def test_leaf_graph_is_the_fine_cover_of_every_box(data):
-    # Mixed-level leaves (a random set of coarse cells split down to the finest level) and
-    # random boxes, wrapping periodic dimensions and leaving X: the level-wise cover must
-    # give exactly the leaves that the boxes' cover by fine cells reaches.
+    # Leaves at three levels (coarse cells split once, some of those split to the finest
+    # level), random boxes that wrap periodic dimensions more than a turn, leave X, or are
+    # empty, with and without a cap: the level-wise cover must reach exactly the leaves that
+    # the boxes' cover by fine cells reaches, and flag the same too-wide leaves.
     import scipy.sparse as sp
 
     from rl_roa.adaptive import _leaf_graph, _Leaves
@@ -186,28 +187,36 @@ def test_leaf_graph_is_the_fine_cover_of_every_box(data):
     periodic = data.draw(st.lists(st.booleans(), min_size=m, max_size=m))
     k_min = data.draw(st.integers(m, 2 * m))
     k_max = k_min + data.draw(st.integers(0, 3))
+    k_mid = (k_min + k_max + 1) // 2
+    cap = data.draw(st.sampled_from([None, 4, 30]))
     lower, upper = -np.ones(m), np.ones(m)
     grids = {k: Grid.from_subdiv(lower, upper, k, periodic) for k in range(k_min, k_max + 1)}
     coarse, fine = grids[k_min], grids[k_max]
     rng = np.random.default_rng(data.draw(st.integers(0, 2**31)))
-    split = rng.random(coarse.n_cells) < 0.4
     leaves = _Leaves(grids, fine)
 
     def add(level, cells):
         n = len(cells)
-        lo = rng.uniform(-1.6, 1.4, (n, 2, m))
-        hi = lo + rng.uniform(0, 0.8, (n, 2, m))
+        lo = rng.uniform(-3.5, 3.5, (n, 2, m))
+        hi = lo + rng.uniform(-0.2, 2.5, (n, 2, m))  # some empty, some over a turn
         images = BoxImages(lo, hi, np.zeros(n, bool), evaluations=0, exact=True)
         leaves.add(level, cells, images, np.zeros(m), np.zeros((n, m)))
 
+    split = rng.random(coarse.n_cells) < 0.5
     add(k_min, np.flatnonzero(~split))
     if split.any():
-        add(k_max, coarse.child_cells(np.flatnonzero(split), fine).reshape(-1))
+        mid = coarse.child_cells(np.flatnonzero(split), grids[k_mid]).reshape(-1)
+        deeper = rng.random(len(mid)) < 0.5 if k_mid < k_max else np.zeros(len(mid), bool)
+        add(k_mid, mid[~deeper])
+        if deeper.any():
+            add(k_max, grids[k_mid].child_cells(mid[deeper], fine).reshape(-1))
     leaf_of_fine = leaves.fine_map()
-    graph = _leaf_graph(leaves, leaf_of_fine, coarse, "conservative", None)
+    assert np.all(leaf_of_fine >= 0)
+    graph = _leaf_graph(leaves, leaf_of_fine, coarse, "conservative", cap)
     n = len(leaves.level)
-    ptr, cells, _, _ = fine.boxes_to_cells(leaves.lo.reshape(-1, m), leaves.hi.reshape(-1, m))
+    lo, hi = leaves.lo.reshape(-1, m), leaves.hi.reshape(-1, m)
+    ptr, cells, _, wide = fine.boxes_to_cells(lo, hi, max_cells=cap)
     rows = np.repeat(np.arange(2 * n) // 2, np.diff(ptr))
     want = sp.csr_matrix((np.ones(len(rows)), (rows, leaf_of_fine[cells])), shape=(n, n))
-    got = graph.adjacency.astype(bool)
-    assert (want.astype(bool) != got).nnz == 0
+    assert (want.astype(bool) != graph.adjacency.astype(bool)).nnz == 0
+    np.testing.assert_array_equal(graph.too_wide, wide.reshape(n, 2).any(axis=1))
