@@ -151,24 +151,25 @@ def plot(engines: list[dict], fit: list[dict], out: Path) -> None:
         cells = [r["cells"] for r in rows]
         ax.loglog(cells, [r["ours"] for r in rows], "o-", color=f"C{i}", label=f"{name}: rl-roa")
         ax.loglog(cells, [r["cmgdb"] for r in rows], "s--", color=f"C{i}", label="cmgdb")
-    ax.set_xlabel("cells")
-    ax.set_ylabel("Morse graph + RoA, end to end (s)")
-    ax.legend(fontsize=7)
-    ax.grid(True, which="both", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out / "perf_morse.png", dpi=120)
-    plt.close(fig)
+    _finish(fig, ax, "cells", "Morse graph + RoA, end to end (s)", out / "perf_morse.png")
 
     fig, ax = plt.subplots(figsize=(6, 4))
     n = [r["n"] for r in fit]
     ax.loglog(n, [r["ours"] for r in fit], "o-", label="rl-roa GPSurrogate.fit (ML-II, L-BFGS-B)")
     ax.loglog(n, [r["gpy"] for r in fit], "s--", label="gpytorch ExactGP, 100 Adam steps")
-    ax.set_xlabel("pairs")
-    ax.set_ylabel("fit (s)")
-    ax.legend(fontsize=8)
+    _finish(fig, ax, "pairs", "fit (s)", out / "perf_gp.png")
+
+
+def _finish(fig, ax, xlabel: str, ylabel: str, path: Path) -> None:
+    """Labels, legend and grid of a log-log timing plot; saved and closed."""
+    import matplotlib.pyplot as plt
+
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.legend(fontsize=7)
     ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(out / "perf_gp.png", dpi=120)
+    fig.savefig(path, dpi=120)
     plt.close(fig)
 
 
