@@ -271,11 +271,7 @@ def run_method(
         )
         node = run.goal
         if run.audit is not None:
-            out.update(
-                audit_checked=run.audit.checked,
-                counterexamples=run.audit.failed,
-                precision_bound=run.audit.precision_bound(),
-            )
+            out.update(run.audit.summary())
         res = run.analysis
         est = res.labels == node if node is not None else np.zeros(grid.n_cells, bool)
         out.update(

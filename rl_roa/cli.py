@@ -126,11 +126,7 @@ def _analyze(args: argparse.Namespace) -> int:
                 if result.rule == "strict":
                     extra["rule_fallback"] = "strict"
             extra["audit_propagations"] = int(phi.propagations - before)
-            extra.update(
-                audit_checked=found.checked,
-                counterexamples=found.failed,
-                precision_bound=found.precision_bound(args.confidence),
-            )
+            extra.update(found.summary(args.confidence))
     else:
         run = gpmg(
             phi,
@@ -155,9 +151,7 @@ def _analyze(args: argparse.Namespace) -> int:
         result, node, history, sigma = run.analysis, run.goal, run.history, run.sigma
         propagations = run.propagations
         if run.audit is not None:
-            extra["audit_checked"] = run.audit.checked
-            extra["counterexamples"] = run.audit.failed
-            extra["precision_bound"] = run.audit.precision_bound(args.confidence)
+            extra.update(run.audit.summary(args.confidence))
     seconds = time.perf_counter() - t0
 
     head = {"env": args.env, "controller": args.controller, "method": args.method, "tau": phi.tau}

@@ -212,6 +212,14 @@ class Counterexamples:
     failed: int
     starts: np.ndarray
 
+    def summary(self, confidence: float = 0.95) -> dict[str, Any]:
+        """``audit_checked``, ``counterexamples`` and ``precision_bound``, for reports."""
+        return {
+            "audit_checked": self.checked,
+            "counterexamples": self.failed,
+            "precision_bound": self.precision_bound(confidence),
+        }
+
     def precision_bound(self, confidence: float = 0.95) -> float:
         """One-sided Clopper–Pearson lower bound on the share of the RoA that really reaches.
 
