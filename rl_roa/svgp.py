@@ -685,7 +685,7 @@ class SVGPSurrogate(SurrogateBase):
         if not self.lifted_targets:  # the rule of the targets themselves
             err = self.grid.wrap_difference(err)
         # A σ clamped to 0 would give an unbounded score: floor it far below any real σ.
-        floor = 1e-9 * np.maximum(np.std(self.Y - self.X[:, : self.ndim], axis=0), 1e-12)
+        floor = 1e-9 * np.maximum(self._y_std, 1e-12)  # the targets' own scale
         return np.abs(err) / np.maximum(std, floor)
 
     def predict(
