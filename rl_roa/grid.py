@@ -12,6 +12,7 @@ import os
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 
 __all__ = ["Grid", "GridTooLargeError", "DEFAULT_MEMORY_LIMIT"]
 
@@ -368,6 +369,7 @@ class Grid:
         max_pairs: int = 2**26,
         max_cells: int | None = None,
         dtype=np.int64,
+        ranges: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     ):
         """The cells meeting each box, in CSR form, and the escape flags of the boxes.
 
@@ -382,6 +384,8 @@ class Grid:
             and ``too_wide`` (an image that uncertain says nothing).
         dtype : numpy integer type, default int64
             Type of ``cells`` (``np.int32`` halves the memory when the cells fit).
+        ranges : (first, count, escapes), optional
+            :meth:`box_index_ranges` of these boxes, when the caller has it already.
 
         Returns
         -------
@@ -392,14 +396,14 @@ class Grid:
         escapes : ndarray of bool, shape (N,)
         too_wide : ndarray of bool, shape (N,)
         """
-        first, count, escapes = self.box_index_ranges(lo, hi)
+        first, count, escapes = self.box_index_ranges(lo, hi) if ranges is None else ranges
         n = np.asarray(self.shape, dtype=np.int64)
         first = np.where(self.periodic, np.mod(first, n), first)
         per_box = np.prod(count, axis=1)
         too_wide = np.zeros(len(per_box), dtype=bool)
         if max_cells is not None:
             too_wide = per_box > max_cells
-            count[too_wide] = 0
+            count = np.where(too_wide[:, None], 0, count)
             per_box[too_wide] = 0
             escapes = escapes | too_wide
         indptr = np.zeros(len(per_box) + 1, dtype=np.int64)
@@ -410,31 +414,46 @@ class Grid:
                 f"{total:,} box-cell pairs (~{total * 16 / 2**30:.1f} GiB) exceed max_pairs="
                 f"{max_pairs:,}: the image boxes are too large for this grid"
             )
-        cells = np.empty(total, dtype=dtype)
-        # Boxes with the same count per dimension share one offset pattern: fill each group
-        # with dense broadcasting instead of decomposing every pair's offset.
+        # Boxes with the same count per dimension share one offset pattern. Sorted by
+        # pattern, each group is one contiguous (boxes, c_0, ..., c_{M-1}) block, filled by
+        # broadcasting M small per-dimension index vectors (wrapped before they are
+        # combined); one C-level row permutation then restores the box order.
         key = np.ravel_multi_index(tuple(count.T), tuple(n + 1))
         order = np.argsort(key, kind="stable")
         key_sorted = key[order]
         starts = np.flatnonzero(np.r_[True, key_sorted[1:] != key_sorted[:-1]])
         ends = np.r_[starts[1:], len(order)]
+        sorted_ptr = np.zeros_like(indptr)
+        np.cumsum(per_box[order], out=sorted_ptr[1:])
+        sorted_cells = np.empty(total, dtype=dtype)
         for s, e in zip(starts, ends, strict=True):
             c = count[order[s]]
             n_pat = int(np.prod(c))
             if n_pat == 0:
                 continue
-            offsets = np.indices(tuple(c)).reshape(self.ndim, -1)  # (M, C), C order
             step = max(1, 2**22 // n_pat)
             for b0 in range(s, e, step):
-                boxes = order[b0 : min(e, b0 + step)]
-                flat = np.zeros((len(boxes), n_pat), dtype=np.int64)
+                b1 = min(e, b0 + step)
+                boxes = order[b0:b1]
+                block = sorted_cells[sorted_ptr[b0] : sorted_ptr[b1]].reshape(b1 - b0, *c)
                 for d in range(self.ndim):
-                    col = first[boxes, d, None] + offsets[d]
+                    col = first[boxes, d, None] + np.arange(c[d])
                     if self.periodic[d]:
                         col -= n[d] * (col >= n[d])
-                    flat += col * self.strides[d]
-                pos = indptr[boxes, None] + np.arange(n_pat)
-                cells[pos] = flat
+                    shape = [b1 - b0] + [1] * self.ndim
+                    shape[d + 1] = int(c[d])
+                    part = (col * self.strides[d]).astype(dtype).reshape(shape)
+                    if d == 0:
+                        block[...] = part
+                    else:
+                        block += part
+        inverse = np.empty_like(order)
+        inverse[order] = np.arange(len(order))
+        ones = np.broadcast_to(np.int8(1), sorted_cells.shape)
+        rows = sp.csr_matrix(
+            (ones, sorted_cells, sorted_ptr), shape=(len(per_box), self.n_cells), copy=False
+        )[inverse]
+        cells = rows.indices.astype(dtype, copy=False)
         return indptr, cells, escapes, too_wide
 
     @property
@@ -497,8 +516,8 @@ class Grid:
         """Bytes the analysis of this grid needs at its peak, roughly.
 
         Counts the images at vertices and centres, the per-cell image boxes, the edge list
-        (``edges_per_cell`` pairs with int32 indices where they fit plus the CSR copy and
-        the float64 copy ``scipy.sparse.csgraph`` makes; default ``3**M``, an image box of
+        (``edges_per_cell`` pairs with int32 indices where they fit, the CSR copy, and the
+        transposed graph the reach searches walk, twice; default ``3**M``, an image box of
         about a cell's size) and the per-cell labels. With ``pruned`` (sink pruning), edges
         are built for ``kept_share`` of the cells only, and the box index ranges
         (``boxes_per_cell`` boxes) and the periodically tiled prefix sum are added.
@@ -507,7 +526,7 @@ class Grid:
         if edges_per_cell is None:
             edges_per_cell = 3.0**m
         idx = 4 if self.index_dtype is np.int32 else 8
-        per_edge = 2 * idx + 1 + idx + 8 + idx  # COO pair + data, CSR copy, csgraph's copies
+        per_edge = 2 * idx + 1 + idx + 2 * (idx + 1)  # COO pair + data, CSR, transposes
         per_cell = 2 * m * 8 + boxes_per_cell * 2 * m * 8 + 6 * 8
         if pruned:
             tiles = 2 ** int(np.count_nonzero(self.periodic))

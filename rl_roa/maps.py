@@ -111,22 +111,56 @@ def _corner_boxes(
     Along periodic dimensions each corner image is moved by whole periods to lie within half
     a period of the cell's reference image (its centre image; None: its first corner's
     image): images of neighbouring corners are close, so this undoes the wrap and the box
-    does not span the circle.
+    does not span the circle. The other output dimensions need no lifting, and for the whole
+    grid their extrema come from :func:`_stencil_extrema` (no per-cell gather).
     """
     m = grid.ndim
     lo = np.empty((len(cells), m))
     hi = np.empty((len(cells), m))
-    invalid = np.empty(len(cells), dtype=bool)
+    invalid = np.zeros(len(cells), dtype=bool)
+    whole = len(cells) == grid.n_cells and np.array_equal(cells, np.arange(grid.n_cells))
+    plain = np.flatnonzero(~grid.periodic) if whole else np.zeros(0, dtype=np.int64)
+    for d in plain:
+        lo[:, d], hi[:, d] = _stencil_extrema(grid, vertex_images[:, d])
+        invalid |= ~(np.isfinite(lo[:, d]) & np.isfinite(hi[:, d]))
+    gathered = np.setdiff1d(np.arange(m), plain)
+    if gathered.size == 0:
+        return lo, hi, invalid
     block = max(1, 2**22 // 2**m)  # bounds the (block, 2^M, M) temporary
     for s in range(0, len(cells), block):
         sl = slice(s, s + block)
         corners = vertex_images[grid.cell_vertices(cells[sl])]  # (b, 2^M, M)
-        ref = corners[:, :1, :] if reference is None else reference[sl, None, :]
-        corners = ref + grid.wrap_difference(corners - ref)
-        invalid[sl] = ~np.all(np.isfinite(corners), axis=(1, 2))
-        lo[sl] = corners.min(axis=1)
-        hi[sl] = corners.max(axis=1)
+        per = grid.periodic
+        if per.any():  # lift only these: c + (v - c) would round the others
+            ref = corners[:, :1, :] if reference is None else reference[sl, None, :]
+            with np.errstate(invalid="ignore"):  # inf − inf: flagged invalid below anyway
+                lifted = ref[..., per] + grid.wrap_difference(corners - ref)[..., per]
+            corners[..., per] = lifted
+        corners = corners[:, :, gathered]
+        invalid[sl] |= ~np.all(np.isfinite(corners), axis=(1, 2))
+        lo[sl, gathered] = corners.min(axis=1)
+        hi[sl, gathered] = corners.max(axis=1)
     return lo, hi, invalid
+
+
+def _stencil_extrema(grid: Grid, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per cell, min and max of a vertex field over the cell's ``2**M`` corners.
+
+    Separable: the extremum over a cell's corners is the extremum over neighbouring vertex
+    pairs taken along one dimension after the other (M passes over the vertex array instead
+    of a ``2**M`` gather per cell). NaN propagates, as in a gather.
+    """
+    lo = hi = values.reshape(grid.vertex_shape)
+    for d in range(grid.ndim):
+        if grid.periodic[d]:  # the last vertex along d is the first one again
+            lo = np.minimum(lo, np.roll(lo, -1, axis=d))
+            hi = np.maximum(hi, np.roll(hi, -1, axis=d))
+        else:
+            a = (slice(None),) * d + (slice(None, -1),)
+            b = (slice(None),) * d + (slice(1, None),)
+            lo = np.minimum(lo[a], lo[b])
+            hi = np.maximum(hi[a], hi[b])
+    return lo.reshape(-1), hi.reshape(-1)
 
 
 def _cells_arg(grid: Grid, cells) -> np.ndarray | None:

@@ -139,10 +139,11 @@ def cell_graph(
     lo = images.lo.reshape(-1, grid.ndim)
     hi = images.hi.reshape(-1, grid.ndim)
     cap = None if images.exact else max_image_cells
+    ranges = grid.box_index_ranges(lo, hi)
+    first, count, _ = ranges
     box_ptr, box_cells, escapes, too_wide = grid.boxes_to_cells(
-        lo, hi, max_pairs=_max_pairs(n), max_cells=cap, dtype=grid.index_dtype
+        lo, hi, max_pairs=_max_pairs(n), max_cells=cap, dtype=grid.index_dtype, ranges=ranges
     )
-    first, count, _ = grid.box_index_ranges(lo, hi)
     to_sink, wide, _ = _sink_rows(grid, images, escape, max_image_cells, first, count, escapes)
     if k == 1:
         # One box per cell: its cover is already the CSR row, duplicate-free.
@@ -405,6 +406,16 @@ def _unique_unsorted(values: np.ndarray, last: np.ndarray) -> np.ndarray:
 MAX_SEARCHES = 64
 
 
+def _csgraph(indices: np.ndarray, indptr: np.ndarray, n: int) -> sp.csr_matrix:
+    """A CSR matrix on these arrays that ``scipy.sparse.csgraph`` takes without a copy.
+
+    csgraph converts any other data type to float64 (8 bytes an edge, on every call); its
+    traversals never read the values, so a broadcast 1.0 stands in for them.
+    """
+    ones = np.broadcast_to(np.float64(1.0), indices.shape)
+    return sp.csr_matrix((ones, indices, indptr), shape=(n, n), copy=False)
+
+
 def _reach_by_search(
     adjacency: sp.csr_matrix,
     escaping: np.ndarray,
@@ -424,17 +435,17 @@ def _reach_by_search(
     pred = adjacency.T.tocsr()
     esc = np.flatnonzero(escaping).astype(pred.indices.dtype)
     indptr = np.r_[pred.indptr, pred.indptr[-1] + len(esc)]
-    indices = np.r_[pred.indices, esc]
-    # float64 data, as csgraph wants it: otherwise it copies the matrix on every search.
-    pred = sp.csr_matrix((np.ones(len(indices)), indices, indptr), shape=(n + 1, n + 1))
+    pred = _csgraph(np.r_[pred.indices, esc], indptr, n + 1)
     one_cell = np.empty(n_comp, dtype=np.int64)
     one_cell[comp] = np.arange(n)
-    reach = np.zeros((n_comp, (g + 1 + 63) // 64), dtype=np.uint64)
+    # Bits per cell while searching (one store per visit); one cell then stands for its
+    # component, all of whose cells reach the same sets.
+    per_cell = np.zeros((n + 1, (g + 1 + 63) // 64), dtype=np.uint64)
     for bit, start in enumerate([*one_cell[morse_comp].tolist(), n]):
         cells = breadth_first_order(pred, start, directed=True, return_predecessors=False)
-        cells = cells[cells < n]
-        reach[comp[cells], bit // 64] |= np.uint64(1) << np.uint64(bit % 64)
-    return reach
+        word = per_cell[:, bit // 64]  # a view: the update lands in per_cell
+        word[cells] |= np.uint64(1) << np.uint64(bit % 64)
+    return per_cell[one_cell]
 
 
 def _reverse_topological_reach(
@@ -494,7 +505,9 @@ def morse_decomposition(graph: CellGraph, grid: Grid) -> MorseDecomposition:
             ids,
             n_cells,
         )
-    n_comp, comp = connected_components(adj, directed=True, connection="strong")
+    n_comp, comp = connected_components(
+        _csgraph(adj.indices, adj.indptr, adj.shape[0]), directed=True, connection="strong"
+    )
     comp = comp.astype(np.int64)  # scipy returns int32
     sizes = np.bincount(comp, minlength=n_comp)
     self_loop = np.bincount(comp, weights=(adj.diagonal() > 0), minlength=n_comp) > 0

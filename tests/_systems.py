@@ -166,9 +166,11 @@ def corner_centre_rects(step, grid: Grid, padding: float, *, snap: bool = False)
         img = np.asarray(step(pts), dtype=np.float64)
         c_img = img[-n:]
         v_img = img[:-n].reshape(2**m, n, m)
-        diff = v_img - c_img[None]
-        diff[..., per] = np.mod(diff[..., per] + period[per] / 2, period[per]) - period[per] / 2
-        v_img = c_img[None] + diff
+        # Lift the periodic coordinates next to the centre image; the others stay as
+        # evaluated (c + (v - c) would round them).
+        diff = v_img[..., per] - c_img[None, :, per]
+        diff = np.mod(diff + period[per] / 2, period[per]) - period[per] / 2
+        v_img[..., per] = c_img[None, :, per] + diff
         blo = np.minimum(v_img.min(axis=0), c_img) - pad
         bhi = np.maximum(v_img.max(axis=0), c_img) + pad
         return np.hstack([blo, bhi])

@@ -174,3 +174,46 @@ def test_sub_cell_points_stay_in_their_cell(grid, s):
     # Their mean is the cell centre.
     means = pts.reshape(len(cells), spc, grid.ndim).mean(axis=1)
     assert np.allclose(means, grid.cell_centers(cells))
+
+
+@given(grids(), st.data())
+@settings(max_examples=60, deadline=None)
+def test_corner_extrema_by_stencil_equal_the_per_cell_gather(grid, data):
+    # The whole-grid path (separable passes) against the gather over cell_vertices.
+    from rl_roa.maps import _corner_boxes
+
+    seed = data.draw(st.integers(0, 2**16))
+    rng = np.random.default_rng(seed)
+    values = rng.normal(size=(grid.n_vertices, grid.ndim))
+    if data.draw(st.booleans()):
+        values[rng.integers(0, grid.n_vertices)] = data.draw(st.sampled_from([np.nan, np.inf]))
+    cells = np.arange(grid.n_cells)
+    lo, hi, invalid = _corner_boxes(grid, values, None, cells)
+    corners = values[grid.cell_vertices(cells)]  # (n, 2^M, M)
+    plain = ~grid.periodic
+    with np.errstate(invalid="ignore"):
+        assert np.array_equal(lo[:, plain], corners.min(axis=1)[:, plain], equal_nan=True)
+        assert np.array_equal(hi[:, plain], corners.max(axis=1)[:, plain], equal_nan=True)
+    assert np.array_equal(invalid, ~np.all(np.isfinite(corners), axis=(1, 2)))
+    # A subset of the cells (the gather path) gives the same boxes.
+    some = np.flatnonzero(rng.random(grid.n_cells) < 0.5)
+    lo_s, hi_s, invalid_s = _corner_boxes(grid, values, None, some)
+    assert np.array_equal(lo_s, lo[some], equal_nan=True)
+    assert np.array_equal(hi_s, hi[some], equal_nan=True)
+    assert np.array_equal(invalid_s, invalid[some])
+
+
+@given(grids(), st.data())
+@settings(max_examples=60, deadline=None)
+def test_many_boxes_at_once_equal_one_box_at_a_time(grid, data):
+    # The pattern-grouped fill and its row permutation keep every box's cells and order.
+    rng = np.random.default_rng(data.draw(st.integers(0, 2**16)))
+    n = data.draw(st.integers(1, 40))
+    lo = grid.lower + rng.uniform(-0.3, 1.1, (n, grid.ndim)) * grid.period
+    hi = lo + rng.uniform(0, 0.6, (n, grid.ndim)) * grid.period
+    indptr, cells, escapes, _ = grid.boxes_to_cells(lo, hi, dtype=np.int32)
+    assert cells.dtype == np.int32
+    for i in range(n):
+        ptr_i, cells_i, esc_i, _ = grid.boxes_to_cells(lo[i : i + 1], hi[i : i + 1])
+        assert cells[indptr[i] : indptr[i + 1]].tolist() == cells_i.tolist()
+        assert escapes[i] == esc_i[0]
