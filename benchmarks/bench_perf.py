@@ -71,8 +71,12 @@ SYSTEMS = {
 }
 
 
-def bench_engines(quick: bool) -> list[dict]:
-    """Our ``analyze`` against cmgdb (2,048 rectangles a batch call) on each system and size."""
+def bench_engines(quick: bool, repeats: int = 3) -> list[dict]:
+    """Our ``analyze`` against cmgdb (2,048 rectangles a batch call) on each system and size.
+
+    Each engine runs ``repeats`` times, alternating, and keeps its fastest run: on a shared
+    2-core machine the minimum is the figure least disturbed by other jobs.
+    """
     rows = []
     for name, (step, lower, upper, full, small) in SYSTEMS.items():
         for subdiv in small if quick else full:
@@ -82,8 +86,12 @@ def bench_engines(quick: bool) -> list[dict]:
             else:
                 step_ = step
                 grid = Grid.from_subdiv(lower, upper, subdiv)
-            res, t_ours = BM.run_ours(step_, grid)
-            mg, t_cm = BM.run_cmgdb(step_, grid, subdiv, 2048)
+            ours, theirs = [], []
+            for _ in range(repeats):
+                ours.append(BM.run_ours(step_, grid))
+                theirs.append(BM.run_cmgdb(step_, grid, subdiv, 2048))
+            res, t_ours = min(ours, key=lambda r: r[1]["total"])
+            mg, t_cm = min(theirs, key=lambda r: r[1]["total"])
             same = BM.compare_morse_graphs(grid, res.morse_graph, mg)
             row = {
                 "system": name,
@@ -96,6 +104,7 @@ def bench_engines(quick: bool) -> list[dict]:
                 "cmgdb_evaluations": (2**grid.ndim + 1) * grid.n_cells,
                 "morse_sets": res.n_morse,
                 "same": same,
+                "repeats": repeats,
             }
             rows.append(row)
             print(row, flush=True)
@@ -187,7 +196,8 @@ def report(engines, fit, pred, n_pairs, callback, quick: bool, wall: float) -> s
         'Corners + centre box, one-cell padding, `escape="ignore"` (cmgdb\'s rule); cmgdb 1.5.2 '
         "with 2,048 rectangles a batch call (its faster setting here). 3-D: a spiral in "
         "(x1, x2) times a decay in x3; 4-D: two spirals; exact linear maps (`scipy.linalg.expm`)"
-        ", X = [−1.03, 0.97]^M so that the equilibrium lies inside a cell.",
+        ", X = [−1.03, 0.97]^M so that the equilibrium lies inside a cell. Times: the fastest "
+        f"of {engines[0].get('repeats', 1) if engines else 1} alternating runs of each engine.",
         "",
         "| system | cells | ours (s) | cmgdb (s) | cmgdb / ours | map evaluations, ours / cmgdb "
         "| Morse sets | identical Morse graph |",
@@ -226,11 +236,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small sizes (a few minutes)")
     ap.add_argument("--skip-callback", action="store_true")
+    ap.add_argument("--repeats", type=int, default=3, help="engine runs per size (fastest kept)")
     ap.add_argument("--out", type=Path, default=HERE)
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    engines = bench_engines(args.quick)
+    engines = bench_engines(args.quick, args.repeats)
     fit, pred, n_pairs = bench_gps(args.quick)
     callback = None if args.skip_callback else bench_callback(args.quick)
     plot(engines, fit, args.out)
