@@ -31,7 +31,7 @@ import scipy.sparse as sp
 
 from rl_roa.grid import Grid, GridTooLargeError
 from rl_roa.maps import GPMap, confidence_z
-from rl_roa.morse import MAX_IMAGE_CELLS, CellGraph, morse_decomposition
+from rl_roa.morse import MAX_IMAGE_CELLS, PRUNE_SETTLE, CellGraph, morse_decomposition
 from rl_roa.roa import roa_labels
 
 __all__ = ["analyze_adaptive", "boundary_cells"]
@@ -131,7 +131,62 @@ def _flat(grid: Grid, multi: np.ndarray) -> np.ndarray:
     return np.where(grid.periodic, np.mod(multi, n), multi) @ grid.strides
 
 
-def _leaf_graph(leaves: _Leaves, leaf_of_fine, coarse: Grid, escape, cap_cells) -> CellGraph:
+def _leaf_boxes(leaves: _Leaves, cap_cells, escape: str):
+    """Fine index ranges of every leaf's image boxes, and the leaves sent to the sink.
+
+    Returns ``first, count`` (per box, on the fine grid; zero count for a box wider than
+    ``cap_cells``), ``to_sink`` and ``wide`` (per leaf).
+    """
+    fine = leaves.fine
+    n, k, m = leaves.lo.shape
+    lo = leaves.lo.reshape(-1, m)
+    hi = leaves.hi.reshape(-1, m)
+    first, count, _ = fine.box_index_ranges(lo, hi)
+    too_wide = np.zeros(len(lo), dtype=bool)
+    if cap_cells is not None:
+        too_wide = np.prod(count, axis=1) > cap_cells
+        count[too_wide] = 0
+    # Escapes are decided on the unpadded boxes (BoxImages.padding), per leaf's own padding.
+    pad = np.repeat(leaves.pad, k, axis=0)
+    out = ~fine.periodic & ((lo + pad < fine.lower) | (hi - pad > fine.upper))
+    finite = np.all(np.isfinite(lo) & np.isfinite(hi), axis=1)
+    escapes = np.any(out, axis=1) | ~finite | too_wide
+    wide = too_wide.reshape(n, k).any(axis=1)
+    to_sink = leaves.invalid | wide
+    if escape == "conservative":
+        to_sink |= escapes.reshape(n, k).any(axis=1)
+    return first, count, to_sink, wide
+
+
+def _prune_leaves(fine: Grid, leaf_of_fine, first, count, to_sink, k: int) -> np.ndarray:
+    """Leaves that reach the sink, by box queries on a prefix sum of the fine grid.
+
+    :func:`rl_roa.morse.prune_sink` on the leaves: a leaf reaches the sink if one of its
+    boxes meets a fine cell of a leaf that does — the leaf graph's own cover rule, so the
+    leaves found are exactly ones the explicit graph would send there, found without
+    forming a box-cell pair. Stops when a round finds fewer than
+    :data:`~rl_roa.morse.PRUNE_SETTLE` of the leaves left (the rest is decided exactly by
+    the explicit graph on them).
+    """
+    reach = to_sink.copy()
+    offsets = np.arange(k)
+    while True:
+        rows = np.flatnonzero(~reach)
+        if rows.size == 0:
+            break
+        boxes = (rows[:, None] * k + offsets).reshape(-1)
+        mask = reach[leaf_of_fine]
+        hits = fine.box_counts(mask, first[boxes], count[boxes]).reshape(-1, k).sum(axis=1)
+        new = rows[hits > 0]
+        reach[new] = True
+        if new.size < max(1, PRUNE_SETTLE * rows.size):
+            break
+    return reach
+
+
+def _leaf_graph(
+    leaves: _Leaves, leaf_of_fine, coarse: Grid, boxes, pruned: np.ndarray | None = None
+) -> CellGraph:
     """Cell graph on the leaves: each image box reaches the leaves it meets.
 
     The box's cover is exactly its cover by fine cells (the uniform rule), found level-wise
@@ -139,17 +194,18 @@ def _leaf_graph(leaves: _Leaves, leaf_of_fine, coarse: Grid, escape, cap_cells) 
     the coarse cells it meets (index ranges derived from the fine ones), then, only inside
     coarse cells that were split, the fine cells of the box clipped to them. A coarse box of
     a 4-D grid meets millions of fine cells but only its coarse ones where nothing is split.
+
+    ``boxes`` is :func:`_leaf_boxes`'s result. With ``pruned`` (leaves known to reach the
+    sink) the graph is on the other leaves only (``cell_ids``), an edge into a pruned leaf
+    becoming an edge to the sink, as :func:`rl_roa.morse.pruned_cell_graph` does on a grid.
     """
     fine = leaves.fine
-    n, k, m = leaves.lo.shape
-    lo = leaves.lo.reshape(-1, m)
-    hi = leaves.hi.reshape(-1, m)
+    n, k, _ = leaves.lo.shape
+    first, count, to_sink, wide = boxes
+    ids = np.arange(n) if pruned is None else np.flatnonzero(~pruned)
+    sel = (ids[:, None] * k + np.arange(k)).reshape(-1)  # the boxes that get edges
+    first, count = first[sel], count[sel]
     max_pairs = max(2**26, 64 * fine.n_cells)
-    first, count, _ = fine.box_index_ranges(lo, hi)
-    too_wide = np.zeros(len(lo), dtype=bool)
-    if cap_cells is not None:
-        too_wide = np.prod(count, axis=1) > cap_cells
-        count[too_wide] = 0
     ratio = np.asarray(fine.shape, dtype=np.int64) // np.asarray(coarse.shape, dtype=np.int64)
     c_first = np.floor_divide(first, ratio)
     c_count = np.where(count > 0, np.floor_divide(first + count - 1, ratio) - c_first + 1, 0)
@@ -171,19 +227,19 @@ def _leaf_graph(leaves: _Leaves, leaf_of_fine, coarse: Grid, escape, cap_cells) 
         cols.append(leaf_of_fine[_flat(fine, f_multi)].astype(np.int64))
     rows = np.concatenate(rows) // k
     cols = np.concatenate(cols)
-    # Escapes are decided on the unpadded boxes (BoxImages.padding), per leaf's own padding.
-    pad = np.repeat(leaves.pad, k, axis=0)
-    out = ~fine.periodic & ((lo + pad < fine.lower) | (hi - pad > fine.upper))
-    finite = np.all(np.isfinite(lo) & np.isfinite(hi), axis=1)
-    escapes = np.any(out, axis=1) | ~finite | too_wide
-    wide = too_wide.reshape(n, k).any(axis=1)
-    to_sink = leaves.invalid | wide
-    if escape == "conservative":
-        to_sink |= escapes.reshape(n, k).any(axis=1)
-    adj = sp.csr_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(n, n))
+    to_sink, wide = to_sink[ids].copy(), wide[ids]
+    if pruned is not None:
+        local = np.full(n, -1, dtype=np.int64)
+        local[ids] = np.arange(len(ids))
+        cols = local[cols]
+        gone = cols < 0
+        to_sink[np.unique(rows[gone])] = True
+        rows, cols = rows[~gone], cols[~gone]
+    s = len(ids)
+    adj = sp.csr_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(s, s))
     adj.sum_duplicates()
     adj.data[:] = 1
-    return CellGraph(adj, to_sink, wide)
+    return CellGraph(adj, to_sink, wide, cell_ids=None if pruned is None else ids)
 
 
 def _fine_graph_nodes(dec, fine: Grid, leaf_of_fine: np.ndarray) -> nx.DiGraph:
@@ -216,6 +272,7 @@ def analyze_adaptive(
     keep: bool = True,
     boundary: bool = True,
     sigma_cells: float = 2.0,
+    prune: bool | None = None,
 ):
     """Adaptive subdivision from ``2**k_min`` to ``2**k_max`` cells (see the module docstring).
 
@@ -233,6 +290,15 @@ def analyze_adaptive(
     sigma_cells : float, default 2.0
         GP maps: also refine cells whose ±zσ box is wider than this many cells of their
         level along some dimension.
+    prune : bool, optional
+        Sink pruning on the leaves (``escape="conservative"`` only), as
+        :func:`rl_roa.analyze` does on a uniform grid, and with the same default: on above
+        :data:`rl_roa.analysis.PRUNE_AUTO_CELLS` cells at ``k_max``. Labels are those of the
+        unpruned leaf graph; the Morse graph keeps the Morse sets that cannot reach the sink
+        — and only those are refined. A leaf that reaches the sink at its level is refined
+        only where it borders a region of attraction: an attractor whose every coarse
+        neighbourhood reaches the sink is not looked for (the uniform grid at ``k_max`` may
+        still find it). That is what bounds the work where the sink takes most of X.
     padding, confidence, rule, escape, memory_limit, max_image_cells, show_progress, keep
         As for :func:`rl_roa.analyze` (``padding`` is in cells of each leaf's own level).
 
@@ -255,7 +321,12 @@ def analyze_adaptive(
         for k in range(k_min, k_max + 1)
     }
     fine = grids[k_max]
-    fine.check_memory(memory_limit)
+    if prune is None:
+        from rl_roa.analysis import PRUNE_AUTO_CELLS
+
+        prune = fine.n_cells > PRUNE_AUTO_CELLS
+    prune = bool(prune) and escape == "conservative"
+    fine.check_memory(memory_limit, pruned=prune)
     box_map = as_box_map(step, padding=padding, confidence=confidence)
     if not hasattr(box_map, "clear_cache"):
         raise TypeError(
@@ -285,16 +356,27 @@ def analyze_adaptive(
         cap = None
         if not exact and max_image_cells is not None:
             cap = int(max_image_cells * fine.n_cells / grids[int(leaves.level.min())].n_cells)
-        graph = _leaf_graph(leaves, leaf_of_fine, grids[k_min], escape, cap)
+        boxes = _leaf_boxes(leaves, cap, escape)
+        pruned = None
+        if prune:
+            k = leaves.lo.shape[1]
+            pruned = _prune_leaves(fine, leaf_of_fine, boxes[0], boxes[1], boxes[2], k)
+        graph = _leaf_graph(leaves, leaf_of_fine, grids[k_min], boxes, pruned)
         seconds["graph"] += time.perf_counter() - t
         t = time.perf_counter()
         dec = morse_decomposition(graph, fine)
         seconds["morse"] += time.perf_counter() - t
         t = time.perf_counter()
-        leaf_labels = roa_labels(dec, rule=rule, escape=escape)
+        leaf_labels = roa_labels(dec, rule=rule, escape=escape)[: len(leaves.level)]
         seconds["roa"] += time.perf_counter() - t
         levels, counts = np.unique(leaves.level, return_counts=True)
-        history.append({"leaves": dict(zip(levels.tolist(), counts.tolist(), strict=True))})
+        history.append(
+            {
+                "leaves": dict(zip(levels.tolist(), counts.tolist(), strict=True)),
+                "sink_pruned_leaves": 0 if pruned is None else int(np.count_nonzero(pruned)),
+                "morse_sets": dec.n_morse,
+            }
+        )
 
         select = np.zeros(len(leaves.level), dtype=bool)
         for _, members in dec.graph.nodes(data="cells"):
@@ -302,6 +384,10 @@ def analyze_adaptive(
         if boundary:
             edge = boundary_cells(fine, leaf_labels[leaf_of_fine])
             select[np.unique(leaf_of_fine[edge])] = True
+        if pruned is not None:
+            # Pruned leaves have no edges, so their Morse sets are unknown: refine those
+            # that reach the sink only through other leaves (their pieces may not).
+            select |= pruned & ~boxes[2]
         if is_gp:
             width = np.stack([grids[int(lv)].width for lv in leaves.level])
             select |= np.any(2 * z * leaves.sigma > sigma_cells * width, axis=1)
@@ -344,6 +430,7 @@ def analyze_adaptive(
             "map": type(box_map).__name__,
             "median_displacement_cells": float("nan"),
             "too_wide_cells": int(np.count_nonzero(graph.too_wide)),
+            "sink_pruning": prune,
             "adaptive": {
                 "subdivide": [k_min, k_max],
                 "leaves": int(len(leaves.level)),

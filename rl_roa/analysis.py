@@ -303,6 +303,7 @@ def analyze(
             max_image_cells=max_image_cells,
             show_progress=show_progress,
             keep=keep,
+            prune=prune,
         )
     if prune is None:
         prune = grid.n_cells > PRUNE_AUTO_CELLS

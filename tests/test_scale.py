@@ -180,7 +180,7 @@ def test_leaf_graph_is_the_fine_cover_of_every_box(data):
     # the boxes' cover by fine cells reaches, and flag the same too-wide leaves.
     import scipy.sparse as sp
 
-    from rl_roa.adaptive import _leaf_graph, _Leaves
+    from rl_roa.adaptive import _leaf_boxes, _leaf_graph, _Leaves
     from rl_roa.maps import BoxImages
 
     m = data.draw(st.integers(1, 3))
@@ -212,7 +212,8 @@ def test_leaf_graph_is_the_fine_cover_of_every_box(data):
             add(k_max, grids[k_mid].child_cells(mid[deeper], fine).reshape(-1))
     leaf_of_fine = leaves.fine_map()
     assert np.all(leaf_of_fine >= 0)
-    graph = _leaf_graph(leaves, leaf_of_fine, coarse, "conservative", cap)
+    boxes = _leaf_boxes(leaves, cap, "conservative")
+    graph = _leaf_graph(leaves, leaf_of_fine, coarse, boxes)
     n = len(leaves.level)
     lo, hi = leaves.lo.reshape(-1, m), leaves.hi.reshape(-1, m)
     ptr, cells, _, wide = fine.boxes_to_cells(lo, hi, max_cells=cap)
@@ -220,3 +221,70 @@ def test_leaf_graph_is_the_fine_cover_of_every_box(data):
     want = sp.csr_matrix((np.ones(len(rows)), (rows, leaf_of_fine[cells])), shape=(n, n))
     assert (want.astype(bool) != graph.adjacency.astype(bool)).nnz == 0
     np.testing.assert_array_equal(graph.too_wide, wide.reshape(n, 2).any(axis=1))
+    # On a subset (sink pruning): the kept leaves' rows, edges into pruned leaves -> sink.
+    pruned = rng.random(n) < 0.3
+    sub = _leaf_graph(leaves, leaf_of_fine, coarse, boxes, pruned)
+    kept = np.flatnonzero(~pruned)
+    np.testing.assert_array_equal(sub.cell_ids, kept)
+    full = want.astype(bool).tocsr()
+    assert (full[kept][:, kept] != sub.adjacency.astype(bool)).nnz == 0
+    into_pruned = np.asarray(full[kept][:, np.flatnonzero(pruned)].sum(axis=1)).ravel() > 0
+    np.testing.assert_array_equal(sub.escaping, graph.escaping[kept] | into_pruned)
+
+
+def _regions(res):
+    """The labelled regions as cell sets (node numbers differ between graphs)."""
+    return {frozenset(np.flatnonzero(res.labels == a).tolist()) for a in res.attractors}
+
+
+def test_adaptive_sink_pruning_keeps_the_labels_of_the_leaf_graph():
+    # One level (k_min = k_max): the pruned leaf graph against the full one. x1 -> x1 +
+    # 0.6 x1 (x1^2 - 1): the origin attracts |x1| < 1, the lines x1 = ±1 repel, and beyond
+    # them the state leaves X = [-2, 2]^2 (the sink).
+    def phi(x):
+        return np.c_[0.5 * x[:, 0], x[:, 1] + 0.6 * x[:, 1] * (x[:, 1] ** 2 - 1)]
+
+    grid = Grid.from_subdiv([-2.0, -2.0], [2.0, 2.0], 12)
+    full = analyze(TrueMap(phi, padding=1.0), grid, subdivide=(12, 12), prune=False)
+    pruned = analyze(TrueMap(phi, padding=1.0), grid, subdivide=(12, 12), prune=True)
+    uniform = analyze(TrueMap(phi, padding=1.0), grid, prune=True)
+    history = pruned.metadata["adaptive"]["history"]
+    assert history[-1]["sink_pruned_leaves"] > grid.n_cells // 10
+    assert _regions(pruned) == _regions(full) == _regions(uniform)
+    assert len(pruned.attractors) >= 1 and np.mean(pruned.labels >= 0) > 0.3
+    # The pruned Morse graph: the full one's Morse sets that cannot reach the sink.
+    keep = {
+        tuple(c.tolist())
+        for _, c in full.morse_graph.nodes(data="cells")
+        if not full.morse_graph.nodes[_]["reaches_sink"]
+    }
+    got = {tuple(c.tolist()) for _, c in pruned.morse_graph.nodes(data="cells")}
+    assert got <= {tuple(c.tolist()) for _, c in full.morse_graph.nodes(data="cells")}
+    assert keep <= got
+    # Across levels: a coarse grid where every leaf reaches the sink (boxes 1/8 of X wide)
+    # still finds the origin's basin, by refining the leaves that reach the sink only
+    # through others; against the uniform grid at k_max.
+    fine = Grid.from_subdiv([-2.0, -2.0], [2.0, 2.0], 12)
+    uniform = analyze(TrueMap(phi, padding=1.0), fine, prune=True)
+    adaptive = analyze(TrueMap(phi, padding=1.0), fine, subdivide=(6, 12), prune=True)
+    info = adaptive.metadata["adaptive"]
+    assert info["history"][0]["sink_pruned_leaves"] == 64  # all of the 2^6 leaves
+    assert _match(uniform, adaptive) is not None
+    assert _regions(adaptive) == _regions(uniform)
+    assert info["evaluation_fraction"] < 0.8  # measured 0.65
+
+
+def test_adaptive_subdivision_matches_the_uniform_grid_on_acrobot_lqr():
+    # 4-D, the sink takes all of X at every level (RESULTS §7). The adaptive run refines
+    # only the leaves that reach it through others (a quarter of X) and agrees with the
+    # uniform grid at 2^16.
+    from rl_roa.envs.closed_loop import closed_loop_map, default_grid
+
+    phi = closed_loop_map("rl_roa/Acrobot-v0", "lqr", tau=1.0)
+    grid = default_grid("rl_roa/Acrobot-v0", subdiv=16)
+    uniform = analyze(TrueMap(phi), grid, prune=True)
+    adaptive = analyze(TrueMap(phi), grid, subdivide=(12, 16), prune=True)
+    assert _match(uniform, adaptive) is not None
+    assert set(uniform.morse_graph.edges) == set(adaptive.morse_graph.edges)
+    assert np.array_equal(uniform.labels, adaptive.labels)
+    assert adaptive.metadata["adaptive"]["evaluation_fraction"] < 0.85  # measured 0.75
