@@ -7,6 +7,7 @@ the RoA of the goal against a simulated ground truth on a random subset of cells
     .venv/bin/python benchmarks/bench_scale.py --method topmg --subdiv 20
     .venv/bin/python benchmarks/bench_scale.py --method gpmg --subdiv 20 --samples 1000
     .venv/bin/python benchmarks/bench_scale.py --method topmg --subdiv 24 --no-centers
+    .venv/bin/python benchmarks/bench_scale.py --subdiv 20 --subdivide 12 --against-uniform
 
 One torch thread (``torch.set_num_threads(1)``), which also turns on the acrobot's torch
 trigonometry (see ``rl_roa/envs/acrobot.py``).
@@ -41,6 +42,18 @@ def main(argv=None) -> dict:
     p.add_argument("--no-centers", action="store_true", help="TopMG: corners only (paper)")
     p.add_argument("--samples", type=int, default=1000, help="GPMG: initial pairs")
     p.add_argument("--truth-cells", type=int, default=0, help="score on this many cells")
+    p.add_argument(
+        "--subdivide",
+        type=int,
+        default=None,
+        metavar="K_MIN",
+        help="adaptive subdivision from 2^K_MIN cells to 2^subdiv",
+    )
+    p.add_argument(
+        "--against-uniform",
+        action="store_true",
+        help="with --subdivide: also run the uniform grid and compare",
+    )
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
 
@@ -79,7 +92,8 @@ def main(argv=None) -> dict:
         box_map = GPMap(gp, confidence=0.95, padding=args.padding, escaped=pairs.escaped)
         out["pairs"] = int(pairs.n_pairs)
     props_before = phi.propagations
-    res = analyze(box_map, grid, prune=True)
+    subdivide = None if args.subdivide is None else (args.subdivide, args.subdiv)
+    res = analyze(box_map, grid, prune=True, subdivide=subdivide)
     seconds.update(res.seconds)
     seconds["total"] = time.perf_counter() - t0
     env = phi.system
@@ -100,6 +114,25 @@ def main(argv=None) -> dict:
         load_after=[round(x, 2) for x in os.getloadavg()],
         **{k: v for k, v in res.metadata.items() if k != "gp"},
     )
+    if subdivide is not None and args.against_uniform:
+        t = time.perf_counter()
+        box_map.clear_cache()
+        uni = analyze(box_map, grid, prune=True)
+        regions = lambda r: {  # noqa: E731  (labelled regions as cell sets)
+            frozenset(np.flatnonzero(r.labels == a).tolist()) for a in r.attractors
+        }
+        sets = lambda r: {  # noqa: E731
+            frozenset(c.tolist()) for _, c in r.morse_graph.nodes(data="cells")
+        }
+        out["uniform"] = {
+            "seconds": round(time.perf_counter() - t, 2),
+            "evaluations": int(uni.evaluations),
+            "morse_sets": uni.n_morse,
+            "same_morse_sets": sets(uni) == sets(res),
+            "same_regions": regions(uni) == regions(res),
+            "labelled_share": float(np.mean(uni.labels >= 0)),
+        }
+        out["peak_rss_gib"] = round(peak_rss_gib(), 2)
     if args.truth_cells:
         from rl_roa.envs.ground_truth import ground_truth_roa
 
