@@ -86,12 +86,17 @@ def bench_engines(quick: bool, repeats: int = 3) -> list[dict]:
             else:
                 step_ = step
                 grid = Grid.from_subdiv(lower, upper, subdiv)
-            ours, theirs = [], []
+            best_ours = best_theirs = None  # only the fastest run of each is kept alive
             for _ in range(repeats):
-                ours.append(BM.run_ours(step_, grid))
-                theirs.append(BM.run_cmgdb(step_, grid, subdiv, 2048))
-            res, t_ours = min(ours, key=lambda r: r[1]["total"])
-            mg, t_cm = min(theirs, key=lambda r: r[1]["total"])
+                run = BM.run_ours(step_, grid)
+                if best_ours is None or run[1]["total"] < best_ours[1]["total"]:
+                    best_ours = run
+                del run
+                run = BM.run_cmgdb(step_, grid, subdiv, 2048)
+                if best_theirs is None or run[1]["total"] < best_theirs[1]["total"]:
+                    best_theirs = run
+                del run
+            (res, t_ours), (mg, t_cm) = best_ours, best_theirs
             same = BM.compare_morse_graphs(grid, res.morse_graph, mg)
             row = {
                 "system": name,

@@ -131,6 +131,11 @@ def _flat(grid: Grid, multi: np.ndarray) -> np.ndarray:
     return np.where(grid.periodic, np.mod(multi, n), multi) @ grid.strides
 
 
+#: ``prune=None``: a level's leaf graph is built explicitly up to this many box-leaf pairs
+#: (~50 bytes each while they are enumerated), and pruned beyond.
+AUTO_PRUNE_PAIRS = 2**23
+
+
 def _leaf_boxes(leaves: _Leaves, cap_cells, escape: str):
     """Fine index ranges of every leaf's image boxes, and the leaves sent to the sink.
 
@@ -185,7 +190,12 @@ def _prune_leaves(fine: Grid, leaf_of_fine, first, count, to_sink, k: int) -> np
 
 
 def _leaf_graph(
-    leaves: _Leaves, leaf_of_fine, coarse: Grid, boxes, pruned: np.ndarray | None = None
+    leaves: _Leaves,
+    leaf_of_fine,
+    coarse: Grid,
+    boxes,
+    pruned: np.ndarray | None = None,
+    max_pairs: int | None = None,
 ) -> CellGraph:
     """Cell graph on the leaves: each image box reaches the leaves it meets.
 
@@ -198,6 +208,8 @@ def _leaf_graph(
     ``boxes`` is :func:`_leaf_boxes`'s result. With ``pruned`` (leaves known to reach the
     sink) the graph is on the other leaves only (``cell_ids``), an edge into a pruned leaf
     becoming an edge to the sink, as :func:`rl_roa.morse.pruned_cell_graph` does on a grid.
+    More than ``max_pairs`` box-leaf pairs at either stage raise ``GridTooLargeError``
+    before they are formed.
     """
     fine = leaves.fine
     n, k, _ = leaves.lo.shape
@@ -205,7 +217,8 @@ def _leaf_graph(
     ids = np.arange(n) if pruned is None else np.flatnonzero(~pruned)
     sel = (ids[:, None] * k + np.arange(k)).reshape(-1)  # the boxes that get edges
     first, count = first[sel], count[sel]
-    max_pairs = max(2**26, 64 * fine.n_cells)
+    if max_pairs is None:
+        max_pairs = max(2**26, 64 * fine.n_cells)
     ratio = np.asarray(fine.shape, dtype=np.int64) // np.asarray(coarse.shape, dtype=np.int64)
     c_first = np.floor_divide(first, ratio)
     c_count = np.where(count > 0, np.floor_divide(first + count - 1, ratio) - c_first + 1, 0)
@@ -291,14 +304,16 @@ def analyze_adaptive(
         GP maps: also refine cells whose ±zσ box is wider than this many cells of their
         level along some dimension.
     prune : bool, optional
-        Sink pruning on the leaves (``escape="conservative"`` only), as
-        :func:`rl_roa.analyze` does on a uniform grid, and with the same default: on above
-        :data:`rl_roa.analysis.PRUNE_AUTO_CELLS` cells at ``k_max``. Labels are those of the
-        unpruned leaf graph; the Morse graph keeps the Morse sets that cannot reach the sink
-        — and only those are refined. A leaf that reaches the sink at its level is refined
-        only where it borders a region of attraction: an attractor whose every coarse
-        neighbourhood reaches the sink is not looked for (the uniform grid at ``k_max`` may
-        still find it). That is what bounds the work where the sink takes most of X.
+        Sink pruning on the leaves (``escape="conservative"`` only; see
+        :func:`rl_roa.morse.prune_sink`): the leaves that reach the sink get no edges. The
+        labels of a level are those of its unpruned leaf graph, but the Morse sets among
+        pruned leaves are unknown, so refinement changes: every leaf that reaches the sink
+        only *through other leaves* is refined (its pieces may not), one whose own image
+        leaves X only where it borders a region of attraction — an attractor whose coarse
+        cells' images leave X is then not looked for. None (default): a level is pruned
+        only when its explicit leaf graph would exceed :data:`AUTO_PRUNE_PAIRS` box-leaf
+        pairs (as in 4-D, where coarse images cover much of X); True: every level; False:
+        never.
     padding, confidence, rule, escape, memory_limit, max_image_cells, show_progress, keep
         As for :func:`rl_roa.analyze` (``padding`` is in cells of each leaf's own level).
 
@@ -321,12 +336,9 @@ def analyze_adaptive(
         for k in range(k_min, k_max + 1)
     }
     fine = grids[k_max]
-    if prune is None:
-        from rl_roa.analysis import PRUNE_AUTO_CELLS
-
-        prune = fine.n_cells > PRUNE_AUTO_CELLS
-    prune = bool(prune) and escape == "conservative"
-    fine.check_memory(memory_limit, pruned=prune)
+    if escape != "conservative":
+        prune = False  # nothing reaches the sink by leaving X: nothing to prune
+    fine.check_memory(memory_limit, pruned=prune is not False)
     box_map = as_box_map(step, padding=padding, confidence=confidence)
     if not hasattr(box_map, "clear_cache"):
         raise TypeError(
@@ -357,11 +369,19 @@ def analyze_adaptive(
         if not exact and max_image_cells is not None:
             cap = int(max_image_cells * fine.n_cells / grids[int(leaves.level.min())].n_cells)
         boxes = _leaf_boxes(leaves, cap, escape)
-        pruned = None
-        if prune:
+        pruned = graph = None
+        if prune is None:  # explicit when affordable: then every Morse set is known
+            try:
+                graph = _leaf_graph(
+                    leaves, leaf_of_fine, grids[k_min], boxes, max_pairs=AUTO_PRUNE_PAIRS
+                )
+            except GridTooLargeError:
+                graph = None
+        if graph is None and prune is not False:
             k = leaves.lo.shape[1]
             pruned = _prune_leaves(fine, leaf_of_fine, boxes[0], boxes[1], boxes[2], k)
-        graph = _leaf_graph(leaves, leaf_of_fine, grids[k_min], boxes, pruned)
+        if graph is None:
+            graph = _leaf_graph(leaves, leaf_of_fine, grids[k_min], boxes, pruned)
         seconds["graph"] += time.perf_counter() - t
         t = time.perf_counter()
         dec = morse_decomposition(graph, fine)
@@ -373,6 +393,7 @@ def analyze_adaptive(
         history.append(
             {
                 "leaves": dict(zip(levels.tolist(), counts.tolist(), strict=True)),
+                "pruned": pruned is not None,
                 "sink_pruned_leaves": 0 if pruned is None else int(np.count_nonzero(pruned)),
                 "morse_sets": dec.n_morse,
             }
@@ -385,9 +406,14 @@ def analyze_adaptive(
             edge = boundary_cells(fine, leaf_labels[leaf_of_fine])
             select[np.unique(leaf_of_fine[edge])] = True
         if pruned is not None:
-            # Pruned leaves have no edges, so their Morse sets are unknown: refine those
-            # that reach the sink only through other leaves (their pieces may not).
-            select |= pruned & ~boxes[2]
+            # Pruned leaves have no edges, so their Morse sets are unknown: refine every
+            # leaf that reaches the sink only through other leaves (its pieces may not),
+            # whether the prefix sums found it or the explicit graph on the rest did.
+            to_sink = pruned.copy()
+            sink_bit = dec.node_mask([dec.n_morse])
+            kept_to_sink = np.any(dec.cell_reach() & sink_bit, axis=1)
+            to_sink[graph.cell_ids[kept_to_sink]] = True
+            select |= to_sink & ~boxes[2]
         if is_gp:
             width = np.stack([grids[int(lv)].width for lv in leaves.level])
             select |= np.any(2 * z * leaves.sigma > sigma_cells * width, axis=1)
@@ -429,8 +455,8 @@ def analyze_adaptive(
         metadata={
             "map": type(box_map).__name__,
             "median_displacement_cells": float("nan"),
-            "too_wide_cells": int(np.count_nonzero(graph.too_wide)),
-            "sink_pruning": prune,
+            "too_wide_cells": int(np.count_nonzero(boxes[3])),
+            "sink_pruning": any(h["pruned"] for h in history),
             "adaptive": {
                 "subdivide": [k_min, k_max],
                 "leaves": int(len(leaves.level)),

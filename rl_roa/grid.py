@@ -414,6 +414,8 @@ class Grid:
                 f"{total:,} box-cell pairs (~{total * 16 / 2**30:.1f} GiB) exceed max_pairs="
                 f"{max_pairs:,}: the image boxes are too large for this grid"
             )
+        if total == 0:
+            return indptr, np.zeros(0, dtype=dtype), escapes, too_wide
         # Boxes with the same count per dimension share one offset pattern. Sorted by
         # pattern, each group is one contiguous (boxes, c_0, ..., c_{M-1}) block, filled by
         # broadcasting M small per-dimension index vectors (wrapped before they are
@@ -450,9 +452,12 @@ class Grid:
         inverse = np.empty_like(order)
         inverse[order] = np.arange(len(order))
         ones = np.broadcast_to(np.int8(1), sorted_cells.shape)
-        rows = sp.csr_matrix(
+        by_pattern = sp.csr_matrix(
             (ones, sorted_cells, sorted_ptr), shape=(len(per_box), self.n_cells), copy=False
-        )[inverse]
+        )
+        del sorted_cells
+        rows = by_pattern[inverse]
+        del by_pattern
         cells = rows.indices.astype(dtype, copy=False)
         return indptr, cells, escapes, too_wide
 

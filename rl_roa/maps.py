@@ -126,17 +126,18 @@ def _corner_boxes(
     gathered = np.setdiff1d(np.arange(m), plain)
     if gathered.size == 0:
         return lo, hi, invalid
-    block = max(1, 2**22 // 2**m)  # bounds the (block, 2^M, M) temporary
+    values = vertex_images[:, gathered]  # only the columns gathered
+    per = grid.periodic[gathered]
+    period = grid.period[gathered][per]
+    block = max(1, 2**22 // 2**m)  # bounds the (block, 2^M, G) temporary
     for s in range(0, len(cells), block):
         sl = slice(s, s + block)
-        corners = vertex_images[grid.cell_vertices(cells[sl])]  # (b, 2^M, M)
-        per = grid.periodic
+        corners = values[grid.cell_vertices(cells[sl])]  # (b, 2^M, G)
         if per.any():  # lift only these: c + (v - c) would round the others
-            ref = corners[:, :1, :] if reference is None else reference[sl, None, :]
+            c = corners[..., per]
+            ref = c[:, :1, :] if reference is None else reference[sl][:, gathered][:, None, per]
             with np.errstate(invalid="ignore"):  # inf − inf: flagged invalid below anyway
-                lifted = ref[..., per] + grid.wrap_difference(corners - ref)[..., per]
-            corners[..., per] = lifted
-        corners = corners[:, :, gathered]
+                corners[..., per] = ref + (np.mod(c - ref + period / 2, period) - period / 2)
         invalid[sl] |= ~np.all(np.isfinite(corners), axis=(1, 2))
         lo[sl, gathered] = corners.min(axis=1)
         hi[sl, gathered] = corners.max(axis=1)

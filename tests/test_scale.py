@@ -274,17 +274,37 @@ def test_adaptive_sink_pruning_keeps_the_labels_of_the_leaf_graph():
     assert info["evaluation_fraction"] < 0.8  # measured 0.65
 
 
+def test_adaptive_default_keeps_an_attractor_whose_coarse_images_leave_x():
+    # The fixed point (0.95, 0) lies a tenth of a coarse cell from the edge of X: at 2^4
+    # cells its padded image leaves X, so a pruned leaf graph cannot see its Morse set. The
+    # default builds small leaf graphs explicitly and finds it; forced pruning stays sound.
+    def phi(x):
+        return np.c_[0.95 - 0.5 * (x[:, 0] - 0.95), 0.5 * x[:, 1]]
+
+    grid = Grid.from_subdiv([-1.0, -1.0], [1.0, 1.0], 12)
+    uniform = analyze(TrueMap(phi, padding=1.0), grid)
+    adaptive = analyze(TrueMap(phi, padding=1.0), grid, subdivide=(4, 12))
+    assert len(uniform.attractors) == 1
+    assert _match(uniform, adaptive) is not None
+    assert _regions(adaptive) == _regions(uniform)
+    assert not any(h["pruned"] for h in adaptive.metadata["adaptive"]["history"])
+    forced = analyze(TrueMap(phi, padding=1.0), grid, subdivide=(4, 12), prune=True)
+    assert np.all(uniform.labels[forced.labels >= 0] >= 0)
+
+
 def test_adaptive_subdivision_matches_the_uniform_grid_on_acrobot_lqr():
-    # 4-D, the sink takes all of X at every level (RESULTS §7). The adaptive run refines
-    # only the leaves that reach it through others (a quarter of X) and agrees with the
-    # uniform grid at 2^16.
+    # 4-D, the sink takes all of X at every level (RESULTS §7). The 2^12 leaf graph is built
+    # explicitly (one Morse set, all refined); from 2^13 on the leaf graphs are too large
+    # and pruned, and only the leaves that reach the sink through others are refined.
     from rl_roa.envs.closed_loop import closed_loop_map, default_grid
 
     phi = closed_loop_map("rl_roa/Acrobot-v0", "lqr", tau=1.0)
     grid = default_grid("rl_roa/Acrobot-v0", subdiv=16)
     uniform = analyze(TrueMap(phi), grid, prune=True)
-    adaptive = analyze(TrueMap(phi), grid, subdivide=(12, 16), prune=True)
+    adaptive = analyze(TrueMap(phi), grid, subdivide=(12, 16))
     assert _match(uniform, adaptive) is not None
     assert set(uniform.morse_graph.edges) == set(adaptive.morse_graph.edges)
     assert np.array_equal(uniform.labels, adaptive.labels)
-    assert adaptive.metadata["adaptive"]["evaluation_fraction"] < 0.85  # measured 0.75
+    history = adaptive.metadata["adaptive"]["history"]
+    assert not history[0]["pruned"] and all(h["pruned"] for h in history[1:])
+    assert adaptive.metadata["adaptive"]["evaluation_fraction"] < 1.0  # measured 0.93
