@@ -3,41 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
-from rl_roa.envs.base import BenchmarkEnv
+from rl_roa.envs.base import BenchmarkEnv, fast_cos, fast_sin
 
 __all__ = ["AcrobotEnv"]
-
-#: Batches at least this large take their sines and cosines from torch (vectorised SLEEF
-#: kernels, ~1-2 ns an element here against ~9 ns for numpy's float64 ``sin``, which made
-#: the trigonometry 70 % of an RK4 step: 2x the state-steps a second), but only when torch
-#: runs single-threaded (``torch.set_num_threads(1)``, as the benchmarks do). With more
-#: threads its pool, woken for every small op, made them ~10x *slower* than numpy on a shared
-#: 2-core machine, and switching the global thread count per call cost all of the gain; so
-#: then, and for small batches, numpy is used.
-_TORCH_TRIG_MIN = 1024
-
-
-def _torch_trig(n: int):
-    """The torch module when it should take the trigonometry of ``n`` elements, else None."""
-    if n < _TORCH_TRIG_MIN:
-        return None
-    try:
-        import torch
-    except ImportError:  # pragma: no cover - torch is a dependency of the engine
-        return None
-    return torch if torch.get_num_threads() == 1 else None
 
 
 def _sin_cos(*angles: np.ndarray) -> list[np.ndarray]:
     """Sines of ``angles`` and the cosine of ``angles[-1]``, as numpy arrays."""
-    torch = _torch_trig(angles[0].size)
-    if torch is None:
-        return [np.sin(a) for a in angles] + [np.cos(angles[-1])]
-    with torch.no_grad():
-        ts = [torch.from_numpy(np.ascontiguousarray(a)) for a in angles]
-        out = [torch.sin(t).numpy() for t in ts]
-        out.append(torch.cos(ts[-1]).numpy())
-    return out
+    return [fast_sin(x) for x in angles] + [fast_cos(angles[-1])]
 
 
 class AcrobotEnv(BenchmarkEnv):

@@ -28,7 +28,49 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-__all__ = ["BoxGoal", "BenchmarkEnv", "wrap_states"]
+__all__ = ["BoxGoal", "BenchmarkEnv", "fast_cos", "fast_sin", "wrap_states"]
+
+#: Batches at least this large take their sines and cosines from torch (vectorised SLEEF
+#: kernels, ~1 ns an element here against ~9 ns for numpy's float64 ``sin``, which made the
+#: trigonometry most of an RK4 step of the pendulum and the acrobot), but only when torch
+#: runs single-threaded (``torch.set_num_threads(1)``, as the benchmarks do). With more
+#: threads its pool, woken for every small op, made them ~10x *slower* than numpy on a shared
+#: 2-core machine, and switching the global thread count per call cost all of the gain; so
+#: then, and for small batches, numpy is used. Results agree with numpy's to ~1 ulp.
+_TORCH_TRIG_MIN = 1024
+
+
+def _torch_trig(n: int):
+    """The torch module when it should take the trigonometry of ``n`` elements, else None."""
+    if n < _TORCH_TRIG_MIN:
+        return None
+    try:
+        import torch
+    except ImportError:  # pragma: no cover - torch is a dependency of the engine
+        return None
+    return torch if torch.get_num_threads() == 1 else None
+
+
+def _trig(name: str, a: np.ndarray, out: np.ndarray | None) -> np.ndarray:
+    torch = _torch_trig(np.size(a))
+    if torch is None:
+        return getattr(np, name)(a, out=out)
+    with torch.no_grad():
+        res = getattr(torch, name)(torch.from_numpy(np.ascontiguousarray(a, dtype=np.float64)))
+    if out is None:
+        return res.numpy()
+    out[...] = res.numpy()
+    return out
+
+
+def fast_sin(a: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """``np.sin(a, out=out)``, from torch's kernels where that is faster (see above)."""
+    return _trig("sin", a, out)
+
+
+def fast_cos(a: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """``np.cos(a, out=out)``, from torch's kernels where that is faster (see above)."""
+    return _trig("cos", a, out)
 
 
 def wrap_states(states: np.ndarray, low: np.ndarray, high: np.ndarray, periodic: np.ndarray):

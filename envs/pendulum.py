@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from rl_roa.envs.base import BenchmarkEnv
+from rl_roa.envs.base import BenchmarkEnv, fast_sin
 
 __all__ = ["PendulumEnv"]
 
@@ -76,7 +76,7 @@ class PendulumEnv(BenchmarkEnv):
         out = np.empty_like(x)
         out[0] = x[1]
         acc = out[1]
-        np.sin(x[0], out=acc)
+        fast_sin(x[0], out=acc)
         acc *= self.g / self.length
         acc += u[0] * (1.0 / self.inertia)
         acc -= (self.damping / self.inertia) * x[1]

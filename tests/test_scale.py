@@ -152,13 +152,15 @@ def test_subdivide_rejects_bad_levels():
         analyze(lambda x: 0.5 * x, grid, subdivide=(6, 4))
 
 
-def test_acrobot_torch_trigonometry_matches_numpy():
+@pytest.mark.parametrize("env_id", ["rl_roa/Acrobot-v0", "rl_roa/Pendulum-v0"])
+def test_torch_trigonometry_matches_numpy(env_id):
     torch = pytest.importorskip("torch")
     from rl_roa.envs.controllers import make_env
 
-    env = make_env("rl_roa/Acrobot-v0")
+    env = make_env(env_id)
     rng = np.random.default_rng(0)
-    x = rng.uniform(env.state_space.low, env.state_space.high, (4096, 4))
+    m = env.state_space.shape[0]
+    x = rng.uniform(env.state_space.low, env.state_space.high, (4096, m))
     u = rng.uniform(-1, 1, (4096, 1))
     threads = torch.get_num_threads()
     try:
