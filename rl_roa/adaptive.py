@@ -6,7 +6,9 @@
 - the cells of Morse sets,
 - the cells next to a boundary between regions of attraction (labels that differ across a
   face, undecided cells included), and
-- with a GP map, the cells whose σ box spans more than ``sigma_cells`` cells of their level,
+- optionally, with a GP map, the cells whose σ box spans more than ``sigma_cells`` cells of
+  their level (off by default: splitting a cell shrinks the spread of its corner means, not
+  σ, so where σ dominates an image it only adds GP predictions — new *data* is what helps),
 
 until they reach ``2**k_max`` cells. CMGDB's adaptive mode refines Morse sets only, so its
 RoA boundaries stay at the coarse level; here they end at the fine level.
@@ -284,7 +286,7 @@ def analyze_adaptive(
     show_progress: bool = False,
     keep: bool = True,
     boundary: bool = True,
-    sigma_cells: float = 2.0,
+    sigma_cells: float | None = None,
     prune: bool | None = None,
 ):
     """Adaptive subdivision from ``2**k_min`` to ``2**k_max`` cells (see the module docstring).
@@ -300,9 +302,11 @@ def analyze_adaptive(
         ``(k_min, k_max)`` with ``0 <= k_min <= k_max``.
     boundary : bool, default True
         Refine the cells next to RoA boundaries (False: Morse sets only, like CMGDB).
-    sigma_cells : float, default 2.0
+    sigma_cells : float, optional
         GP maps: also refine cells whose ±zσ box is wider than this many cells of their
-        level along some dimension.
+        level along some dimension. None (default): no such rule. Measured on Pendulum-LQR
+        (1,500 pairs, 2^14): with 2.0 the GP is evaluated 1.6× as often as on the uniform
+        grid for the same RoA; without, 0.84–0.90× for roa_ratio 0.938–0.940 (uniform 0.936).
     prune : bool, optional
         Sink pruning on the leaves (``escape="conservative"`` only; see
         :func:`rl_roa.morse.prune_sink`): the leaves that reach the sink get no edges. The
@@ -414,7 +418,7 @@ def analyze_adaptive(
             kept_to_sink = np.any(dec.cell_reach() & sink_bit, axis=1)
             to_sink[graph.cell_ids[kept_to_sink]] = True
             select |= to_sink & ~boxes[2]
-        if is_gp:
+        if is_gp and sigma_cells is not None:
             width = np.stack([grids[int(lv)].width for lv in leaves.level])
             select |= np.any(2 * z * leaves.sigma > sigma_cells * width, axis=1)
         select &= leaves.level < k_max

@@ -310,3 +310,33 @@ def test_adaptive_subdivision_matches_the_uniform_grid_on_acrobot_lqr():
     history = adaptive.metadata["adaptive"]["history"]
     assert not history[0]["pruned"] and all(h["pruned"] for h in history[1:])
     assert adaptive.metadata["adaptive"]["evaluation_fraction"] < 1.0  # measured 0.93
+
+
+def test_adaptive_subdivision_with_a_gp_map_matches_the_uniform_grid():
+    # GPMap on Pendulum-LQR: the adaptive run's goal RoA is the uniform grid's to within a
+    # few cells, at fewer GP evaluations (vertex means and centre σ).
+    import warnings
+
+    from rl_roa.envs.closed_loop import closed_loop_map, default_grid
+
+    from rl_roa import GPMap, GPSurrogate
+    from rl_roa.data import rollout_pairs, sample_states
+    from rl_roa.refine import goal_attractor
+
+    phi = closed_loop_map("rl_roa/Pendulum-v0", "lqr", tau=1.0)
+    grid = default_grid("rl_roa/Pendulum-v0", subdiv=14)
+    pairs = rollout_pairs(phi, sample_states(grid, 1500, seed=0), grid)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        gp = GPSurrogate.fit(pairs.X, pairs.Y, grid, seed=0)
+    goal = phi.system.goal
+    runs = {}
+    for name, sub in (("uniform", None), ("adaptive", (10, 14))):
+        res = analyze(GPMap(gp, escaped=pairs.escaped), grid, subdivide=sub)
+        node = goal_attractor(res, goal.center, goal.halfwidth)
+        assert node is not None, name
+        runs[name] = (res, res.labels == node)
+    (_, u_roa), (ada, a_roa) = runs["uniform"], runs["adaptive"]
+    assert u_roa.mean() > 0.2
+    assert np.mean(u_roa != a_roa) < 0.02
+    assert ada.metadata["adaptive"]["evaluation_fraction"] < 0.95  # measured 0.84
