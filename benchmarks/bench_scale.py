@@ -54,6 +54,12 @@ def main(argv=None) -> dict:
         action="store_true",
         help="with --subdivide: also run the uniform grid and compare",
     )
+    p.add_argument(
+        "--adaptive-prune",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="with --subdivide: sink pruning per level (auto: when the leaf graph is large)",
+    )
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
 
@@ -93,7 +99,11 @@ def main(argv=None) -> dict:
         out["pairs"] = int(pairs.n_pairs)
     props_before = phi.propagations
     subdivide = None if args.subdivide is None else (args.subdivide, args.subdiv)
-    res = analyze(box_map, grid, prune=True, subdivide=subdivide)
+    # Uniform: prune (the 2^20 graph would not fit otherwise). Adaptive: --adaptive-prune.
+    prune = (
+        True if subdivide is None else {"auto": None, "on": True, "off": False}[args.adaptive_prune]
+    )
+    res = analyze(box_map, grid, prune=prune, subdivide=subdivide)
     seconds.update(res.seconds)
     seconds["total"] = time.perf_counter() - t0
     env = phi.system

@@ -191,6 +191,30 @@ def _prune_leaves(fine: Grid, leaf_of_fine, first, count, to_sink, k: int) -> np
     return reach
 
 
+def _coarse_ranges(first, count, fine: Grid, coarse: Grid):
+    """The coarse index ranges of fine index ranges (zero count where the box is empty)."""
+    ratio = np.asarray(fine.shape, dtype=np.int64) // np.asarray(coarse.shape, dtype=np.int64)
+    c_first = np.floor_divide(first, ratio)
+    c_count = np.where(count > 0, np.floor_divide(first + count - 1, ratio) - c_first + 1, 0)
+    c_count[np.any(count == 0, axis=1)] = 0
+    return c_first, c_count
+
+
+def _leaf_pairs(leaves: _Leaves, leaf_of_fine, coarse: Grid, boxes) -> int:
+    """Box-cell pairs :func:`_leaf_graph` would enumerate, counted without forming them.
+
+    The coarse cells each box meets, plus the fine cells it meets inside split coarse
+    cells (a prefix-sum query on the fine grid).
+    """
+    first, count = boxes[0], boxes[1]
+    _, c_count = _coarse_ranges(first, count, leaves.fine, coarse)
+    stage1 = int(np.prod(c_count, axis=1).sum())
+    split = leaves.level[leaf_of_fine] > round(np.log2(coarse.n_cells))
+    if not split.any():
+        return stage1
+    return stage1 + int(leaves.fine.box_counts(split, first, count).sum())
+
+
 def _leaf_graph(
     leaves: _Leaves,
     leaf_of_fine,
@@ -222,9 +246,7 @@ def _leaf_graph(
     if max_pairs is None:
         max_pairs = max(2**26, 64 * fine.n_cells)
     ratio = np.asarray(fine.shape, dtype=np.int64) // np.asarray(coarse.shape, dtype=np.int64)
-    c_first = np.floor_divide(first, ratio)
-    c_count = np.where(count > 0, np.floor_divide(first + count - 1, ratio) - c_first + 1, 0)
-    c_count[np.any(count == 0, axis=1)] = 0
+    c_first, c_count = _coarse_ranges(first, count, fine, coarse)
     box, c_multi = _enumerate(c_first, c_count, max_pairs)
     coarse_leaf = np.full(coarse.n_cells, -1, dtype=np.int64)  # leaf id, or -1 if split
     at_coarse = np.flatnonzero(leaves.level == round(np.log2(coarse.n_cells)))
@@ -373,19 +395,15 @@ def analyze_adaptive(
         if not exact and max_image_cells is not None:
             cap = int(max_image_cells * fine.n_cells / grids[int(leaves.level.min())].n_cells)
         boxes = _leaf_boxes(leaves, cap, escape)
-        pruned = graph = None
-        if prune is None:  # explicit when affordable: then every Morse set is known
-            try:
-                graph = _leaf_graph(
-                    leaves, leaf_of_fine, grids[k_min], boxes, max_pairs=AUTO_PRUNE_PAIRS
-                )
-            except GridTooLargeError:
-                graph = None
-        if graph is None and prune is not False:
+        pruned = None
+        # None: explicit when affordable (then every Morse set is known), else pruned.
+        if prune or (
+            prune is None
+            and _leaf_pairs(leaves, leaf_of_fine, grids[k_min], boxes) > AUTO_PRUNE_PAIRS
+        ):
             k = leaves.lo.shape[1]
             pruned = _prune_leaves(fine, leaf_of_fine, boxes[0], boxes[1], boxes[2], k)
-        if graph is None:
-            graph = _leaf_graph(leaves, leaf_of_fine, grids[k_min], boxes, pruned)
+        graph = _leaf_graph(leaves, leaf_of_fine, grids[k_min], boxes, pruned)
         seconds["graph"] += time.perf_counter() - t
         t = time.perf_counter()
         dec = morse_decomposition(graph, fine)

@@ -182,7 +182,7 @@ def test_leaf_graph_is_the_fine_cover_of_every_box(data):
     # the boxes' cover by fine cells reaches, and flag the same too-wide leaves.
     import scipy.sparse as sp
 
-    from rl_roa.adaptive import _leaf_boxes, _leaf_graph, _Leaves
+    from rl_roa.adaptive import _coarse_ranges, _leaf_boxes, _leaf_graph, _leaf_pairs, _Leaves
     from rl_roa.maps import BoxImages
 
     m = data.draw(st.integers(1, 3))
@@ -223,6 +223,11 @@ def test_leaf_graph_is_the_fine_cover_of_every_box(data):
     want = sp.csr_matrix((np.ones(len(rows)), (rows, leaf_of_fine[cells])), shape=(n, n))
     assert (want.astype(bool) != graph.adjacency.astype(bool)).nnz == 0
     np.testing.assert_array_equal(graph.too_wide, wide.reshape(n, 2).any(axis=1))
+    # The pair count that decides pruning: coarse cells met + fine cells met in split ones.
+    _, c_count = _coarse_ranges(boxes[0], boxes[1], fine, coarse)
+    split = leaves.level[leaf_of_fine] > k_min
+    expected = int(np.prod(c_count, axis=1).sum()) + int(np.count_nonzero(split[cells]))
+    assert _leaf_pairs(leaves, leaf_of_fine, coarse, boxes) == expected
     # On a subset (sink pruning): the kept leaves' rows, edges into pruned leaves -> sink.
     pruned = rng.random(n) < 0.3
     sub = _leaf_graph(leaves, leaf_of_fine, coarse, boxes, pruned)
