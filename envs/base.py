@@ -30,20 +30,18 @@ from gymnasium import spaces
 
 __all__ = ["BoxGoal", "BenchmarkEnv", "fast_cos", "fast_sin", "wrap_states"]
 
-#: Batches at least this large take their sines and cosines from torch (vectorised SLEEF
-#: kernels, ~1 ns an element here against ~9 ns for numpy's float64 ``sin``, which made the
-#: trigonometry most of an RK4 step of the pendulum and the acrobot), but only when torch
-#: runs single-threaded (``torch.set_num_threads(1)``, as the benchmarks do). With more
-#: threads its pool, woken for every small op, made them ~10x *slower* than numpy on a shared
-#: 2-core machine, and switching the global thread count per call cost all of the gain; so
-#: then, and for small batches, numpy is used. Results agree with numpy's to ~1 ulp.
-_TORCH_TRIG_MIN = 1024
 
-
-def _torch_trig(n: int):
-    """The torch module when it should take the trigonometry of ``n`` elements, else None."""
-    if n < _TORCH_TRIG_MIN:
-        return None
+#: Sines and cosines come from torch (vectorised SLEEF kernels, ~1 ns an element here
+#: against ~9 ns for numpy's float64 ``sin``, which made the trigonometry most of an RK4 step
+#: of the pendulum and the acrobot) whenever torch runs single-threaded
+#: (``torch.set_num_threads(1)``, as the benchmarks do). With more threads its pool, woken
+#: for every small op, made them ~10x *slower* than numpy on a shared 2-core machine, and
+#: switching the global thread count per call cost all of the gain; so then numpy is used.
+#: The choice never depends on the batch size: torch's results do not depend on it either
+#: (checked elementwise), so a state's image is the same in any chunk (the two libraries
+#: differ by an ulp on ~0.2 % of inputs).
+def _torch_trig():
+    """The torch module when it should take the trigonometry, else None."""
     try:
         import torch
     except ImportError:  # pragma: no cover - torch is a dependency of the engine
@@ -52,11 +50,11 @@ def _torch_trig(n: int):
 
 
 def _trig(name: str, a: np.ndarray, out: np.ndarray | None) -> np.ndarray:
-    torch = _torch_trig(np.size(a))
+    torch = _torch_trig()
     if torch is None:
         return getattr(np, name)(a, out=out)
     with torch.no_grad():
-        res = getattr(torch, name)(torch.from_numpy(np.ascontiguousarray(a, dtype=np.float64)))
+        res = getattr(torch, name)(torch.from_numpy(np.require(a, np.float64, ["C", "W"])))
     if out is None:
         return res.numpy()
     out[...] = res.numpy()

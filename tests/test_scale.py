@@ -168,6 +168,9 @@ def test_torch_trigonometry_matches_numpy(env_id):
         slow = env.step_batch(x, u)  # numpy path (torch not single-threaded)
         torch.set_num_threads(1)
         fast = env.step_batch(x, u)  # torch sines and cosines
+        # A state's image does not depend on the batch it comes in (maps are chunked).
+        pieces = [env.step_batch(x[i : i + 7], u[i : i + 7]) for i in range(0, 4096, 7)]
+        assert np.array_equal(np.concatenate(pieces), fast)
     finally:
         torch.set_num_threads(threads)
     np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-12)
