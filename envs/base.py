@@ -21,6 +21,7 @@ Conventions
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -41,12 +42,12 @@ __all__ = ["BoxGoal", "BenchmarkEnv", "fast_cos", "fast_sin", "wrap_states"]
 #: (checked elementwise), so a state's image is the same in any chunk (the two libraries
 #: differ by an ulp on ~0.2 % of inputs).
 def _torch_trig():
-    """The torch module when it should take the trigonometry, else None."""
-    try:
-        import torch
-    except ImportError:  # pragma: no cover - torch is a dependency of the engine
-        return None
-    return torch if torch.get_num_threads() == 1 else None
+    """The torch module when it should take the trigonometry, else None.
+
+    Never imports torch (a second or more): whoever set its thread count has imported it.
+    """
+    torch = sys.modules.get("torch")
+    return torch if torch is not None and torch.get_num_threads() == 1 else None
 
 
 def _trig(name: str, a: np.ndarray, out: np.ndarray | None) -> np.ndarray:
@@ -62,12 +63,12 @@ def _trig(name: str, a: np.ndarray, out: np.ndarray | None) -> np.ndarray:
 
 
 def fast_sin(a: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-    """``np.sin(a, out=out)``, from torch's kernels where that is faster (see above)."""
+    """``np.sin(a, out=out)`` in float64, from torch's kernels where faster (see above)."""
     return _trig("sin", a, out)
 
 
 def fast_cos(a: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-    """``np.cos(a, out=out)``, from torch's kernels where that is faster (see above)."""
+    """``np.cos(a, out=out)`` in float64, from torch's kernels where faster (see above)."""
     return _trig("cos", a, out)
 
 

@@ -362,6 +362,7 @@ def analyze_adaptive(
         for k in range(k_min, k_max + 1)
     }
     fine = grids[k_max]
+    prune = None if prune is None else bool(prune)
     if escape != "conservative":
         prune = False  # nothing reaches the sink by leaving X: nothing to prune
     fine.check_memory(memory_limit, pruned=prune is not False)
@@ -477,7 +478,7 @@ def analyze_adaptive(
         metadata={
             "map": type(box_map).__name__,
             "median_displacement_cells": float("nan"),
-            "too_wide_cells": int(np.count_nonzero(boxes[3])),
+            "too_wide_cells": int(np.count_nonzero(boxes[3][leaf_of_fine])),  # fine cells
             "sink_pruning": any(h["pruned"] for h in history),
             "adaptive": {
                 "subdivide": [k_min, k_max],

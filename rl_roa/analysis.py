@@ -269,6 +269,9 @@ def analyze(
         ``(k_min, k_max)``: adaptive subdivision from ``2**k_min`` to ``2**k_max`` cells
         (see :func:`rl_roa.adaptive.analyze_adaptive`); ``grid`` then only gives X and its
         periodic dimensions, and the result is on the uniform grid of ``2**k_max`` cells.
+        ``prune`` then means, per level: None — pruned only when its leaf graph would pass
+        :data:`rl_roa.adaptive.AUTO_PRUNE_PAIRS` pairs; True / False — always / never. The
+        σ refinement rule (``sigma_cells``) is :func:`~rl_roa.adaptive.analyze_adaptive`'s.
 
     Returns
     -------

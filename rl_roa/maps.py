@@ -126,7 +126,8 @@ def _corner_boxes(
     gathered = np.setdiff1d(np.arange(m), plain)
     if gathered.size == 0:
         return lo, hi, invalid
-    values = vertex_images[:, gathered]  # only the columns gathered
+    # Only the columns gathered (no copy when that is all of them, as for a subset).
+    values = vertex_images if gathered.size == m else vertex_images[:, gathered]
     per = grid.periodic[gathered]
     period = grid.period[gathered][per]
     block = max(1, 2**22 // 2**m)  # bounds the (block, 2^M, G) temporary

@@ -174,6 +174,7 @@ def test_torch_trigonometry_matches_numpy(env_id):
     finally:
         torch.set_num_threads(threads)
     np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-12)
+    assert not np.array_equal(fast, slow)  # the torch path did run (an ulp apart somewhere)
 
 
 @settings(max_examples=40, deadline=None)
@@ -298,8 +299,11 @@ def test_adaptive_default_keeps_an_attractor_whose_coarse_images_leave_x():
     assert _match(uniform, adaptive) is not None
     assert _regions(adaptive) == _regions(uniform)
     assert not any(h["pruned"] for h in adaptive.metadata["adaptive"]["history"])
+    # Forced pruning at every level loses it (the documented trade-off), and certifies
+    # nothing else instead.
     forced = analyze(TrueMap(phi, padding=1.0), grid, subdivide=(4, 12), prune=True)
-    assert np.all(uniform.labels[forced.labels >= 0] >= 0)
+    assert forced.metadata["adaptive"]["history"][0]["sink_pruned_leaves"] == 16
+    assert not np.any(forced.labels >= 0)
 
 
 def test_adaptive_subdivision_matches_the_uniform_grid_on_acrobot_lqr():
