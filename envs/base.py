@@ -21,6 +21,7 @@ Conventions
 
 from __future__ import annotations
 
+import contextlib
 import sys
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -29,7 +30,15 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-__all__ = ["BoxGoal", "BenchmarkEnv", "fast_cos", "fast_sin", "wrap_states"]
+__all__ = [
+    "BoxGoal",
+    "BenchmarkEnv",
+    "fast_cos",
+    "fast_sin",
+    "trig_backend",
+    "using_trig",
+    "wrap_states",
+]
 
 
 #: Sines and cosines come from torch (vectorised SLEEF kernels, ~1 ns an element here
@@ -41,13 +50,44 @@ __all__ = ["BoxGoal", "BenchmarkEnv", "fast_cos", "fast_sin", "wrap_states"]
 #: The choice never depends on the batch size: torch's results do not depend on it either
 #: (checked elementwise), so a state's image is the same in any chunk (the two libraries
 #: differ by an ulp on ~0.2 % of inputs).
+_FORCED_TRIG: str | None = None  # set by using_trig
+
+
 def _torch_trig():
     """The torch module when it should take the trigonometry, else None.
 
-    Never imports torch (a second or more): whoever set its thread count has imported it.
+    Never imports torch (a second or more) unless forced: whoever set its thread count has
+    imported it.
     """
+    if _FORCED_TRIG is not None:
+        if _FORCED_TRIG == "numpy":
+            return None
+        import torch
+
+        return torch
     torch = sys.modules.get("torch")
     return torch if torch is not None and torch.get_num_threads() == 1 else None
+
+
+def trig_backend() -> str:
+    """``"torch"`` or ``"numpy"``: what :func:`fast_sin` / :func:`fast_cos` use right now."""
+    return "numpy" if _torch_trig() is None else "torch"
+
+
+@contextlib.contextmanager
+def using_trig(backend: str):
+    """Force the trigonometry backend (``"torch"`` or ``"numpy"``) inside the block.
+
+    For a worker process, to match the process that sent it the work (they differ by an ulp).
+    """
+    global _FORCED_TRIG
+    if backend not in ("torch", "numpy"):
+        raise ValueError(f"backend must be 'torch' or 'numpy', got {backend!r}")
+    before, _FORCED_TRIG = _FORCED_TRIG, backend
+    try:
+        yield
+    finally:
+        _FORCED_TRIG = before
 
 
 def _trig(name: str, a: np.ndarray, out: np.ndarray | None) -> np.ndarray:

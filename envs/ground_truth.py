@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from rl_roa.envs.base import trig_backend, using_trig
 from rl_roa.envs.closed_loop import as_system
 
 __all__ = ["GroundTruth", "ground_truth_roa", "default_cache_dir"]
@@ -168,10 +169,15 @@ def _simulate(system, controller, x, n_periods, substeps, hold_periods, exits_fa
 
 
 def _simulate_cells(args, chunk):
-    """One chunk of cells (a parallel task): success flags of their samples and steps."""
-    sysobj, controller, grid, spc, n_periods, substeps, hold_periods, exits_fail = args
+    """One chunk of cells (a parallel task): success flags of their samples and steps.
+
+    Runs with the caller's trigonometry backend, so that a worker's trajectories are the
+    caller's to the bit.
+    """
+    sysobj, controller, grid, spc, n_periods, substeps, hold_periods, exits_fail, trig = args
     x = grid.sub_cell_points(spc, chunk)
-    return _simulate(sysobj, controller, x, n_periods, substeps, hold_periods, exits_fail)
+    with using_trig(trig):
+        return _simulate(sysobj, controller, x, n_periods, substeps, hold_periods, exits_fail)
 
 
 def ground_truth_roa(
@@ -274,6 +280,7 @@ def ground_truth_roa(
         "goal": [sysobj.goal.center.tolist(), sysobj.goal.halfwidth.tolist()],
         "cells": None if cells is None else hashlib.sha256(cells.tobytes()).hexdigest(),
         "exits_fail": bool(exits_fail),
+        "trig": trig_backend(),  # torch and numpy differ by an ulp (envs.base.fast_sin)
     }
     key = hashlib.sha256(json.dumps(params, sort_keys=True, default=str).encode()).hexdigest()
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
@@ -324,7 +331,17 @@ def ground_truth_roa(
 
         task = partial(
             _simulate_cells,
-            (sysobj, controller, grid, spc, n_periods, substeps, hold_periods, exits_fail),
+            (
+                sysobj,
+                controller,
+                grid,
+                spc,
+                n_periods,
+                substeps,
+                hold_periods,
+                exits_fail,
+                params["trig"],
+            ),
         )
         chunks = [todo[c0 : c0 + cells_per_chunk] for c0 in range(0, len(todo), cells_per_chunk)]
         done = parallel_map(task, chunks, ray_address=ray_address, num_cpus=num_cpus)
