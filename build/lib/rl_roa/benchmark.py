@@ -1,0 +1,446 @@
+"""The paper's Tables II and III as one command: ``rl-roa benchmark --suite paper``.
+
+Every row of Table II (a system and its controller) is run with every applicable method —
+GPMG, TopMG and the Lyapunov baselines — on the same grid, and scored against the same
+simulated ground truth (DESIGN §2): ``roa_ratio``, ``false_positive``, ``propagations`` and
+seconds, with the paper's figures beside ours. Ground truths are cached on disk.
+
+Sits on top of the engine (it imports the envs), like the CLI.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["Row", "ROWS", "run_method", "run_paper_suite", "format_tables"]
+
+POLICIES = Path(__file__).resolve().parents[1] / "train" / "policies"
+
+
+@dataclass(frozen=True)
+class Row:
+    """One row of the paper's Table II.
+
+    ``paper`` maps a method to its (roa_ratio, propagations) in the paper (None where the
+    paper has no figure). ``gpmg`` holds the GPMG budget: initial samples, rounds, samples
+    per round; ``quick`` the same for ``--quick`` runs together with a smaller grid.
+    """
+
+    key: str
+    label: str
+    env_id: str
+    controller: str
+    subdiv: int
+    methods: tuple[str, ...]
+    paper: dict[str, tuple[float | None, float | None]]
+    gpmg: tuple[int, int, int] = (300, 0, 10)
+    quick_subdiv: int = 12
+    quick_gpmg: tuple[int, int, int] = (200, 0, 10)
+    tau: float | None = None
+    padding: float = 1.0
+    # "ignore" where the dynamics keep X invariant and the attractor lies on X's boundary
+    # (car at its speed limit, landed lander): the authors' labelling.
+    escape: str = "conservative"
+    baseline_kwargs: dict[str, Any] = field(default_factory=dict)
+    # Passed to gpmg (e.g. counterexample checks and the final audit).
+    gpmg_kwargs: dict[str, Any] = field(default_factory=dict)
+    # Ground truth on this many random cells only (None: every cell): 4-D grids of 2^20
+    # cells would need ~10^10 simulated steps for all of them. Scores are then the subset
+    # estimates of GroundTruth.scores.
+    truth_cells: int | None = None
+
+    @property
+    def learned(self) -> bool:
+        """Whether the controller is a trained policy (a .zip under ``train/policies``)."""
+        return self.controller.endswith(".zip")
+
+
+ANALYTIC = ("gpmg", "topmg", "llqr", "lsos", "lnn")
+ROWS: tuple[Row, ...] = (
+    Row(
+        "quad-learned",
+        "Quad (Learned)",
+        "rl_roa/Quadrotor1D-v0",
+        str(POLICIES / "quadrotor1d_sac.zip"),
+        14,
+        ("gpmg", "topmg"),
+        {"gpmg": (1.0, 25_000)},
+        gpmg=(400, 20, 20),
+    ),
+    Row(
+        "pend-lqr",
+        "Pend (LQR)",
+        "rl_roa/Pendulum-v0",
+        "lqr",
+        14,
+        ANALYTIC,
+        {
+            "lnn": (0.98, 667.1e6),
+            "llqr": (0.7, None),
+            "lsos": (0.03, None),
+            "topmg": (0.97, 6.6e6),
+            "gpmg": (0.91, 120_000),
+        },
+        # Counterexample checks replace the LOO calibration as the guard against false
+        # certificates (calibrated, 1 seed of 3 certified a third of X falsely; RESULTS §4).
+        gpmg=(200, 25, 6),
+        gpmg_kwargs={"checks": 4, "audit": 40, "calibrate": False},
+    ),
+    Row(
+        "pend-learned",
+        "Pend (Learned)",
+        "rl_roa/Pendulum-v0",
+        str(POLICIES / "pendulum_sac.zip"),
+        14,
+        ("gpmg", "topmg"),
+        {},
+        gpmg=(400, 30, 10),
+        gpmg_kwargs={"checks": 4, "audit": 40, "calibrate": False},
+    ),
+    Row(
+        "car-learned",
+        "Car (Learned)",
+        "rl_roa/MountainCar-v0",
+        str(POLICIES / "mountaincar_sac.zip"),
+        14,
+        ("gpmg", "topmg"),
+        {"topmg": (1.0, 6.6e6), "gpmg": (1.0, 3_000)},
+        gpmg=(200, 5, 20),
+        escape="ignore",
+    ),
+    Row(
+        "land-toc",
+        "Land (TOC)",
+        "rl_roa/LunarLander1D-v0",
+        "toc",
+        15,
+        ("gpmg", "topmg"),
+        {"topmg": (1.0, 1e6), "gpmg": (0.79, 300_000)},
+        gpmg=(1000, 10, 50),
+        escape="ignore",
+    ),
+    Row(
+        "ack-learned",
+        "Ack (Learned)",
+        "rl_roa/Ackermann-v0",
+        str(POLICIES / "ackermann_sac.zip"),
+        15,
+        ("gpmg", "topmg"),
+        {"lnn": (0.91, 704.6e6), "topmg": (1.0, 520e6), "gpmg": (1.0, 10_000)},
+        gpmg=(600, 10, 20),
+    ),
+    Row(
+        "ack-lqr",
+        "Ack (LQR)",
+        "rl_roa/Ackermann-v0",
+        "lqr",
+        15,
+        ("gpmg", "topmg", "llqr"),
+        {},
+        gpmg=(600, 10, 20),
+    ),
+    Row(
+        "ack-corke",
+        "Ack (Corke)",
+        "rl_roa/Ackermann-v0",
+        "corke",
+        15,
+        ("gpmg", "topmg"),
+        {},
+        gpmg=(600, 10, 20),
+    ),
+    Row(
+        "acro-lqr",
+        "Acro (LQR)",
+        "rl_roa/Acrobot-v0",
+        "lqr",
+        20,
+        ANALYTIC,
+        {
+            "lnn": (0.89, 5.7e9),
+            "llqr": (0.27, None),
+            "lsos": (0.26, None),
+            "topmg": (0.96, 1.1e9),
+            "gpmg": (1.0, 100_000),
+        },
+        gpmg=(500, 0, 10),
+        quick_subdiv=12,
+        quick_gpmg=(300, 0, 10),
+        padding=0.0,
+        truth_cells=8192,
+    ),
+    Row(
+        "acro-hybrid",
+        "Acro (Hybrid)",
+        "rl_roa/Acrobot-v0",
+        "hybrid",
+        20,
+        ("gpmg", "topmg"),
+        {"lnn": (0.14, 533e6), "topmg": (0.99, 2.1e9), "gpmg": (1.0, 2.5e6)},
+        gpmg=(1500, 0, 10),
+        quick_subdiv=12,
+        quick_gpmg=(400, 0, 10),
+        padding=0.0,
+        truth_cells=8192,
+    ),
+)
+
+
+def _truth(row: Row, controller, grid, *, quick: bool, show_progress: bool, ray_address=None):
+    """The row's ground truth (on a random cell subset when ``row.truth_cells`` is set)."""
+    from rl_roa.envs.ground_truth import ground_truth_roa
+
+    cells = None
+    if row.truth_cells is not None and not quick and row.truth_cells < grid.n_cells:
+        rng = np.random.default_rng(0)
+        cells = rng.choice(grid.n_cells, size=row.truth_cells, replace=False)
+    return ground_truth_roa(
+        row.env_id,
+        controller,
+        grid,
+        progress=show_progress,
+        cells=cells,
+        ray_address=ray_address,
+    )
+
+
+def _controller(row: Row, env_id: str):
+    from rl_roa.cli import load_controller
+
+    return load_controller(row.controller, env_id)
+
+
+def run_method(
+    row: Row,
+    method: str,
+    *,
+    quick: bool = False,
+    seed: int = 0,
+    truth=None,
+    show_progress: bool = False,
+) -> dict[str, Any]:
+    """Run one method on one row and score it against the ground truth."""
+    from rl_roa import TrueMap, analyze
+    from rl_roa.envs.closed_loop import closed_loop_map, default_grid
+    from rl_roa.refine import goal_attractor, gpmg
+    from rl_roa.roa import false_positive, roa_ratio
+
+    grid = default_grid(row.env_id, subdiv=row.quick_subdiv if quick else row.subdiv)
+    controller = _controller(row, row.env_id)
+    if truth is None:
+        truth = _truth(row, controller, grid, quick=quick, show_progress=show_progress)
+    phi = closed_loop_map(row.env_id, controller, tau=row.tau)
+    goal = phi.system.goal.center
+    halfwidth = phi.system.goal.halfwidth
+    t0 = time.perf_counter()
+    out: dict[str, Any] = {
+        "row": row.key,
+        "method": method,
+        "seed": seed,
+        "cells": grid.n_cells,
+        "tau": phi.tau,
+    }
+    if method == "topmg":
+        res = analyze(
+            TrueMap(phi, padding=row.padding), grid, escape=row.escape, show_progress=show_progress
+        )
+        node = goal_attractor(res, goal, halfwidth)
+        est = res.labels == node if node is not None else np.zeros(grid.n_cells, bool)
+        out.update(morse_nodes=res.n_morse, attractors=len(res.attractors))
+    elif method == "gpmg":
+        samples, rounds, per_round = row.quick_gpmg if quick else row.gpmg
+        run = gpmg(
+            phi,
+            grid,
+            samples=samples,
+            rounds=rounds,
+            per_round=per_round,
+            goal_point=goal,
+            goal_halfwidth=halfwidth,
+            seed=seed,
+            escape=row.escape,
+            show_progress=show_progress,
+            **row.gpmg_kwargs,
+        )
+        node = run.goal
+        if run.audit is not None:
+            out.update(run.audit.summary())
+        res = run.analysis
+        est = res.labels == node if node is not None else np.zeros(grid.n_cells, bool)
+        out.update(
+            morse_nodes=res.n_morse,
+            attractors=len(res.attractors),
+            pairs=run.pairs.n_pairs,
+            gp=run.surrogate.info.get("model"),
+        )
+    else:
+        from rl_roa.baselines import estimate_roa
+
+        kwargs = dict(row.baseline_kwargs)
+        if method in ("lnn", "lsos"):  # their training / sampling is seeded
+            kwargs.setdefault("seed", seed)
+        estimate = estimate_roa(method, phi, grid, **kwargs)
+        est = estimate.inside
+    out["seconds"] = time.perf_counter() - t0
+    out["propagations"] = int(phi.propagations)
+    if getattr(truth, "cells", None) is not None:  # a random cell subset (Row.truth_cells)
+        out.update(truth.scores(est), truth_cells=len(truth.cells))
+    else:
+        out["roa_ratio"] = roa_ratio(est, truth.true_fraction)
+        out["false_positive"] = false_positive(est, truth.true_fraction)
+    out["coverage"] = float(np.count_nonzero(est) / grid.n_cells)
+    out["true_coverage"] = float(np.nanmean(truth.true_fraction))
+    return out
+
+
+def _run_job(row: Row, job: tuple[str, int], **kwargs) -> dict[str, Any]:
+    """One (method, seed) of a row, as a parallel task; a failure is reported, not raised."""
+    method, seed = job
+    try:
+        return run_method(row, method, seed=seed, **kwargs)
+    except Exception as exc:  # a failed cell is reported, not fatal
+        return {
+            "row": row.key,
+            "method": method,
+            "seed": seed,
+            "error": f"{type(exc).__name__}: {exc}",
+        }
+
+
+def run_paper_suite(
+    rows=None,
+    methods=None,
+    *,
+    quick: bool = False,
+    seeds=(0,),
+    out_dir="out/benchmark",
+    show_progress: bool = True,
+    ray_address: str | None = None,
+) -> list[dict]:
+    """Run the suite; writes ``results.json`` and ``paper_tables.md`` into ``out_dir``.
+
+    With ``ray_address`` (``"local"``, ``"auto"`` or a cluster address; Ray is the optional
+    extra ``rl-roa[ray]``) each row's ground truth is simulated in chunks and its
+    methods × seeds run as Ray tasks (:func:`rl_roa.parallel.parallel_map`); the results
+    are those of the single-process run, in the same order.
+    """
+    from functools import partial
+
+    from rl_roa.envs.closed_loop import default_grid
+    from rl_roa.parallel import parallel_map
+
+    chosen = [r for r in ROWS if rows is None or r.key in rows]
+    unknown = set(rows or ()) - {r.key for r in ROWS}
+    if unknown:
+        raise ValueError(f"unknown rows {sorted(unknown)}; known: {[r.key for r in ROWS]}")
+    results: list[dict] = []
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    for row in chosen:
+        if row.learned and not Path(row.controller).is_file():
+            results.append({"row": row.key, "method": "*", "skipped": "no trained policy"})
+            continue
+        grid = default_grid(row.env_id, subdiv=row.quick_subdiv if quick else row.subdiv)
+        truth = _truth(
+            row,
+            _controller(row, row.env_id),
+            grid,
+            quick=quick,
+            show_progress=show_progress,
+            ray_address=ray_address,
+        )
+        jobs = [
+            (method, seed)
+            for method in row.methods
+            if methods is None or method in methods
+            for seed in (seeds if method in ("gpmg", "lnn") else seeds[:1])
+        ]
+        task = partial(
+            _run_job,
+            row,
+            quick=quick,
+            truth=truth,
+            show_progress=show_progress and ray_address is None,
+        )
+        for res in parallel_map(task, jobs, ray_address=ray_address):
+            results.append(res)
+            if show_progress:
+                print(json.dumps(res, default=str))
+    meta = {
+        "quick": quick,
+        "seeds": list(seeds),
+        "python": platform.python_version(),
+        "date": time.strftime("%Y-%m-%d %H:%M"),
+        "rows": [asdict(r) for r in chosen],
+    }
+    (out / "results.json").write_text(
+        json.dumps({"meta": meta, "results": results}, default=str, indent=1)
+    )
+    (out / "paper_tables.md").write_text(format_tables(results, chosen, quick=quick))
+    return results
+
+
+def _fmt(x, kind: str) -> str:
+    if x is None or (isinstance(x, float) and not np.isfinite(x)):
+        return "–"
+    if kind == "ratio":
+        return f"{x:.2f}"
+    if kind == "prop":
+        for unit, scale in (("B", 1e9), ("M", 1e6), ("k", 1e3)):
+            if x >= scale:
+                return f"{x / scale:.3g}{unit}"
+        return f"{int(x)}"
+    return f"{x:.1f}"
+
+
+def format_tables(results: list[dict], rows=ROWS, *, quick: bool = False) -> str:
+    """Markdown: Table II (roa_ratio, FP) and Table III (propagations), ours beside paper."""
+    by = {}
+    for r in results:
+        if "roa_ratio" in r:
+            by.setdefault((r["row"], r["method"]), []).append(r)
+    lines = [
+        f"# Paper tables ({'quick' if quick else 'full'} run)",
+        "",
+        "Ours: mean over seeds (± spread where several). Paper figures in brackets.",
+        "",
+        "| row | method | cells | roa_ratio (paper) | false_positive | propagations "
+        "(paper) | seconds |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for row in rows:
+        for method in row.methods:
+            runs = by.get((row.key, method))
+            paper = row.paper.get(method, (None, None))
+            if not runs:
+                err = next(
+                    (
+                        r.get("error") or r.get("skipped")
+                        for r in results
+                        if r["row"] == row.key
+                        and r["method"] in (method, "*")
+                        and ("error" in r or "skipped" in r)
+                    ),
+                    None,
+                )
+                if err:
+                    lines.append(f"| {row.label} | {method} | | {err} | | | |")
+                continue
+            ratio = np.array([r["roa_ratio"] for r in runs])
+            fp = np.array([r["false_positive"] for r in runs])
+            props = np.mean([r["propagations"] for r in runs])
+            secs = np.mean([r["seconds"] for r in runs])
+            spread = f" ± {ratio.std():.2f}" if len(runs) > 1 else ""
+            lines.append(
+                f"| {row.label} | {method} | {runs[0]['cells']:,} | {ratio.mean():.3f}{spread} "
+                f"({_fmt(paper[0], 'ratio')}) | {fp.mean():.4f} | {_fmt(props, 'prop')} "
+                f"({_fmt(paper[1], 'prop')}) | {secs:.1f} |"
+            )
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,153 @@
+"""The current SB3 policy as a batched closed-loop time-``tau`` map.
+
+Functions and classes
+---------------------
+resolve_system
+    Find the batched dynamics (``step_batch``, ``obs_from_state``, state box, ...) of an env.
+PolicyFunction
+    An SB3 policy as a batched state -> normalised action function.
+ClosedLoopMap
+    ``phi_tau`` under the policy (the engine's :class:`rl_roa.closed_loop.ClosedLoopMap`,
+    re-exported here).
+
+A *system* is any object with the attributes of :class:`rl_roa.envs.base.BenchmarkEnv` that
+the analysis needs: ``state_space`` (a ``Box`` X), ``periodic`` (bool mask), ``dt`` (control
+period), ``n_substeps`` (integrator steps per control period, one propagation each),
+``step_batch(states, actions)`` with actions normalised to [-1, 1], ``obs_from_state(states)``
+and optionally ``goal`` (with ``center``) and ``DEFAULT_TAU``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from rl_roa.closed_loop import ClosedLoopMap
+from rl_roa.grid import Grid
+
+__all__ = ["ClosedLoopMap", "PolicyFunction", "resolve_system", "system_grid"]
+
+_REQUIRED = ("state_space", "periodic", "dt", "step_batch", "obs_from_state")
+
+
+def _is_system(obj: Any) -> bool:
+    return all(hasattr(obj, name) for name in _REQUIRED)
+
+
+def resolve_system(env: gym.Env | str | Any) -> Any:
+    """The batched dynamics behind an environment.
+
+    Parameters
+    ----------
+    env : gymnasium.Env, str or system
+        A system object (returned as is), an env id (made with ``gymnasium.make``) or an env.
+        An env whose ``unwrapped`` has the system attributes (the ``rl_roa/...`` benchmark
+        envs) is its own system; otherwise an adapter of :mod:`rl_roa.envs` is asked
+        (Gymnasium's ``Pendulum-v1``, ``MountainCarContinuous-v0``).
+
+    Returns
+    -------
+    object
+        With ``state_space``, ``periodic``, ``dt``, ``n_substeps``, ``step_batch``,
+        ``obs_from_state`` (see the module docstring).
+
+    Raises
+    ------
+    ValueError
+        When no batched dynamics can be found; the message says what to provide.
+    """
+    if _is_system(env) and not isinstance(env, gym.Wrapper):
+        return env
+    if isinstance(env, str | gym.envs.registration.EnvSpec):
+        if isinstance(env, str) and env.startswith("rl_roa/"):
+            importlib.import_module("rl_roa.envs")
+        env = gym.make(env)
+    if not isinstance(env, gym.Env):
+        raise TypeError(f"env must be a gymnasium.Env, an env id or a system, got {env!r}")
+    if _is_system(env.unwrapped):
+        return env.unwrapped
+    try:
+        from rl_roa.envs.adapters import adapter_for
+
+        return adapter_for(env)
+    except (ImportError, ValueError):
+        pass
+    spec = getattr(env, "spec", None)
+    raise ValueError(
+        f"no batched dynamics for {spec.id if spec else env!r}: the RoA analysis needs an "
+        "object with state_space, periodic, dt, step_batch(states, actions) and "
+        "obs_from_state(states) (rl_roa/... envs have them; rl_roa.envs adapts Pendulum-v1). "
+        "Pass system=... to the callback."
+    )
+
+
+def system_grid(system: Any, subdiv: int | None = None) -> Grid:
+    """Grid of the system's state box with ``2**subdiv`` cells (default ``min(6 M, 16)``)."""
+    low = np.asarray(system.state_space.low, dtype=np.float64)
+    high = np.asarray(system.state_space.high, dtype=np.float64)
+    if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+        raise ValueError(f"the state box must be bounded to make a grid, got {low} .. {high}")
+    m = low.size
+    if subdiv is None:
+        subdiv = min(6 * m, 16)
+    return Grid.from_subdiv(low, high, int(subdiv), np.asarray(system.periodic, dtype=bool))
+
+
+class PolicyFunction:
+    """An SB3 policy as a batched state -> action function in the system's action units.
+
+    Parameters
+    ----------
+    policy : stable_baselines3.common.policies.BasePolicy
+        Queried as ``policy.predict(obs, deterministic=True)`` on the whole batch; SB3 returns
+        actions in the units of ``policy.action_space`` (squashed policies unscaled, others
+        clipped).
+    system : object
+        Provides ``obs_from_state`` and, optionally, ``action_space``: the units its
+        ``step_batch`` takes (normalised [-1, 1] for the ``rl_roa/...`` envs, stock units for
+        the adapters of Gymnasium envs). The policy's actions are mapped affinely from the
+        policy's action box onto it (the identity when the boxes agree).
+    obs_transform : callable, optional
+        Applied to the observations before the policy (e.g. a ``VecNormalize``'s
+        ``normalize_obs``).
+    """
+
+    def __init__(self, policy, system: Any, obs_transform=None) -> None:
+        if not hasattr(policy, "predict"):
+            raise TypeError(f"policy needs a predict method, got {type(policy).__name__}")
+        space = policy.action_space
+        if not isinstance(space, gym.spaces.Box):
+            raise TypeError(f"the policy's action space must be a Box, got {space}")
+        self.policy = policy
+        self.system = system
+        self.obs_transform = obs_transform
+        self.low = np.asarray(space.low, dtype=np.float64).reshape(-1)
+        self.high = np.asarray(space.high, dtype=np.float64).reshape(-1)
+        target = getattr(system, "action_space", None)
+        if isinstance(target, gym.spaces.Box) and np.all(np.isfinite(target.low)):
+            self.sys_low = np.asarray(target.low, dtype=np.float64).reshape(-1)
+            self.sys_high = np.asarray(target.high, dtype=np.float64).reshape(-1)
+        else:
+            self.sys_low, self.sys_high = -np.ones_like(self.low), np.ones_like(self.high)
+        if self.sys_low.shape != self.low.shape:
+            raise ValueError(
+                f"policy actions have {self.low.size} entries, the system's {self.sys_low.size}"
+            )
+        self.identity = bool(
+            np.array_equal(self.low, self.sys_low) and np.array_equal(self.high, self.sys_high)
+        )
+
+    def __call__(self, states: np.ndarray) -> np.ndarray:
+        """Actions for states (N, M), shape (N, U), in the system's action units."""
+        obs = self.system.obs_from_state(states)
+        if self.obs_transform is not None:
+            obs = self.obs_transform(obs)
+        actions, _ = self.policy.predict(obs, deterministic=True)
+        a = np.asarray(actions, dtype=np.float64).reshape(len(states), -1)
+        if self.identity:
+            return a
+        unit = (a - self.low) / (self.high - self.low)
+        return self.sys_low + unit * (self.sys_high - self.sys_low)

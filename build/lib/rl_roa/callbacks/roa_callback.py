@@ -1,0 +1,1241 @@
+"""``RoACallback``: the regions of attraction of the current SB3 policy, while it trains.
+
+Classes
+-------
+RoACallback
+    Every ``eval_freq`` calls, fits the GPMG surrogate of the current deterministic policy's
+    closed loop, computes its Morse graph and regions of attraction, and logs ``roa/*``
+    metrics, a RoA figure and a history file, keeps the model of the highest certified
+    coverage (``best_model_save_path``, ``callback_on_new_best``) and, at the end of
+    training, writes a reproducible report.
+RoAAnalysisWarning
+    Issued when an analysis fails and training goes on.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+import warnings
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from rl_roa.callbacks.closed_loop import (
+    ClosedLoopMap,
+    PolicyFunction,
+    resolve_system,
+    system_grid,
+)
+from rl_roa.callbacks.recorder import TransitionRecorder, transitions_to_trajectories
+from rl_roa.callbacks.selection import package_versions, policy_sha256
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import Figure, HParam, Logger
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from rl_roa.analysis import AnalysisResult
+from rl_roa.data import Pairs, rollout_pairs, sample_states, segment_trajectories
+from rl_roa.grid import Grid
+
+__all__ = [
+    "HISTORY_KEYS",
+    "SOURCES",
+    "RoAAnalysisWarning",
+    "RoACallback",
+    "simulated_ground_truth",
+]
+
+SOURCES = ("probe", "recorded", "both", "model")
+#: Per-evaluation scalars logged as ``roa/<key>`` (when known).
+LOGGED_KEYS = (
+    "coverage",
+    "goal_attractor_size",
+    "morse_nodes",
+    "attractors",
+    "confidence",
+    "propagations",
+    "gp_rmse",
+    "seconds",
+    "roa_ratio",
+    "false_positive",
+    "empirical_precision",
+    "precision_bound",
+    "counterexamples",
+    "model_rmse",
+    "extrapolating_share",
+)
+#: Scalars kept per evaluation (in ``evaluations.npz`` and the report), NaN when unknown.
+HISTORY_KEYS = (
+    "timesteps",
+    *LOGGED_KEYS,
+    "failures",
+    "pairs",
+    "recorded_pairs",
+    "recorded_envs",
+)
+_FIG_EXCLUDE = ("stdout", "log", "json", "csv")
+
+
+class RoAAnalysisWarning(UserWarning):
+    """An RoA analysis failed during training; it was logged and counted in ``roa/failures``."""
+
+
+def simulated_ground_truth(
+    samples_per_cell: int | None = 1, horizon: float | None = None, hold: float | None = None
+):
+    """A ``ground_truth`` for :class:`RoACallback` that simulates the current policy.
+
+    At each evaluation the true closed loop of the current policy is simulated from
+    ``samples_per_cell`` states per grid cell with
+    :func:`rl_roa.envs.ground_truth.ground_truth_roa` (no cache: the policy changes). Its
+    propagations are verification cost and are not counted in ``roa/propagations``.
+
+    Parameters
+    ----------
+    samples_per_cell : int, optional
+        Default 1 (the cell centres' neighbourhood, cheap); ``None``: ``2**M``.
+    horizon, hold : float, optional
+        Seconds simulated and held in the goal (default: the env's).
+
+    Returns
+    -------
+    callable
+        ``truth(phi, grid) -> GroundTruth``.
+    """
+
+    def truth(phi, grid):
+        from rl_roa.envs.ground_truth import ground_truth_roa
+
+        return ground_truth_roa(
+            phi.system,
+            phi.controller,
+            grid,
+            samples_per_cell,
+            horizon,
+            hold,
+            use_cache=False,
+            progress=False,
+        )
+
+    return truth
+
+
+@dataclass
+class _Snapshot:
+    """The policy of one evaluation, as the analysis sees it (see ``RoACallback._snapshot``)."""
+
+    timesteps: int
+    index: int  # 1, 2, ...: seeds the refinement, paces the figures
+    policy: Any
+    obs_transform: Any
+    policy_sha256: str
+    recorded: Pairs | None
+    recorded_envs: int
+    transitions: dict[str, np.ndarray] | None = None  # source="model": all sub-envs'
+
+
+def _frozen_normalizer(vec_normalize):
+    """``vec_normalize.normalize_obs`` with its statistics as they are now (None: no-op)."""
+    if not vec_normalize.norm_obs:
+        return None
+    obs_rms = copy.deepcopy(vec_normalize.obs_rms)
+    return lambda obs: vec_normalize._normalize_obs(obs, obs_rms)
+
+
+def _as_true_fraction(value) -> np.ndarray:
+    frac = getattr(value, "true_fraction", value)
+    return np.asarray(frac, dtype=np.float64).reshape(-1)
+
+
+class RoACallback(BaseCallback):
+    """Certified regions of attraction of the current policy, logged during training.
+
+    At every evaluation the current policy is taken *deterministically* and closed with the
+    env's batched dynamics into the time-``tau`` map ``phi_tau`` (DESIGN §1). GPMG then fits a
+    GP surrogate to pairs ``(x, phi_tau(x))``, builds the pointwise-confidence map on
+    ``grid``, and computes the Morse graph and the regions of attraction. Logged through the
+    SB3 logger (TensorBoard, CSV, stdout, ...), at ``num_timesteps``:
+
+    ``roa/coverage``
+        vol(RoA of the goal attractor) / vol(X); 0 when no attractor holds the goal
+        (:func:`rl_roa.refine.goal_attractor`).
+    ``roa/goal_attractor_size``
+        vol(goal attractor's Morse set) / vol(X): a coverage whose attractor is a large
+        blob of uncertainty certifies little (early in training the GP often makes one).
+    ``roa/morse_nodes``, ``roa/attractors``
+        Sizes of the Morse graph.
+    ``roa/confidence``
+        The stated pointwise confidence ``1 - delta`` of the map.
+    ``roa/propagations``
+        Integrator steps of one state spent by this evaluation (probes, hold-out, rounds).
+    ``roa/gp_rmse``
+        RMSE of the GP on held-out probe pairs (wrapped difference).
+    ``roa/seconds``
+        Wall time of the evaluation.
+    ``roa/roa_ratio``, ``roa/false_positive``
+        Against ``ground_truth``, when given (DESIGN §2).
+    ``roa/failures``
+        Analyses that raised so far.
+    ``roa/map``
+        The RoA figure, every ``figure_every`` evaluations (TensorBoard only).
+
+    Parameters
+    ----------
+    env : gymnasium.Env or str, optional
+        The env whose dynamics are used. Default: a fresh instance made from the training
+        env's spec (or the first sub-env of a ``DummyVecEnv`` without a spec).
+    callback_on_new_best : BaseCallback, optional
+        Called after each evaluation whose certified ``roa/coverage`` is strictly higher than
+        :attr:`best_coverage` (like ``EvalCallback``'s, whose reward it replaces); its
+        ``parent`` is this callback, and returning ``False`` stops training (e.g.
+        :class:`~rl_roa.callbacks.StopTrainingOnCoverage`).
+    eval_freq : int, default 5000
+        Evaluate every ``eval_freq`` calls of the callback, like ``EvalCallback``. **A call is
+        one step of the vectorised env, i.e. ``n_envs`` timesteps**: with 4 envs,
+        ``eval_freq=5000`` evaluates every 20,000 timesteps (a warning says so when
+        ``n_envs > 1``). ``eval_freq <= 0`` disables the periodic evaluations.
+    eval_every_timesteps : int, optional
+        Evaluate whenever ``num_timesteps`` has advanced this much since the last
+        evaluation, whatever ``n_envs`` is; overrides ``eval_freq``.
+    system : object, optional
+        Batched dynamics (``step_batch``, ``obs_from_state``, ``state_space``, ...; see
+        :func:`rl_roa.callbacks.resolve_system`). Default: found from ``env``.
+    grid : Grid or int, optional
+        Default: the env's declared state box with ``2**min(6 M, 16)`` cells (64 x 64 for a
+        2-D state). An int ``k``: that box with ``2**k`` cells (handy in YAML files, e.g.
+        rl-baselines3-zoo's).
+    tau : float, optional
+        Horizon of the time-``tau`` map in seconds. Default: the env's ``DEFAULT_TAU``, else 1.
+    confidence : float, default 0.95
+        Pointwise confidence of the GP map.
+    source : {"probe", "recorded", "both", "model"}, default "probe"
+        Data of the fit. ``"probe"``: rollouts of the current deterministic policy from one
+        fixed, seeded scrambled-Sobol set of initial states (reused at every evaluation, so
+        coverage curves compare point to point). ``"recorded"``: the ``TransitionRecorder``
+        buffers of all sub-envs cut into ``tau``-segments; those are transitions of the
+        *stochastic* behaviour policies of the past, not of the policy being certified, so
+        they are biased. ``"both"``: their union. ``"model"``: no env interaction at all —
+        a GP of the *open-loop* one-step dynamics ``(x, u) -> x'`` fitted to the recorded
+        transitions (whatever policy made them), closed with the current policy through
+        pathwise posterior samples (:class:`rl_roa.dynamics_model.DynamicsModel`); also logs
+        ``roa/model_rmse`` (held-out recorded transitions) and ``roa/extrapolating_share``
+        (share of cells far from any recorded state). The default is ``"probe"`` (see
+        ``benchmarks/results_callback.md`` for the measured hold-out errors).
+    probe_budget : int, default 40_000
+        Propagations per evaluation for the probe pairs: ``probe_budget // (tau / sim_dt)``
+        initial states (400 on ``rl_roa/Pendulum-v0`` with ``tau = 1``), at most
+        ``max_probe``.
+    max_probe : int, default 256
+        Cap on the probe states (the GP fit grows as N^3; 256 pairs fit in about 2 s).
+    n_holdout : int, default 32
+        Held-out probe pairs for ``roa/gp_rmse`` (their propagations count too).
+    max_recorded_pairs : int, default 256
+        Most recent recorded pairs used (shared over the sub-envs).
+    model_pairs : int, default 200
+        ``source="model"``: transitions in the GP, spread over the state space (the rest
+        are held out for ``roa/model_rmse``).
+    max_model_transitions : int, default 20_000
+        ``source="model"``: most recent recorded transitions considered.
+    refine_rounds : int, default 0
+        Refinement rounds (paper, Step 4) per evaluation, each adding ``refine_points``
+        states inside and around the goal's RoA.
+    refine_points : int, default 32
+    goal : array_like, shape (M,), optional
+        A state in the attractor of interest. Default: the env's ``goal.center``.
+    ground_truth : array_like, object or callable, optional
+        The share of each grid cell in the true RoA of the goal (an array ``(n_cells,)`` or an
+        object with ``true_fraction``), or a callable ``ground_truth(phi, grid)`` returning
+        one for the current closed-loop map ``phi`` (the truth changes with the policy).
+    figure_every : int, default 1
+        Log the RoA figure every this many evaluations (0: never).
+    rule : {"downset", "strict"}, default "downset"
+    memory_limit : int, optional
+        Bytes; grids estimated above it raise :class:`rl_roa.GridTooLargeError`.
+    gp_kwargs : dict, optional
+        Passed to :meth:`rl_roa.GPSurrogate.fit`.
+    seed : int, default 0
+        Seed of the probe and hold-out states, the GP fit and the refinement.
+    log_path : str or Path, optional
+        Folder of ``evaluations.npz`` (rewritten after each evaluation) and of the report.
+    best_model_save_path : str or Path, optional
+        Folder where ``model.save(best_model_save_path / "best_model")`` keeps the model of the
+        highest certified goal coverage so far (``roa/coverage``; not its reward), like
+        ``EvalCallback``'s. The final evaluation of ``final_analysis`` counts too.
+    report_dir : str or Path, optional
+        Where the final report goes (default ``log_path / "report"``, else, when the model
+        logs to TensorBoard, its run folder ``/ "roa_report"``, else no report).
+    certificate_checks : int, default 0
+        After each analysis, simulate the true env from this many cells certified in the
+        goal's RoA and log ``roa/empirical_precision``, the share that really reach the goal
+        (their propagations count in ``roa/propagations``); below ``confidence`` it is
+        flagged (``certificate_flag`` in the history, a :class:`RoAAnalysisWarning`).
+    audit : int, default 0
+        Probe sources: test each certificate with this many trajectories of the current
+        policy from the goal's RoA on the env itself (:func:`rl_roa.refine.search_counterexamples`,
+        any env, no ground truth needed); failures become data and the map is recomputed
+        (``gpmg(audit=...)``). Logs ``roa/precision_bound`` (the share of the certified
+        region that reaches the goal's Morse set is at least this, at ``confidence``) and
+        ``roa/counterexamples``; the spent propagations count. The pointwise confidence of
+        the map alone does not bound false certificates (README, "How sound is a GPMG
+        certificate?").
+    final_analysis : bool, default True
+        Evaluate once more at the end of training unless the last evaluation saw the final
+        weights (compared by hash). An evaluation due on the last call of ``learn`` is always
+        run at the end of training instead: SB3 calls the callback before the gradient update
+        of a step, so the weights then are not yet the final ones.
+    background : bool, default False
+        Analyse off the training loop: at each evaluation a CPU copy of the policy (and of the
+        ``VecNormalize`` statistics) is taken at step ``t_k`` and analysed by a worker thread
+        while training goes on; its ``roa/*`` points are logged at step ``t_k`` when they
+        arrive (checked at every call). At most one analysis runs; a newer snapshot replaces
+        a waiting one (counted in :attr:`superseded`); the last one is awaited at the end of
+        training. The analysis is numpy, SciPy and torch work that mostly releases the GIL,
+        so a second core runs it beside the training (``benchmarks/results_callback.md``).
+    strict : bool, default False
+        Re-raise analysis errors instead of logging and counting them.
+    verbose : int, default 0
+        1: one line per evaluation.
+
+    Attributes
+    ----------
+    history : list of dict
+        One entry per evaluation (keys :data:`HISTORY_KEYS`, ``error`` on failure, and
+        ``policy_sha256``, the :func:`~rl_roa.callbacks.policy_sha256` of the policy
+        evaluated; also a string column of ``evaluations.npz``).
+    last_result : AnalysisResult or None
+        Its ``metadata["policy_sha256"]`` names the policy it certifies.
+    failures : int
+    superseded : int
+        Background snapshots replaced by a newer one before their analysis started.
+    best_coverage : float
+        Highest ``roa/coverage`` so far (``-inf`` before the first successful evaluation).
+    best_eval_index, best_timesteps : int or None
+        Index in :attr:`history` and ``num_timesteps`` of the evaluation of the best model.
+    best_policy_sha256 : str or None
+        Hash of the best model's policy weights (saved in ``best_model_path``).
+    best_model_path : Path or None
+        ``best_model.zip`` once saved.
+    report_path : Path or None
+        ``index.html`` of the report once written.
+
+    Notes
+    -----
+    ``report.json`` (written at the end of training) holds what reproduces the certificate:
+    ``result`` (grid, Morse graph with ``morse_nodes``/``morse_edges``, per-cell ``labels``,
+    ``morse_cells``, and ``metadata`` with ``policy_sha256``), ``history``, and at its top
+    level ``tau``, ``confidence``, ``source``, ``probe_budget``, ``seed``, ``seeds`` (probe,
+    hold-out, GP fit, refinement, model), ``grid``, ``goal``, ``settings`` (the other
+    analysis parameters), ``versions`` (:func:`~rl_roa.callbacks.package_versions`),
+    ``policy_sha256`` (the policy certified by ``result``), ``final_policy_sha256`` (the
+    model's weights at the end of training), ``certifies_final_policy`` (whether the two
+    agree) and ``best`` (the model selected by coverage).
+
+    The two hashes differ when the final analysis failed, or is off
+    (``final_analysis=False``) and the last evaluation came before the last call of ``learn``.
+
+    Examples
+    --------
+    >>> import gymnasium as gym
+    >>> from stable_baselines3 import SAC
+    >>> from rl_roa.callbacks import RoACallback, TransitionRecorder
+    >>> env = TransitionRecorder(gym.make("Pendulum-v1"))
+    >>> model = SAC("MlpPolicy", env, tensorboard_log="runs")         # doctest: +SKIP
+    >>> model.learn(50_000, callback=RoACallback(eval_freq=5_000))    # doctest: +SKIP
+    """
+
+    def __init__(
+        self,
+        env: gym.Env | str | None = None,
+        callback_on_new_best: BaseCallback | None = None,
+        eval_freq: int = 5_000,
+        eval_every_timesteps: int | None = None,
+        *,
+        system: Any = None,
+        grid: Grid | None = None,
+        tau: float | None = None,
+        confidence: float = 0.95,
+        source: str = "probe",
+        probe_budget: int = 40_000,
+        max_probe: int = 256,
+        n_holdout: int = 32,
+        max_recorded_pairs: int = 256,
+        model_pairs: int = 200,
+        max_model_transitions: int = 20_000,
+        refine_rounds: int = 0,
+        refine_points: int = 32,
+        goal=None,
+        ground_truth=None,
+        figure_every: int = 1,
+        rule: str = "downset",
+        memory_limit: int | None = None,
+        gp_kwargs: dict | None = None,
+        seed: int = 0,
+        log_path: str | Path | None = None,
+        best_model_save_path: str | Path | None = None,
+        report_dir: str | Path | None = None,
+        certificate_checks: int = 0,
+        audit: int = 0,
+        final_analysis: bool = True,
+        background: bool = False,
+        strict: bool = False,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose=verbose)
+        if isinstance(env, bool | int | float | np.number):
+            raise TypeError(
+                f"env must be a gymnasium.Env, an env id or None, got {env!r}; the counts come "
+                "after the env and callback_on_new_best, as in EvalCallback: pass "
+                "eval_freq=... by keyword"
+            )
+        if callback_on_new_best is not None and not isinstance(callback_on_new_best, BaseCallback):
+            raise TypeError(
+                "callback_on_new_best must be a stable_baselines3 BaseCallback or None, got "
+                f"{type(callback_on_new_best).__name__}"
+            )
+        for name, value in (
+            ("eval_freq", eval_freq),
+            ("probe_budget", probe_budget),
+            ("max_probe", max_probe),
+            ("n_holdout", n_holdout),
+            ("max_recorded_pairs", max_recorded_pairs),
+            ("model_pairs", model_pairs),
+            ("max_model_transitions", max_model_transitions),
+            ("refine_rounds", refine_rounds),
+            ("refine_points", refine_points),
+            ("figure_every", figure_every),
+            ("seed", seed),
+        ):
+            if isinstance(value, bool) or not isinstance(value, int | np.integer):
+                raise TypeError(f"{name} must be an int, got {value!r}")
+        for name, value in (
+            ("probe_budget", probe_budget),
+            ("n_holdout", n_holdout),
+            ("max_recorded_pairs", max_recorded_pairs),
+            ("refine_rounds", refine_rounds),
+            ("refine_points", refine_points),
+            ("figure_every", figure_every),
+        ):
+            if value < 0:
+                raise ValueError(f"{name} must be >= 0, got {value}")
+        if eval_every_timesteps is not None and (
+            isinstance(eval_every_timesteps, bool)
+            or not isinstance(eval_every_timesteps, int | np.integer)
+            or eval_every_timesteps < 1
+        ):
+            raise ValueError(
+                f"eval_every_timesteps must be a positive int or None, got {eval_every_timesteps!r}"
+            )
+        if source not in SOURCES:
+            raise ValueError(f"source must be one of {SOURCES}, got {source!r}")
+        if not 0.0 < float(confidence) < 1.0:
+            raise ValueError(f"confidence must lie in (0, 1), got {confidence!r}")
+        if tau is not None and not (np.isfinite(tau) and tau > 0):
+            raise ValueError(f"tau must be a positive number of seconds, got {tau!r}")
+        if isinstance(grid, int | np.integer) and not isinstance(grid, bool):
+            if grid < 1:
+                raise ValueError(f"grid as an int is log2 of the cell count, >= 1; got {grid}")
+        elif grid is not None and not isinstance(grid, Grid):
+            raise TypeError(f"grid must be an rl_roa.Grid or an int, got {type(grid).__name__}")
+        if rule not in ("downset", "strict"):
+            raise ValueError(f"rule must be 'downset' or 'strict', got {rule!r}")
+        self.eval_freq = int(eval_freq)
+        self.eval_every_timesteps = eval_every_timesteps
+        self.system = system
+        self.env = env
+        self.grid = grid
+        self.tau = tau
+        self.confidence = float(confidence)
+        self.source = source
+        self.probe_budget = int(probe_budget)
+        self.max_probe = int(max_probe)
+        self.n_holdout = int(n_holdout)
+        self.max_recorded_pairs = int(max_recorded_pairs)
+        self.model_pairs = int(model_pairs)
+        self.max_model_transitions = int(max_model_transitions)
+        self.refine_rounds = int(refine_rounds)
+        self.refine_points = int(refine_points)
+        self.goal = None if goal is None else np.asarray(goal, dtype=np.float64).reshape(-1)
+        self.ground_truth = ground_truth
+        self.figure_every = int(figure_every)
+        self.rule = rule
+        self.memory_limit = memory_limit
+        self.gp_kwargs = dict(gp_kwargs or {})
+        self.seed = int(seed)
+        self.final_analysis = bool(final_analysis)
+        self.background = bool(background)
+        if int(certificate_checks) != certificate_checks or certificate_checks < 0:
+            raise ValueError(
+                f"certificate_checks must be an integer >= 0, got {certificate_checks!r}"
+            )
+        self.certificate_checks = int(certificate_checks)
+        if int(audit) != audit or audit < 0:
+            raise ValueError(f"audit must be an integer >= 0, got {audit!r}")
+        self.audit = int(audit)
+        self.log_path = None if log_path is None else Path(log_path)
+        self.best_model_save_path = (
+            None if best_model_save_path is None else Path(best_model_save_path)
+        )
+        self.callback_on_new_best = callback_on_new_best
+        if callback_on_new_best is not None:
+            callback_on_new_best.parent = self  # like EvalCallback: the child reads best_*
+        self.report_dir = None if report_dir is None else Path(report_dir)
+        self.strict = bool(strict)
+
+        self.history: list[dict[str, Any]] = []
+        self.last_result: AnalysisResult | None = None
+        self.last_sigma: np.ndarray | None = None
+        self.failures = 0
+        self.total_propagations = 0
+        self.report_path: Path | None = None
+        self._n_evals = 0
+        self.superseded = 0
+        self._executor: ThreadPoolExecutor | None = None
+        self._in_flight: tuple[_Snapshot, Future] | None = None
+        self._queued: _Snapshot | None = None
+        self._logger: Logger | None = None
+        self._last_policy_sha256: str | None = None
+        self._deferred = False
+        self._next_eval_timestep = 0
+        self._probe_x: np.ndarray | None = None
+        self._holdout_x: np.ndarray | None = None
+        self._has_recorder = False
+        self.best_coverage = -np.inf
+        self.best_eval_index: int | None = None
+        self.best_timesteps: int | None = None
+        self.best_policy_sha256: str | None = None
+        self.best_model_path: Path | None = None
+
+    # ------------------------------------------------------------------ setup
+    def _find_system(self) -> Any:
+        if self.system is not None:
+            return resolve_system(self.system)
+        if self.env is not None:
+            return resolve_system(self.env)
+        spec = self.training_env.get_attr("spec", indices=[0])[0]
+        if spec is not None:
+            if spec.id.startswith("rl_roa/"):
+                import rl_roa.envs  # noqa: F401  (registers the ids)
+            # Only the bare env: SB3's Monitor (in the wrapper stack) cannot be recreated.
+            return resolve_system(gym.make(spec.id, **(spec.kwargs or {})))
+        venv = self.training_env.unwrapped
+        if isinstance(venv, DummyVecEnv):
+            return resolve_system(venv.envs[0])
+        raise ValueError(
+            "RoACallback cannot rebuild the training env (it has no spec); pass env=... or "
+            "system=..."
+        )
+
+    def _init_callback(self) -> None:
+        self.system = self._find_system()
+        if not isinstance(self.grid, Grid):  # None or log2 of the cell count
+            self.grid = system_grid(self.system, self.grid)
+        if self.tau is None:
+            self.tau = float(getattr(self.system, "DEFAULT_TAU", 1.0))
+        self._goal_halfwidth = None
+        if self.goal is None:
+            goal = getattr(self.system, "goal", None)
+            centre = getattr(goal, "center", None)
+            if centre is not None:
+                self.goal = np.asarray(centre, dtype=np.float64).reshape(-1)
+                # The env's goal box: the goal attractor must lie in it (goal_attractor).
+                self._goal_halfwidth = getattr(goal, "halfwidth", None)
+            else:
+                warnings.warn(
+                    "RoACallback found no goal (env.goal.center); roa/coverage will be the "
+                    "largest attractor's coverage. Pass goal=... to choose one.",
+                    UserWarning,
+                    stacklevel=2,
+                )
+        if self.goal is not None and self.goal.shape != (self.grid.ndim,):
+            raise ValueError(f"goal must have {self.grid.ndim} entries, got {self.goal.tolist()}")
+        # Validates tau against the env's control period.
+        probe_map = ClosedLoopMap(self.system, lambda x: x, self.tau)
+        per_pair = probe_map.steps_per_call
+        n_probe = min(self.probe_budget // per_pair, self.max_probe)
+        if self.source in ("probe", "both") and n_probe < self.grid.ndim + 1:
+            raise ValueError(
+                f"probe_budget={self.probe_budget} buys {n_probe} probe rollouts of "
+                f"{per_pair} propagations; need at least {self.grid.ndim + 1}"
+            )
+        self._n_probe = n_probe
+        self._probe_x = sample_states(self.grid, max(n_probe, 1), "sobol", seed=self.seed)
+        self._holdout_x = (
+            sample_states(self.grid, self.n_holdout, "sobol", seed=self.seed + 1)
+            if self.n_holdout
+            else None
+        )
+        self._has_recorder = bool(all(self.training_env.env_is_wrapped(TransitionRecorder)))
+        if self.source in ("recorded", "both", "model") and not self._has_recorder:
+            raise ValueError(
+                f"source={self.source!r} needs the training envs wrapped in TransitionRecorder"
+            )
+        n_envs = self.training_env.num_envs
+        if n_envs > 1 and self.eval_every_timesteps is None and self.eval_freq > 0:
+            warnings.warn(
+                f"RoACallback: eval_freq={self.eval_freq} counts calls, and one call is "
+                f"{n_envs} timesteps with {n_envs} envs: evaluating every "
+                f"{self.eval_freq * n_envs} timesteps. Use eval_every_timesteps to count "
+                "timesteps.",
+                UserWarning,
+                stacklevel=2,
+            )
+        if self.log_path is not None:
+            self.log_path.mkdir(parents=True, exist_ok=True)
+        if self.best_model_save_path is not None:
+            self.best_model_save_path.mkdir(parents=True, exist_ok=True)
+        if self.eval_every_timesteps is not None:
+            self._next_eval_timestep = self.num_timesteps + int(self.eval_every_timesteps)
+        if self.callback_on_new_best is not None:
+            self.callback_on_new_best.init_callback(self.model)
+
+    def _on_training_start(self) -> None:
+        hparams = {
+            "algorithm": type(self.model).__name__,
+            "roa/tau": float(self.tau),
+            "roa/confidence": self.confidence,
+            "roa/source": self.source,
+            "roa/grid_cells": float(self.grid.n_cells),
+            "roa/probe_budget": float(self.probe_budget),
+            "roa/refine_rounds": float(self.refine_rounds),
+            "roa/eval_freq": float(self.eval_freq),
+            "roa/background": float(self.background),
+            "roa/seed": float(self.seed),
+        }
+        for key in ("learning_rate", "gamma", "batch_size", "buffer_size", "tau"):
+            value = getattr(self.model, key, None)
+            if isinstance(value, int | float) and not isinstance(value, bool):
+                hparams[f"algo/{key}"] = float(value)
+        self._roa_logger.record(
+            "hparams", HParam(hparams, {"roa/coverage": 0.0}), exclude=_FIG_EXCLUDE
+        )
+        self._roa_logger.dump(self.num_timesteps)
+        if self.callback_on_new_best is not None:
+            self.callback_on_new_best.on_training_start(self.locals, self.globals)
+
+    def update_child_locals(self, locals_: dict[str, Any]) -> None:
+        """Pass the training loop's local variables on to ``callback_on_new_best``."""
+        if self.callback_on_new_best is not None:
+            self.callback_on_new_best.update_locals(locals_)
+
+    # ------------------------------------------------------------------ data
+    def _recorded_transitions(self) -> tuple[dict[str, np.ndarray] | None, int]:
+        """All sub-envs' recorded ``(x, u, x')`` (the most recent ``max_model_transitions``)."""
+        buffers = [b for b in self.training_env.env_method("get_transitions") if len(b["states"])]
+        if not buffers:
+            return None, 0
+        keys = ("states", "actions", "next_states", "terminated", "truncated", "dt")
+        out = {k: np.concatenate([b[k] for b in buffers]) for k in keys}
+        keep = slice(max(0, len(out["states"]) - self.max_model_transitions), None)
+        return {k: v[keep] for k, v in out.items()}, len(buffers)
+
+    def _recorded_pairs(self) -> tuple[Pairs, int]:
+        buffers = self.training_env.env_method("get_transitions")
+        per_env = max(1, self.max_recorded_pairs // max(1, len(buffers)))
+        parts: list[Pairs] = []
+        envs_seen = 0
+        for tr in buffers:
+            if len(tr["states"]) == 0:
+                continue
+            dt = float(tr["dt"][0]) if np.isfinite(tr["dt"][0]) else float(self.system.dt)
+            states, dones = transitions_to_trajectories(tr)
+            # Recorded states may keep angles unwrapped (Pendulum-v1): wrap onto the grid.
+            states = np.where(np.isfinite(states), states, np.nan)
+            finite = np.all(np.isfinite(states), axis=1)
+            states[finite] = self.grid.wrap(states[finite])
+            pairs = segment_trajectories(states, dones, dt, self.tau, grid=self.grid)
+            if pairs.n_pairs == 0:
+                continue
+            envs_seen += 1
+            keep = slice(max(0, pairs.n_pairs - per_env), None)
+            parts.append(Pairs(pairs.X[keep], pairs.Y[keep], 0, 0, 0))
+        if not parts:
+            empty = np.empty((0, self.grid.ndim))
+            return Pairs(empty, empty.copy()), 0
+        total = parts[0]
+        for p in parts[1:]:
+            total = total + p
+        return total, envs_seen
+
+    def _truth(self, phi) -> np.ndarray | None:
+        if self.ground_truth is None:
+            return None
+        value = (
+            self.ground_truth(phi, self.grid) if callable(self.ground_truth) else self.ground_truth
+        )
+        frac = _as_true_fraction(value)
+        if frac.shape != (self.grid.n_cells,):
+            raise ValueError(f"ground truth has {frac.size} cells, the grid {self.grid.n_cells}")
+        return frac
+
+    # ------------------------------------------------------------------ analysis
+    def _goal_node(self, result: AnalysisResult) -> int | None:
+        """The attractor holding the goal centre (:func:`rl_roa.refine.goal_attractor`).
+
+        Without a goal: the attractor of largest coverage.
+        """
+        from rl_roa.refine import goal_attractor
+
+        if self.goal is None:
+            return max(result.attractors, key=result.coverage) if result.attractors else None
+        return goal_attractor(result, self.goal, self._goal_halfwidth)
+
+    def _snapshot(self, detach: bool) -> _Snapshot:
+        """What one analysis needs from the training loop, taken at ``num_timesteps``.
+
+        ``detach``: a CPU copy of the policy and a frozen copy of the ``VecNormalize``
+        statistics, so that training may go on while a worker analyses them (``background``);
+        otherwise the live policy (the training loop waits).
+        """
+        self._n_evals += 1
+        policy = self.model.policy
+        if detach:
+            policy = copy.deepcopy(policy).to("cpu")
+            policy.set_training_mode(False)
+        vec_normalize = self.model.get_vec_normalize_env()
+        transform = None
+        if vec_normalize is not None:
+            transform = _frozen_normalizer(vec_normalize) if detach else vec_normalize.normalize_obs
+        recorded, envs_seen, transitions = None, 0, None
+        if self._has_recorder and self.source in ("recorded", "both"):
+            recorded, envs_seen = self._recorded_pairs()
+        if self.source == "model":
+            transitions, envs_seen = self._recorded_transitions()
+        self._last_policy_sha256 = policy_sha256(policy)
+        return _Snapshot(
+            timesteps=int(self.num_timesteps),
+            index=self._n_evals,
+            policy=policy,
+            obs_transform=transform,
+            policy_sha256=self._last_policy_sha256,
+            recorded=recorded,
+            recorded_envs=envs_seen,
+            transitions=transitions,
+        )
+
+    def analyze_policy(self) -> dict[str, Any]:
+        """Run one analysis of the current policy now and return its history entry.
+
+        Also sets :attr:`last_result`. Raises whatever the analysis raises; the periodic
+        evaluations catch it unless ``strict``.
+        """
+        entry, result, sigma = self._analyze(self._snapshot(detach=False))
+        self.last_result, self.last_sigma = result, sigma
+        return entry
+
+    def _analyze(self, snap: _Snapshot) -> tuple[dict[str, Any], AnalysisResult, np.ndarray]:
+        """GPMG on the snapshot's policy: the history entry, the result and the centre σ.
+
+        Touches neither the model nor the logger, so it may run in the background worker.
+        """
+        t0 = time.perf_counter()
+        grid = self.grid
+        grid.check_memory(self.memory_limit)
+        # Under VecNormalize the policy sees normalised observations: query it the same way.
+        controller = PolicyFunction(snap.policy, self.system, obs_transform=snap.obs_transform)
+        phi = ClosedLoopMap(self.system, controller, self.tau)
+        entry: dict[str, Any] = {
+            "timesteps": snap.timesteps,
+            "policy_sha256": snap.policy_sha256,
+        }
+        rng = np.random.default_rng([self.seed, snap.index])
+        if self.source == "model":
+            result, sigma, info = self._model_analysis(snap, controller, entry)
+        else:
+            result, sigma, info = self._gpmg_analysis(snap, phi, entry, rng)
+        node = self._goal_node(result)
+        entry["coverage"] = 0.0 if node is None else float(result.coverage(node))
+        entry["goal_node"] = node
+        entry["goal_attractor_size"] = (
+            0.0 if node is None else result.morse_graph.nodes[node]["size"] / grid.n_cells
+        )
+        entry["morse_nodes"] = int(result.n_morse)
+        entry["attractors"] = len(result.attractors)
+        entry["confidence"] = self.confidence
+        propagations = phi.propagations
+        truth = self._truth(phi)
+        if truth is not None:
+            if node is None:
+                entry["roa_ratio"] = 0.0
+                entry["false_positive"] = 0.0
+            else:
+                entry.update(result.compare(node, truth))
+        if self.certificate_checks and node is not None:
+            precision, spent = self._check_certificate(result, node, controller, rng)
+            entry["empirical_precision"] = precision
+            propagations += spent
+            if precision < self.confidence:
+                entry["certificate_flag"] = 1
+        entry["propagations"] = int(propagations)
+        result.metadata.update(
+            method="gpmg",
+            confidence=self.confidence,
+            source=self.source,
+            tau=self.tau,
+            timesteps=snap.timesteps,
+            goal_node=node,
+            policy_sha256=entry["policy_sha256"],
+            **info,
+        )
+        entry["seconds"] = time.perf_counter() - t0
+        return entry, result, sigma
+
+    def _gpmg_analysis(self, snap: _Snapshot, phi, entry: dict[str, Any], rng):
+        """GPMG on rollouts of the true closed loop (probes) and/or recorded segments."""
+        from rl_roa.refine import gpmg
+
+        grid = self.grid
+        pairs = Pairs(np.empty((0, grid.ndim)), np.empty((0, grid.ndim)))
+        if self.source in ("probe", "both"):
+            pairs = pairs + rollout_pairs(phi, self._probe_x, grid)
+        n_rec = 0
+        if snap.recorded is not None:
+            n_rec = snap.recorded.n_pairs
+            pairs = pairs + snap.recorded
+        entry["recorded_pairs"] = n_rec
+        entry["recorded_envs"] = snap.recorded_envs
+        if pairs.n_pairs < grid.ndim + 1:
+            raise ValueError(
+                f"only {pairs.n_pairs} usable pairs for the GP fit (source={self.source!r}); "
+                f"need at least {grid.ndim + 1}"
+            )
+        holdout = rollout_pairs(phi, self._holdout_x, grid) if self._holdout_x is not None else None
+        # The paper's steps 2-4 on the pairs at hand; refinement rounds re-fit every round.
+        run = gpmg(
+            phi,
+            grid,
+            samples=0,
+            initial_pairs=pairs,
+            rounds=self.refine_rounds,
+            per_round=self.refine_points,
+            strategy="roa",
+            confidence=self.confidence,
+            goal_point=self.goal,
+            goal_halfwidth=self._goal_halfwidth,
+            seed=int(rng.integers(2**31)),
+            rule=self.rule,
+            fit_kwargs={"seed": self.seed, **self.gp_kwargs},
+            refit_every=1,
+            audit=self.audit,
+            memory_limit=self.memory_limit,
+        )
+        entry["pairs"] = int(run.pairs.n_pairs)
+        if run.audit is not None:
+            entry["precision_bound"] = run.audit.precision_bound(self.confidence)
+            entry["counterexamples"] = int(run.audit.failed)
+        if holdout is not None and holdout.n_pairs > 0:
+            entry["gp_rmse"] = float(run.surrogate.rmse(holdout.X, holdout.Y))
+        return run.analysis, run.sigma, {"gp": run.surrogate.info}
+
+    def _model_analysis(self, snap: _Snapshot, controller, entry: dict[str, Any]):
+        """The current policy closed through a GP of the recorded one-step dynamics.
+
+        No propagation of the env: the recorder's transitions ``(x, u, x')`` of all sub-envs
+        (any behaviour policy) fit :class:`rl_roa.dynamics_model.DynamicsModel`, whose
+        posterior samples, closed with the policy, give the box map (its docstring states
+        the assumption behind the confidence).
+        """
+        from rl_roa.analysis import analyze
+        from rl_roa.dynamics_model import DynamicsModel
+
+        tr = snap.transitions
+        entry["recorded_pairs"] = 0 if tr is None else len(tr["states"])
+        entry["recorded_envs"] = snap.recorded_envs
+        if tr is None or len(tr["states"]) < self.grid.ndim + 2:
+            n = 0 if tr is None else len(tr["states"])
+            raise ValueError(f"source='model' needs recorded transitions, the recorders hold {n}")
+        space = getattr(self.system, "action_space", None)
+        bounds = None if space is None else (space.low, space.high)
+        model = DynamicsModel.fit(
+            tr["states"],
+            tr["actions"],
+            tr["next_states"],
+            self.grid,
+            float(tr["dt"][0]),
+            dones=tr["terminated"] | tr["truncated"],
+            max_pairs=self.model_pairs,
+            action_bounds=bounds,
+            seed=self.seed,
+            fit_kwargs=self.gp_kwargs or None,
+        )
+        mmap = model.closed_loop_map(
+            controller, self.tau, confidence=self.confidence, seed=self.seed + snap.index
+        )
+        result = analyze(mmap, self.grid, rule=self.rule, memory_limit=self.memory_limit)
+        diag = mmap.diagnostics
+        entry["pairs"] = int(model.info["n_fit"])
+        entry["model_rmse"] = float(diag["model_rmse"])
+        entry["extrapolating_share"] = float(diag["extrapolating_share"])
+        return result, None, {"model": {**model.info, **diag}}
+
+    def _check_certificate(self, result, node: int, controller, rng) -> tuple[float, int]:
+        """Simulate the true closed loop from certified cells: share that reach the goal.
+
+        ``certificate_checks`` cell centres drawn from RoA(node) are run through
+        :func:`rl_roa.envs.ground_truth.ground_truth_roa` (reach the goal box and stay for
+        the hold time, leaving X a failure) on the env's own dynamics. Returns the share
+        and the propagations spent (counted in ``roa/propagations``).
+        """
+        from rl_roa.envs.ground_truth import ground_truth_roa
+
+        certified = np.flatnonzero(result.labels == node)
+        if certified.size == 0:
+            return float("nan"), 0
+        pick = rng.choice(
+            certified, size=min(self.certificate_checks, certified.size), replace=False
+        )
+        truth = ground_truth_roa(
+            self.system,
+            controller,
+            self.grid,
+            samples_per_cell=1,
+            cells=pick,
+            use_cache=False,
+            progress=False,
+        )
+        return float(np.mean(truth.inside)), int(truth.propagations)
+
+    @property
+    def _roa_logger(self) -> Logger:
+        """A logger writing to the model's outputs without flushing what the algorithm holds.
+
+        Its own key-value store: dumping ``roa/*`` at an evaluation's step (an earlier one
+        when the analysis ran in the background) leaves the algorithm's pending ``train/*``
+        values to the algorithm's own dump.
+        """
+        outputs = self.logger.output_formats
+        if self._logger is None or self._logger.output_formats is not outputs:
+            self._logger = Logger(self.logger.get_dir(), outputs)
+        return self._logger
+
+    def _log_entry(self, entry: dict[str, Any]) -> None:
+        rec = self._roa_logger.record
+        for key in LOGGED_KEYS:
+            value = entry.get(key)
+            # roa_ratio is NaN (undefined) when the true RoA is empty: logged as such.
+            if value is not None and (np.isfinite(value) or key == "roa_ratio"):
+                rec(f"roa/{key}", float(value))
+        if self._has_recorder:
+            rec("roa/recorded_pairs", float(entry.get("recorded_pairs", 0)))
+            rec("roa/recorded_envs", float(entry.get("recorded_envs", 0)))
+        rec("roa/failures", float(self.failures))
+
+    def _log_figure(self, key: str, fig) -> None:
+        self._roa_logger.record(key, Figure(fig, close=True), exclude=_FIG_EXCLUDE)
+
+    def _evaluate(self) -> bool:
+        """Take a snapshot of the policy and analyse it, now or in the background.
+
+        Returns
+        -------
+        bool
+            ``False`` when ``callback_on_new_best`` asks to stop training.
+        """
+        snap = self._snapshot(detach=self.background)
+        if not self.background:
+            return self._finish(snap, self._run(snap))
+        if self._in_flight is None:
+            self._submit(snap)
+        else:  # at most one in flight: the newest snapshot waits, an older waiting one goes
+            if self._queued is not None:
+                self.superseded += 1
+            self._queued = snap
+        return True
+
+    def _run(self, snap: _Snapshot):
+        """``_analyze`` with its failure caught (unless ``strict``): a triple or the error."""
+        try:
+            return self._analyze(snap)
+        except Exception as exc:  # noqa: BLE001 - training must go on (unless strict)
+            if self.strict:
+                raise
+            return exc
+
+    def _submit(self, snap: _Snapshot) -> None:
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rl-roa")
+        self._in_flight = (snap, self._executor.submit(self._run, snap))
+
+    def _collect(self, wait: bool) -> bool:
+        """Log the background analysis once it is done, and start the queued one.
+
+        ``wait``: block until nothing is in flight or queued (the end of training).
+        """
+        keep_training = True
+        while self._in_flight is not None:
+            snap, future = self._in_flight
+            if not (wait or future.done()):
+                break
+            self._in_flight = None
+            keep_training = self._finish(snap, future.result()) and keep_training
+            if self._queued is not None:
+                self._submit(self._queued)
+                self._queued = None
+        return keep_training
+
+    def _finish(self, snap: _Snapshot, outcome) -> bool:
+        """Log the outcome at the snapshot's step, save the history, select the best model."""
+        if isinstance(outcome, Exception):
+            self.failures += 1
+            entry = {
+                "timesteps": snap.timesteps,
+                "policy_sha256": snap.policy_sha256,
+                "error": f"{type(outcome).__name__}: {outcome}",
+            }
+            warnings.warn(
+                f"RoACallback: analysis at timestep {snap.timesteps} failed "
+                f"({entry['error']}); training goes on (failure {self.failures}).",
+                RoAAnalysisWarning,
+                stacklevel=2,
+            )
+        else:
+            entry, self.last_result, self.last_sigma = outcome
+            if entry.get("certificate_flag"):
+                warnings.warn(
+                    f"RoACallback: at timestep {snap.timesteps} only "
+                    f"{entry['empirical_precision']:.1%} of simulated certified states reached "
+                    f"the goal, below the stated confidence {self.confidence:.0%}: the "
+                    "certificate is not trustworthy",
+                    RoAAnalysisWarning,
+                    stacklevel=2,
+                )
+        entry.setdefault("policy_sha256", snap.policy_sha256)
+        entry["failures"] = self.failures
+        self.total_propagations += int(entry.get("propagations", 0))
+        self.history.append(entry)
+        self._log_entry(entry)
+        if "error" not in entry and self.figure_every and (snap.index - 1) % self.figure_every == 0:
+            self._log_roa_figure("roa/map", snap.timesteps)
+        self._roa_logger.record("time/total_timesteps", snap.timesteps, exclude="tensorboard")
+        self._roa_logger.dump(snap.timesteps)
+        self._save_history()
+        if self.verbose >= 1:
+            lag = self.num_timesteps - snap.timesteps
+            late = f" (logged {lag} timesteps later)" if lag else ""
+            if "error" in entry:
+                print(f"RoA num_timesteps={snap.timesteps}: failed ({entry['error']}){late}")
+            else:
+                print(
+                    f"RoA num_timesteps={snap.timesteps}: coverage={entry['coverage']:.3f} "
+                    f"(goal attractor {entry['goal_attractor_size']:.1%} of X), "
+                    f"{entry['morse_nodes']} Morse sets, {entry['attractors']} attractors, "
+                    f"{entry['propagations']} propagations, {entry['seconds']:.1f} s{late}"
+                )
+        return self._select(entry, snap.policy)
+
+    def _select(self, entry: dict[str, Any], policy) -> bool:
+        """Keep the policy of the highest certified coverage so far (like ``EvalCallback``).
+
+        On a strictly higher ``coverage`` than :attr:`best_coverage` (failed evaluations never
+        count): save the model with the evaluated ``policy``'s weights to
+        ``best_model_save_path / "best_model"`` (if given), update the ``best_*`` attributes,
+        then call ``callback_on_new_best``.
+
+        Returns
+        -------
+        bool
+            The answer of ``callback_on_new_best`` (``True`` without one or without a new best).
+        """
+        coverage = entry.get("coverage")
+        if "error" in entry or coverage is None or not float(coverage) > self.best_coverage:
+            return True
+        if self.verbose >= 1:
+            print(f"New best certified coverage: {float(coverage):.4f}")
+        if self.best_model_save_path is not None:
+            live = self.model.policy
+            self.model.policy = policy  # a background snapshot may be older than the model
+            try:
+                self.model.save(self.best_model_save_path / "best_model")
+            finally:
+                self.model.policy = live
+            self.best_model_path = self.best_model_save_path / "best_model.zip"
+        self.best_coverage = float(coverage)
+        self.best_eval_index = len(self.history) - 1
+        self.best_timesteps = int(entry["timesteps"])
+        self.best_policy_sha256 = entry["policy_sha256"]
+        if self.callback_on_new_best is not None:
+            return bool(self.callback_on_new_best.on_step())
+        return True
+
+    def _log_roa_figure(self, key: str, timesteps: int) -> None:
+        try:
+            from rl_roa.report import plot_roa
+        except ImportError as exc:  # the report module is optional for the callback
+            warnings.warn(f"no RoA figure: {exc}", UserWarning, stacklevel=2)
+            return
+        self._log_figure(key, plot_roa(self.last_result, title=self._figure_title(timesteps)))
+
+    @staticmethod
+    def _figure_title(timesteps: int) -> str:
+        return f"RoA of the policy at {timesteps:,} timesteps"
+
+    def _save_history(self) -> None:
+        if self.log_path is None:
+            return
+        arrays = {
+            key: np.array([np.nan if h.get(key) is None else float(h[key]) for h in self.history])
+            for key in HISTORY_KEYS
+        }
+        arrays["timesteps"] = arrays["timesteps"].astype(np.int64)
+        arrays["errors"] = np.array([h.get("error", "") for h in self.history], dtype=str)
+        arrays["policy_sha256"] = np.array(
+            [h.get("policy_sha256", "") for h in self.history], dtype=str
+        )
+        np.savez(self.log_path / "evaluations.npz", **arrays)
+
+    # ------------------------------------------------------------------ hooks
+    def _on_step(self) -> bool:
+        keep_training = self._collect(wait=False) if self.background else True
+        if self.eval_every_timesteps is not None:
+            if self.num_timesteps >= self._next_eval_timestep:
+                steps = int(self.eval_every_timesteps)
+                behind = (self.num_timesteps - self._next_eval_timestep) // steps
+                self._next_eval_timestep += steps * (behind + 1)
+                return self._due() and keep_training
+        elif self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
+            return self._due() and keep_training
+        return keep_training
+
+    def _due(self) -> bool:
+        """An evaluation is due: run it, unless this is the last call of ``learn``.
+
+        SB3 calls the callback before that step's gradient update (PPO trains on its last
+        rollout after it), so on the last call the weights are not yet the final ones: the
+        evaluation is deferred to ``_on_training_end``, at the same timestep.
+        """
+        if self.num_timesteps >= getattr(self.model, "_total_timesteps", np.inf):
+            self._deferred = True
+            return True
+        return self._evaluate()
+
+    def _report_folder(self) -> Path | None:
+        if self.report_dir is not None:
+            return self.report_dir
+        if self.log_path is not None:
+            return self.log_path / "report"
+        if getattr(self.model, "tensorboard_log", None) is None:
+            return None  # SB3's default logger folder is a throw-away temp dir
+        folder = self.logger.get_dir() if self.logger is not None else None
+        return Path(folder) / "roa_report" if folder else None
+
+    def _on_training_end(self) -> None:
+        if self.background:
+            try:
+                self._collect(wait=True)  # the last snapshot is awaited, never dropped
+            finally:
+                if self._executor is not None:
+                    self._executor.shutdown(wait=True)
+                self._executor = None
+        # By weights, not timesteps: SB3 updates the model once more after the last call.
+        stale = self._last_policy_sha256 != policy_sha256(self.model.policy)
+        if self._deferred or (self.final_analysis and stale):
+            self._deferred = False
+            snap = self._snapshot(detach=False)
+            self._finish(snap, self._run(snap))
+        if self.last_result is None:
+            return
+        folder = self._report_folder()
+        if folder is None:
+            return
+        try:
+            self.report_path = self.write_report(folder)
+        except Exception as exc:  # noqa: BLE001 - a report failure must not lose the model
+            if self.strict:
+                raise
+            warnings.warn(f"RoACallback: report failed ({exc})", RoAAnalysisWarning, stacklevel=2)
+            return
+        if self.verbose >= 1:
+            print(f"RoA report: {self.report_path}")
+
+    def write_report(self, folder: str | Path) -> Path:
+        """Write the report (``index.html``, PNGs, ``report.json``) and log its figures.
+
+        Parameters
+        ----------
+        folder : str or Path
+
+        Returns
+        -------
+        Path
+            The ``index.html``.
+        """
+        from rl_roa.report import plot_history, plot_morse_graph, plot_roa, write_report
+
+        ok = [h for h in self.history if "error" not in h]
+        history = [
+            {k: (v.item() if isinstance(v, np.generic) else v) for k, v in h.items()}
+            for h in self.history
+        ]
+        certified_sha = self.last_result.metadata.get("policy_sha256")
+        final_sha = policy_sha256(self.model.policy)
+        extra = {
+            "timesteps": int(self.num_timesteps),
+            "algorithm": type(self.model).__name__,
+            "env": getattr(getattr(self.system, "spec", None), "id", type(self.system).__name__),
+            "tau": float(self.tau),
+            "confidence": self.confidence,
+            "source": self.source,
+            "probe_budget": self.probe_budget,
+            "evaluations": len(self.history),
+            "background": self.background,
+            "superseded_snapshots": self.superseded,
+            "failures": self.failures,
+            "final_coverage": ok[-1]["coverage"] if ok else None,
+            "total_propagations": int(self.total_propagations),
+            "seed": self.seed,
+            # Reproducibility: what the certificate in "result" was computed from.
+            "policy_sha256": certified_sha,
+            "final_policy_sha256": final_sha,
+            "certifies_final_policy": certified_sha == final_sha,
+            "versions": package_versions(),
+            "seeds": {
+                "callback": self.seed,
+                "probe_states": self.seed,
+                "holdout_states": self.seed + 1 if self.n_holdout else None,
+                "gp_fit": self.gp_kwargs.get("seed", self.seed),
+                "refinement": f"numpy.random.default_rng([{self.seed}, k]), k = 1, 2, ...",
+                "model": getattr(self.model, "seed", None),
+            },
+            "grid": self.grid.to_dict(),
+            "goal": None if self.goal is None else self.goal.tolist(),
+            "settings": {
+                "rule": self.rule,
+                "max_probe": self.max_probe,
+                "n_probe": getattr(self, "_n_probe", None),
+                "n_holdout": self.n_holdout,
+                "max_recorded_pairs": self.max_recorded_pairs,
+                "model_pairs": self.model_pairs,
+                "max_model_transitions": self.max_model_transitions,
+                "refine_rounds": self.refine_rounds,
+                "refine_points": self.refine_points,
+                "gp_kwargs": self.gp_kwargs,
+                "eval_freq": self.eval_freq,
+                "eval_every_timesteps": self.eval_every_timesteps,
+            },
+            "best": {
+                "coverage": None if self.best_eval_index is None else self.best_coverage,
+                "evaluation": self.best_eval_index,
+                "timesteps": self.best_timesteps,
+                "policy_sha256": self.best_policy_sha256,
+                "path": None if self.best_model_path is None else str(self.best_model_path),
+            },
+        }
+        index = write_report(
+            folder,
+            self.last_result,
+            history=[h for h in history if "error" not in h],
+            sigma=self.last_sigma,
+            extra=extra,
+            title="rl-roa: regions of attraction of the policy",
+        )
+        # Coverage over training against timesteps: replaces the engine's history.png, drawn
+        # against propagations (about the same at every evaluation, so meaningless here).
+        fig_hist = plot_history(ok, Path(folder) / "history.png", x="timesteps")
+        title = self._figure_title(self.last_result.metadata.get("timesteps", self.num_timesteps))
+        self._log_figure("roa/report/roa", plot_roa(self.last_result, title=title))
+        self._log_figure("roa/report/morse_graph", plot_morse_graph(self.last_result))
+        self._log_figure("roa/report/coverage", fig_hist)
+        self._roa_logger.dump(self.num_timesteps)
+        return index

@@ -1,0 +1,80 @@
+"""Forward-only kinematic car ``rl_roa/Ackermann-v0`` (paper Table I, "Ack")."""
+
+from __future__ import annotations
+
+import numpy as np
+from rl_roa.envs.base import BenchmarkEnv
+
+__all__ = ["AckermannEnv"]
+
+
+class AckermannEnv(BenchmarkEnv):
+    r"""Kinematic bicycle (Corke's Ackermann model), forward motion only.
+
+    :math:`\dot x = V\cos\theta`, :math:`\dot y = V\sin\theta`,
+    :math:`\dot\theta = (V/L)\tan\gamma`, wheelbase L = 1.
+
+    * State ``(x, y, theta)`` in X = [-10, 10]^2 x [-pi, pi), theta periodic.
+    * Action: ``Box(-1, 1, (2,))`` -> speed ``V`` in [0, 30] and steering ``gamma`` in
+      [-pi/3, pi/3] (in that order).
+    * Goal: the origin pose, ``|x|, |y| <= 0.5`` and ``|theta| <= 0.25``.
+    * Time: RK4, ``sim_dt = dt`` = 0.1 s (one propagation per step, DESIGN §3).
+    * Episode: 200 steps (20 s); terminates when the car leaves the square.
+
+    Version history: v0 — first version.
+    """
+
+    ENV_ID = "rl_roa/Ackermann-v0"
+    state_names = ("x", "y", "theta")
+    STATE_LOW = (-10.0, -10.0, -np.pi)
+    STATE_HIGH = (10.0, 10.0, np.pi)
+    PERIODIC = (False, False, True)
+    GOAL_CENTER = (0.0, 0.0, 0.0)
+    GOAL_HALFWIDTH = (0.5, 0.5, 0.25)
+    SIM_DT = 0.1
+    DT = 0.1
+    DEFAULT_HORIZON = 40.0
+    DEFAULT_HOLD = 2.0
+    DEFAULT_TAU = 1.0
+
+    def __init__(
+        self,
+        *,
+        wheelbase: float = 1.0,
+        max_speed: float = 30.0,
+        max_steer: float = np.pi / 3,
+        **kwargs,
+    ) -> None:
+        if not (wheelbase > 0 and max_speed > 0 and 0 < max_steer < np.pi / 2):
+            raise ValueError(
+                f"need wheelbase, max_speed > 0 and 0 < max_steer < pi/2, got {wheelbase}, "
+                f"{max_speed}, {max_steer}"
+            )
+        self.wheelbase = float(wheelbase)
+        self.max_speed = float(max_speed)
+        self.max_steer = float(max_steer)
+        super().__init__(**kwargs)
+
+    def action_bounds(self):
+        """``(V, gamma)`` bounds."""
+        return np.array([0.0, -self.max_steer]), np.array([self.max_speed, self.max_steer])
+
+    def params(self):
+        """Physical parameters."""
+        return {
+            "wheelbase": self.wheelbase,
+            "max_speed": self.max_speed,
+            "max_steer": self.max_steer,
+        }
+
+    def field(self, x, u):
+        """Vector field, component-major (3, N)."""
+        v = u[0]
+        out = np.empty_like(x)
+        np.cos(x[2], out=out[0])
+        out[0] *= v
+        np.sin(x[2], out=out[1])
+        out[1] *= v
+        np.tan(u[1], out=out[2])
+        out[2] *= v * (1.0 / self.wheelbase)
+        return out

@@ -1,0 +1,563 @@
+"""GPMG end to end: sample, fit, analyse, and refine where it matters (paper, Steps 1–4).
+
+:func:`gpmg` runs the whole method on any batched closed-loop time-τ map (which it only
+queries at sampled initial states, counting propagations) and returns the final analysis
+and the history of its rounds.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from rl_roa.analysis import AnalysisResult, analyze
+from rl_roa.data import Pairs, pairs_from_images, propagate, rollout_pairs, sample_states
+from rl_roa.grid import Grid
+from rl_roa.maps import GPMap
+from rl_roa.progress import progress
+from rl_roa.surrogate import GPSurrogate
+
+__all__ = [
+    "STRATEGIES",
+    "Counterexamples",
+    "GPMGResult",
+    "goal_attractor",
+    "gpmg",
+    "propose_states",
+    "search_counterexamples",
+    "strict_fallback",
+]
+
+STRATEGIES = ("roa", "sigma", "uniform")
+
+
+@dataclass
+class GPMGResult:
+    """Outcome of :func:`gpmg`.
+
+    Attributes
+    ----------
+    analysis : AnalysisResult
+        Morse graph and RoA of the final confidence map.
+    surrogate : GPSurrogate
+    pairs : Pairs
+        All data gathered, with every propagation spent; the final test's segments (and a
+        batch that crossed the budget) come after the last fit and are not in it.
+    goal : int or None
+        Morse node of the attractor of interest in ``analysis``.
+    history : list of dict
+        One entry per round: ``round``, ``pairs``, ``propagations``, ``coverage``,
+        ``morse_nodes``, ``attractors``, ``gp_rmse`` (on the new round's pairs before they
+        were added), seconds, and ``roa_ratio``/``false_positive`` when a truth was given.
+    sigma : ndarray, shape (n_cells, M)
+        GP σ at the cell centres of the final map.
+    audit : Counterexamples or None
+        The test of the final certificate on the true map (``gpmg(audit=...)``), None when
+        the final map was never tested.
+    """
+
+    analysis: AnalysisResult
+    surrogate: GPSurrogate
+    pairs: Pairs
+    goal: int | None
+    history: list[dict[str, Any]] = field(default_factory=list)
+    sigma: np.ndarray | None = None
+    audit: Counterexamples | None = None
+
+    @property
+    def propagations(self) -> int:
+        """Propagations of the true system spent in total."""
+        return int(self.pairs.propagations)
+
+    def coverage(self) -> float:
+        """Coverage of the goal attractor (0 when there is none)."""
+        return 0.0 if self.goal is None else self.analysis.coverage(self.goal)
+
+
+def goal_attractor(
+    result: AnalysisResult,
+    goal_point,
+    halfwidth=None,
+    *,
+    margin_cells: float = 2.0,
+    margin_fraction: float = 0.15,
+) -> int | None:
+    """The attractor of interest: the attractor whose Morse set holds ``goal_point``.
+
+    Falls back to the attractor whose set comes nearest the goal (within 5 % of X's extent
+    per dimension), and None when there is none: an attractor elsewhere whose *region*
+    holds the goal is not the goal's (a hanging pendulum's basin may hold the upright
+    state when the policy cannot balance).
+
+    With ``halfwidth`` (the goal box ``goal_point ± halfwidth``, as in the ground truth),
+    the attractor must also lie inside that box grown by ``margin_cells`` cells or
+    ``margin_fraction`` of X's extent, whichever is larger: a large recurrent set that merely
+    passes through the goal (a pendulum rotating for ever) is no certificate of reaching it,
+    while an outer approximation of the goal equilibrium a few cells (or a GP's uncertainty)
+    wide still is. What such a certificate promises — reaching that neighbourhood of the
+    goal — is what ``roa_ratio``/``false_positive`` and the callback's empirical check
+    measure against the simulated truth.
+    """
+    if goal_point is None or not result.attractors:
+        return None
+    goal_point = np.asarray(goal_point, dtype=float)
+    grid = result.grid
+
+    def box(a: int) -> tuple[np.ndarray, np.ndarray]:
+        d = result.morse_graph.nodes[a]
+        return np.asarray(d["lower"]), np.asarray(d["upper"])
+
+    def dist(a: int) -> float:
+        lo, hi = box(a)
+        gap = grid.wrap_difference(np.clip(goal_point, lo, hi) - goal_point)
+        return float(np.max(np.abs(gap) / grid.period))
+
+    node = result.node_containing(goal_point)
+    if node is None or node not in result.attractors:
+        node = min(result.attractors, key=dist)
+        if dist(node) >= 0.05:
+            return None
+    if halfwidth is not None:
+        slack = np.maximum(margin_cells * grid.width, margin_fraction * grid.period)
+        reach = np.asarray(halfwidth, dtype=float) + slack
+        lo, hi = box(node)
+        lo_d = grid.wrap_difference(lo - goal_point)
+        extent = hi - lo
+        inside = (lo_d >= -reach - 1e-12) & (lo_d + extent <= reach + 1e-12)
+        if not np.all(inside):
+            return None
+    return node
+
+
+def _boundary_cells(grid: Grid, mask: np.ndarray) -> np.ndarray:
+    """Cells outside ``mask`` with a face neighbour inside it."""
+    arr = mask.reshape(grid.shape)
+    near = np.zeros_like(arr)
+    for d in range(grid.ndim):
+        for shift in (-1, 1):
+            rolled = np.roll(arr, shift, axis=d)
+            if not grid.periodic[d]:
+                index = [slice(None)] * grid.ndim
+                index[d] = 0 if shift == 1 else -1
+                rolled[tuple(index)] = False
+            near |= rolled
+    return np.flatnonzero(near.reshape(-1) & ~mask)
+
+
+def propose_states(
+    result: AnalysisResult,
+    n: int,
+    *,
+    strategy: str = "roa",
+    goal: int | None = None,
+    sigma: np.ndarray | None = None,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """New initial states for a refinement round (paper, Step 4).
+
+    ``"roa"``: uniformly inside and on the boundary of RoA(goal) — the paper's choice;
+    ``"sigma"``: in the undecided and boundary cells of largest σ; ``"uniform"``: all of X.
+    Falls back to ``"uniform"`` when the chosen set is empty.
+    """
+    if strategy not in STRATEGIES:
+        raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
+    grid = result.grid
+    cells = np.arange(0)
+    if strategy == "roa" and goal is not None:
+        if goal in result.attractors:
+            inside = result.labels == goal
+        else:  # a Morse set holding the goal that is no attractor yet: split it
+            inside = np.zeros(grid.n_cells, dtype=bool)
+            inside[result.morse_set_cells(goal)] = True
+        cells = np.r_[np.flatnonzero(inside), _boundary_cells(grid, inside)]
+    elif strategy == "sigma" and sigma is not None:
+        undecided = result.labels < 0
+        decided = ~undecided
+        cand = np.r_[np.flatnonzero(undecided), _boundary_cells(grid, decided)]
+        cand = np.unique(cand)
+        if cand.size:
+            # NaN σ: cells pruned as reaching the sink before σ was computed; they go last.
+            score = np.nan_to_num(np.max(sigma[cand] / grid.width, axis=1), nan=-np.inf)
+            k = min(cand.size, max(n, cand.size // 10))
+            cells = cand[np.argsort(score)[::-1][:k]]
+    if cells.size == 0:
+        return sample_states(grid, n, method="uniform", seed=rng)
+    chosen = rng.choice(cells, size=n, replace=cells.size < n)
+    lo, _ = grid.cell_box(chosen)
+    return lo + rng.random((n, grid.ndim)) * grid.width
+
+
+@dataclass
+class Counterexamples:
+    """Outcome of :func:`search_counterexamples` on one certificate.
+
+    Attributes
+    ----------
+    pairs : Pairs
+        Every τ-segment of the simulated trajectories (the data they add to the GP).
+    checked : int
+        Trajectories started in the certified RoA.
+    failed : int
+        Those that did not reach the attractor's Morse set (or left X) within the horizon.
+    starts : ndarray, shape (failed, M)
+        Initial states of the failed trajectories.
+    """
+
+    pairs: Pairs
+    checked: int
+    failed: int
+    starts: np.ndarray
+
+    def summary(self, confidence: float = 0.95) -> dict[str, Any]:
+        """``audit_checked``, ``counterexamples`` and ``precision_bound``, for reports."""
+        return {
+            "audit_checked": self.checked,
+            "counterexamples": self.failed,
+            "precision_bound": self.precision_bound(confidence),
+        }
+
+    def precision_bound(self, confidence: float = 0.95) -> float:
+        """One-sided Clopper–Pearson lower bound on the share of the RoA that really reaches.
+
+        With ``checked`` uniform draws from the certified region and ``failed`` failures,
+        the true share is at least this with probability ``confidence`` (0 with no checks).
+        """
+        from scipy.stats import beta
+
+        n, f = self.checked, self.failed
+        if n == 0 or f == n:
+            return 0.0
+        return float(beta.ppf(1.0 - confidence, n - f, f + 1))
+
+
+def search_counterexamples(
+    step: Callable[[np.ndarray], np.ndarray],
+    result: AnalysisResult,
+    goal: int,
+    n: int,
+    *,
+    horizon: int = 20,
+    hold: int = 1,
+    rng: np.random.Generator,
+) -> Counterexamples:
+    """Test the certificate of ``goal`` on the true map, and keep what the test shows.
+
+    The certificate claims that every state of RoA(goal) enters the goal's Morse set and
+    stays there. ``n`` states drawn uniformly from RoA(goal) are iterated through ``step``
+    (the true time-τ map) until they have been in the Morse set for ``hold`` consecutive
+    τ-steps (passed), leave X (whatever the analysis's ``escape`` rule: the certificate
+    claims the Morse set is reached), come to rest outside the Morse set, or run ``horizon``
+    τ-steps (failed).
+
+    Why it matters: a confidence box that misses the true image near a stable equilibrium
+    of the true system can erase that attractor from the Morse graph and hand its whole
+    basin to the goal (Pendulum-LQR, seed 1: a third of X). A true trajectory from that
+    basin runs into the missed equilibrium and keeps sampling exactly there, so its
+    segments are the data that repair the map; trajectories that pass cost ``hold`` + the
+    time to reach.
+    """
+    grid = result.grid
+    target = np.zeros(grid.n_cells, dtype=bool)
+    target[result.morse_set_cells(goal)] = True
+    certified = np.flatnonzero(result.labels == goal)
+    empty = Pairs(np.empty((0, grid.ndim)), np.empty((0, grid.ndim)))
+    if n <= 0 or certified.size == 0:
+        return Counterexamples(empty, 0, 0, np.empty((0, grid.ndim)))
+    cells = rng.choice(certified, size=n)  # i.i.d. draws, as the bound assumes
+    lo, _ = grid.cell_box(cells)
+    starts = lo + rng.random((n, grid.ndim)) * grid.width
+    x = starts.copy()
+    alive = np.arange(n)  # trajectories still running
+    streak = np.zeros(n, dtype=np.int64)
+    failed = np.zeros(n, dtype=bool)
+    pairs = empty
+    for _ in range(horizon):
+        if alive.size == 0:
+            break
+        y, cost = propagate(step, x[alive])
+        pairs = pairs + pairs_from_images(x[alive], y, grid, cost)
+        cell = grid.point_to_cell(np.where(np.isfinite(y), y, np.inf))
+        lost = cell < 0  # blew up or left X: the certificate promised otherwise
+        failed[alive[lost]] = True
+        alive, y, cell = alive[~lost], y[~lost], cell[~lost]
+        # At rest outside the Morse set: an equilibrium the certificate missed. Confirmed,
+        # and further segments there add nothing. (Slow but moving trajectories run on.)
+        moved = np.abs(grid.wrap_difference(y - x[alive])) / grid.width
+        stalled = np.all(moved < 1e-3, axis=1) & ~target[cell]
+        x[alive] = grid.wrap(y)
+        streak[alive] = np.where(target[cell], streak[alive] + 1, 0)
+        failed[alive[stalled]] = True
+        alive = alive[(streak[alive] < hold) & ~stalled]
+    failed[alive] = True
+    return Counterexamples(pairs, n, int(failed.sum()), starts[failed])
+
+
+def strict_fallback(
+    step: Callable[[np.ndarray], np.ndarray],
+    result: AnalysisResult,
+    goal: int,
+    tested: Counterexamples,
+    n: int,
+    *,
+    horizon: int = 20,
+    confidence: float = 0.95,
+    rng: np.random.Generator,
+) -> tuple[AnalysisResult, Counterexamples, Pairs]:
+    """After a failed test of a ``downset`` certificate, test its ``strict`` reading.
+
+    A failure that no data repairs: a recurrent set of positive volume that the outer
+    approximation shows as non-attracting (an undamped pendulum's oscillations) is passed
+    through by the ``downset`` rule (DESIGN §1.6 assumes such sets have measure zero). The
+    strict rule excludes every cell that can reach it. Returns the labelling with the
+    higher precision bound (the strict one marked ``metadata["rule_fallback"]``), its test,
+    and the pairs the second test ran.
+    """
+    strict = result.relabel("strict")
+    second = search_counterexamples(step, strict, goal, n, horizon=horizon, rng=rng)
+    if second.precision_bound(confidence) > tested.precision_bound(confidence):
+        strict.metadata["rule_fallback"] = "strict"
+        return strict, second, second.pairs
+    return result, tested, second.pairs
+
+
+def gpmg(
+    step: Callable[[np.ndarray], np.ndarray],
+    grid: Grid,
+    *,
+    samples: int = 300,
+    rounds: int = 0,
+    per_round: int = 10,
+    strategy: str = "roa",
+    confidence: float = 0.95,
+    calibrate: bool = True,
+    goal_point=None,
+    goal_halfwidth=None,
+    budget: int | None = None,
+    patience: int | None = None,
+    true_fraction: np.ndarray | None = None,
+    initial: str = "sobol",
+    seed: int = 0,
+    rule: str = "downset",
+    escape: str = "conservative",
+    fit_kwargs: dict | None = None,
+    refit_every: int = 10,
+    checks: int = 0,
+    audit: int = 0,
+    audit_rounds: int = 5,
+    check_horizon: int = 20,
+    initial_pairs: Pairs | None = None,
+    memory_limit: int | None = None,
+    show_progress: bool = False,
+    callback: Callable[[dict[str, Any]], None] | None = None,
+) -> GPMGResult:
+    """The GPMG method on a black-box closed-loop map.
+
+    Parameters
+    ----------
+    step : callable
+        Batched closed-loop time-τ map ``(N, M) -> (N, M)`` of the true system; queried
+        only at sampled initial states. A ``propagations`` attribute, when present, counts
+        the integrator steps it spends.
+    grid : Grid
+    samples : int, default 300
+        Initial states (scrambled Sobol by default, ``initial="uniform"`` for i.i.d.).
+    rounds, per_round : int
+        Refinement rounds and new states per round (paper: 90 × 10 on Pendulum).
+    strategy : {"roa", "sigma", "uniform"}
+        Where refinement samples go (see :func:`propose_states`).
+    confidence : float, default 0.95
+        Pointwise confidence 1 − δ of the map.
+    calibrate : bool, default True
+        Widen σ by the GP's leave-one-out errors (:class:`rl_roa.GPMap`).
+    goal_point : array_like, shape (M,), optional
+        A state in the attractor of interest (the goal).
+    goal_halfwidth : array_like, shape (M,), optional
+        Half-widths of the goal box: the goal attractor must lie in it (up to two cells,
+        see :func:`goal_attractor`).
+    budget : int, optional
+        Stop at the first round whose data would cross this many propagations; that data
+        is kept in ``pairs`` (its propagations were spent) but not fitted, so
+        ``propagations`` may end above the budget by one round.
+    patience : int, optional
+        Stop when the goal's RoA has not changed for this many rounds.
+    true_fraction : ndarray, shape (n_cells,), optional
+        Ground truth of the goal's RoA: adds ``roa_ratio``/``false_positive`` to the history.
+    seed : int
+    rule, escape : str
+        Passed to :func:`rl_roa.analyze`.
+    fit_kwargs : dict, optional
+        Passed to :meth:`GPSurrogate.fit`.
+    refit_every : int, default 10
+        Hyperparameters are re-fitted (ML-II) every this many rounds; in between the GP is
+        only conditioned on the new pairs (:meth:`GPSurrogate.condition`), which costs one
+        Cholesky factor instead of an optimisation.
+    checks : int, default 0
+        Trajectories per refinement round that test the current certificate on the true
+        map (:func:`search_counterexamples`); every segment they run joins the data.
+    audit : int, default 0
+        After the rounds, test the final certificate with this many trajectories; while
+        some fail (at most ``audit_rounds`` times, within ``budget``) their segments join
+        the data, the map is recomputed and tested again. The last test is
+        ``GPMGResult.audit``: with zero failures, a statement on the certified region
+        itself (:meth:`Counterexamples.precision_bound`) that the pointwise confidence of
+        the map does not give.
+    audit_rounds : int, default 5
+        Re-analyses the audit may trigger; the map after the last one is tested once more.
+        If that test still fails under ``rule="downset"``, the ``strict`` labelling of the
+        same Morse graph is tested too and kept when its precision bound is higher
+        (``result.metadata["rule_fallback"]``).
+    check_horizon : int, default 20
+        τ-steps a test trajectory may take to reach the goal's Morse set.
+    initial_pairs : Pairs, optional
+        Pairs already at hand (e.g. the callback's probes and recorded segments); the
+        ``samples`` new initial states are added to them (``samples=0``: none).
+    memory_limit : int, optional
+        Passed to :func:`rl_roa.analyze`.
+    callback : callable, optional
+        Called with each round's history entry.
+    """
+    rng = np.random.default_rng(seed)
+    fit_kwargs = {"seed": seed, **(fit_kwargs or {})}
+    pairs = Pairs(np.empty((0, grid.ndim)), np.empty((0, grid.ndim)))
+    if initial_pairs is not None:
+        pairs = pairs + initial_pairs
+    if samples > 0:
+        start = sample_states(grid, samples, method=initial, seed=rng)
+        pairs = pairs + rollout_pairs(step, start, grid)
+    if pairs.n_pairs < grid.ndim + 1:
+        raise ValueError(
+            f"GPMG needs at least M + 1 = {grid.ndim + 1} pairs to fit the GP, got "
+            f"{pairs.n_pairs} (samples={samples}"
+            + ("" if initial_pairs is None else f", initial_pairs={initial_pairs.n_pairs}")
+            + ")"
+        )
+    history: list[dict[str, Any]] = []
+    previous = None
+    unchanged = 0
+    result = gp = gmap = goal = tested = None
+    audit_round = 0
+    over_budget = False
+    r = 0
+    bar = progress(None, total=rounds + 1, desc="GPMG rounds", disable=not show_progress)
+    while True:
+        entry: dict[str, Any] = {"round": r}
+        if r > 0:
+            new = Pairs(np.empty((0, grid.ndim)), np.empty((0, grid.ndim)))
+            if r <= rounds:
+                # Without a goal attractor yet, refine the Morse set that holds the goal.
+                target = goal
+                if target is None and goal_point is not None:
+                    target = result.node_containing(goal_point)
+                new_x = propose_states(
+                    result,
+                    per_round,
+                    strategy=strategy,
+                    goal=target,
+                    sigma=gmap.center_sigma,
+                    rng=rng,
+                )
+                new = rollout_pairs(step, new_x, grid)
+            n_checks = checks if r <= rounds else audit
+            if n_checks and goal is not None:
+                tested = search_counterexamples(
+                    step, result, goal, n_checks, horizon=check_horizon, rng=rng
+                )
+                # Logged on the entry of the map tested (after its callback was called).
+                history[-1].update(checked=tested.checked, counterexamples=tested.failed)
+                new = new + tested.pairs
+                if r <= rounds:
+                    tested = None  # a round's checks are no audit of the final map
+                elif tested.failed == 0 or audit_round > audit_rounds:
+                    pairs = pairs + new  # spent and kept, but not in the final fit
+                    break  # the final certificate passed its audit, or no re-analysis left
+            if budget is not None and pairs.propagations + new.propagations > budget:
+                pairs = pairs + new  # spent and kept, but not in the final fit
+                over_budget = True
+                break
+            if new.n_pairs:
+                entry["gp_rmse"] = float(gp.rmse(new.X, new.Y))
+            pairs = pairs + new
+            tested = None  # the map changes: the last test no longer describes it
+        t = time.perf_counter()
+        if gp is None or r % max(1, refit_every) == 0:
+            gp = GPSurrogate.fit(pairs.X, pairs.Y, grid, **fit_kwargs)
+        else:
+            gp = gp.condition(pairs.X, pairs.Y)
+        t_fit = time.perf_counter() - t
+        gmap = GPMap(gp, confidence=confidence, calibrate=calibrate, escaped=pairs.escaped)
+        result = analyze(
+            gmap,
+            grid,
+            rule=rule,
+            escape=escape,
+            memory_limit=memory_limit,
+            show_progress=show_progress,
+        )
+        result.seconds["fit"] = t_fit
+        goal = goal_attractor(result, goal_point, goal_halfwidth)
+        entry.update(
+            pairs=int(pairs.n_pairs),
+            propagations=int(pairs.propagations),
+            coverage=0.0 if goal is None else result.coverage(goal),
+            morse_nodes=result.n_morse,
+            attractors=len(result.attractors),
+            seconds=dict(result.seconds),
+        )
+        if r > rounds:
+            entry["audit"] = True
+        if true_fraction is not None and goal is not None:
+            entry.update(result.compare(goal, true_fraction))
+        history.append(entry)
+        if callback is not None:
+            callback(entry)
+        bar.update(1)
+        mask = result.labels == goal if goal is not None else result.labels >= 0
+        if previous is not None and np.array_equal(mask, previous):
+            unchanged += 1
+        else:
+            unchanged = 0
+        previous = mask
+        stop = patience is not None and unchanged >= patience
+        if (r >= rounds or stop) and (audit <= 0 or goal is None):
+            break
+        if r >= rounds or stop:
+            audit_round += 1
+            r = max(r, rounds)
+        r += 1
+    bar.close()
+    fallback = tested is not None and tested.failed and not over_budget
+    if fallback and rule == "downset" and goal is not None:
+        downset_failed = tested.failed
+        result, tested, spent = strict_fallback(
+            step,
+            result,
+            goal,
+            tested,
+            audit,
+            horizon=check_horizon,
+            confidence=confidence,
+            rng=rng,
+        )
+        pairs = pairs + spent
+        if result.rule == "strict":
+            history[-1].update(
+                rule_fallback="strict",
+                coverage=result.coverage(goal),
+                downset_counterexamples=downset_failed,
+                checked=tested.checked,
+                counterexamples=tested.failed,
+            )
+            if true_fraction is not None:
+                history[-1].update(result.compare(goal, true_fraction))
+    result.metadata.update(method="gpmg", confidence=confidence, gp=gp.info)
+    if tested is not None:
+        result.metadata["audit"] = {
+            "checked": tested.checked,
+            "failed": tested.failed,
+            "precision_bound": tested.precision_bound(confidence),
+        }
+    return GPMGResult(result, gp, pairs, goal, history, gmap.center_sigma, tested)
