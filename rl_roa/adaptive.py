@@ -165,7 +165,7 @@ def _leaf_boxes(leaves: _Leaves, cap_cells, escape: str):
     return first, count, to_sink, wide
 
 
-def _prune_leaves(fine: Grid, leaf_of_fine, first, count, to_sink, k: int) -> np.ndarray:
+def _prune_leaves(fine: Grid, leaf_of_fine, boxes, k: int) -> np.ndarray:
     """Leaves that reach the sink, by box queries on a prefix sum of the fine grid.
 
     :func:`rl_roa.morse.prune_sink` on the leaves: a leaf reaches the sink if one of its
@@ -173,8 +173,9 @@ def _prune_leaves(fine: Grid, leaf_of_fine, first, count, to_sink, k: int) -> np
     leaves found are exactly ones the explicit graph would send there, found without
     forming a box-cell pair. Stops when a round finds fewer than
     :data:`~rl_roa.morse.PRUNE_SETTLE` of the leaves left (the rest is decided exactly by
-    the explicit graph on them).
+    the explicit graph on them). ``boxes`` is :func:`_leaf_boxes`'s result.
     """
+    first, count, to_sink, _ = boxes
     reach = to_sink.copy()
     offsets = np.arange(k)
     while True:
@@ -221,7 +222,6 @@ def _leaf_graph(
     coarse: Grid,
     boxes,
     pruned: np.ndarray | None = None,
-    max_pairs: int | None = None,
 ) -> CellGraph:
     """Cell graph on the leaves: each image box reaches the leaves it meets.
 
@@ -234,8 +234,6 @@ def _leaf_graph(
     ``boxes`` is :func:`_leaf_boxes`'s result. With ``pruned`` (leaves known to reach the
     sink) the graph is on the other leaves only (``cell_ids``), an edge into a pruned leaf
     becoming an edge to the sink, as :func:`rl_roa.morse.pruned_cell_graph` does on a grid.
-    More than ``max_pairs`` box-leaf pairs at either stage raise ``GridTooLargeError``
-    before they are formed.
     """
     fine = leaves.fine
     n, k, _ = leaves.lo.shape
@@ -243,8 +241,7 @@ def _leaf_graph(
     ids = np.arange(n) if pruned is None else np.flatnonzero(~pruned)
     sel = (ids[:, None] * k + np.arange(k)).reshape(-1)  # the boxes that get edges
     first, count = first[sel], count[sel]
-    if max_pairs is None:
-        max_pairs = max(2**26, 64 * fine.n_cells)
+    max_pairs = max(2**26, 64 * fine.n_cells)
     ratio = np.asarray(fine.shape, dtype=np.int64) // np.asarray(coarse.shape, dtype=np.int64)
     c_first, c_count = _coarse_ranges(first, count, fine, coarse)
     box, c_multi = _enumerate(c_first, c_count, max_pairs)
@@ -403,7 +400,7 @@ def analyze_adaptive(
             and _leaf_pairs(leaves, leaf_of_fine, grids[k_min], boxes) > AUTO_PRUNE_PAIRS
         ):
             k = leaves.lo.shape[1]
-            pruned = _prune_leaves(fine, leaf_of_fine, boxes[0], boxes[1], boxes[2], k)
+            pruned = _prune_leaves(fine, leaf_of_fine, boxes, k)
         graph = _leaf_graph(leaves, leaf_of_fine, grids[k_min], boxes, pruned)
         seconds["graph"] += time.perf_counter() - t
         t = time.perf_counter()
