@@ -67,6 +67,12 @@ def run_demo(
                 f"final certified coverage of the goal attractor: {final[-1]['coverage']:.3f} "
                 f"({len(cb.history)} evaluations, {cb.failures} failures)"
             )
+            if final[-1]["coverage"] == 0 and env_id == "rl_roa/Pendulum-v0":
+                print(
+                    "  (a run this short rarely learns to balance; the policy trained for 30k "
+                    "steps certifies ~19 % of X: rl-roa analyze --controller "
+                    "train/policies/pendulum_sac.zip --method topmg)"
+                )
         print(f"SAC: {steps} steps in {result.seconds:.0f} s; policy: {result.model_path}")
         if result.report_path is not None:
             print(f"RoA report: {result.report_path}")
