@@ -227,11 +227,23 @@ def test_leaf_graph_is_the_fine_cover_of_every_box(data):
     want = sp.csr_matrix((np.ones(len(rows)), (rows, leaf_of_fine[cells])), shape=(n, n))
     assert (want.astype(bool) != graph.adjacency.astype(bool)).nnz == 0
     np.testing.assert_array_equal(graph.too_wide, wide.reshape(n, 2).any(axis=1))
-    # The pair count that decides pruning: coarse cells met + fine cells met in split ones.
+    # The pair count that decides pruning: coarse cells met + fine cells met in split ones,
+    # and exactly what _leaf_graph enumerates (counted by wrapping its enumerator).
     _, c_count = _coarse_ranges(boxes[0], boxes[1], fine, coarse)
     split = leaves.level[leaf_of_fine] > k_min
     expected = int(np.prod(c_count, axis=1).sum()) + int(np.count_nonzero(split[cells]))
     assert _leaf_pairs(leaves, leaf_of_fine, coarse, boxes) == expected
+    import rl_roa.adaptive as adaptive
+
+    enumerated, enumerate_ = [], adaptive._enumerate
+    try:
+        adaptive._enumerate = lambda f, c, cap: (
+            enumerated.append(int(np.prod(c, axis=1).sum())) or enumerate_(f, c, cap)
+        )
+        _leaf_graph(leaves, leaf_of_fine, coarse, boxes)
+    finally:
+        adaptive._enumerate = enumerate_
+    assert sum(enumerated) == expected
     # On a subset (sink pruning): the kept leaves' rows, edges into pruned leaves -> sink.
     pruned = rng.random(n) < 0.3
     sub = _leaf_graph(leaves, leaf_of_fine, coarse, boxes, pruned)
