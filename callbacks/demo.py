@@ -69,9 +69,9 @@ def run_demo(
             )
             if final[-1]["coverage"] == 0 and env_id == "rl_roa/Pendulum-v0":
                 print(
-                    "  (a run this short rarely learns to balance; the policy trained for 30k "
-                    "steps certifies ~19 % of X: rl-roa analyze --controller "
-                    "train/policies/pendulum_sac.zip --method topmg)"
+                    "  (a run this short rarely learns to balance; the committed policy, trained "
+                    "with train/policies/train_policy.py, certifies ~19 % of X: rl-roa analyze "
+                    "--controller train/policies/pendulum_sac.zip --method topmg)"
                 )
         print(f"SAC: {steps} steps in {result.seconds:.0f} s; policy: {result.model_path}")
         if result.report_path is not None:
