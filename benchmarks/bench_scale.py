@@ -9,8 +9,8 @@ the RoA of the goal against a simulated ground truth on a random subset of cells
     .venv/bin/python benchmarks/bench_scale.py --method topmg --subdiv 24 --no-centers
     .venv/bin/python benchmarks/bench_scale.py --subdiv 20 --subdivide 12 --against-uniform
 
-One torch thread (``torch.set_num_threads(1)``), which also turns on the acrobot's torch
-trigonometry (see ``rl_roa/envs/acrobot.py``).
+One torch thread (``torch.set_num_threads(1)``), which also turns on the torch
+trigonometry of the acrobot and the pendulum (``rl_roa.envs.base.fast_sin``).
 """
 
 from __future__ import annotations
