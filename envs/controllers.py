@@ -201,14 +201,26 @@ class LanderTimeOptimalController(Controller):
     hold of ``env.dt``), so the test is made on the state predicted after one more period of
     free fall: the switch comes at most one period early instead of up to one period late
     (late costs ``sqrt(2 a |v| dt)`` of landing speed). ``margin`` (m) switches earlier still.
+    ``cutoff`` (m, optional): engine off below that height while descending slower than
+    ``cutoff_speed`` — the drop is then soft; without it the sampled law hovers a
+    millimetre above the ground, switching on and off, until the fuel is gone.
     """
 
     name = "toc"
 
-    def __init__(self, env, margin: float = 0.0, newton_steps: int = 8) -> None:
+    def __init__(
+        self,
+        env,
+        margin: float = 0.0,
+        newton_steps: int = 8,
+        cutoff: float | None = None,
+        cutoff_speed: float = 0.4,
+    ) -> None:
         super().__init__(env)
         self.margin = float(margin)
         self.newton_steps = int(newton_steps)
+        self.cutoff = None if cutoff is None else float(cutoff)
+        self.cutoff_speed = float(cutoff_speed)
 
     def stopping_distance(self, v, m) -> np.ndarray:
         """Height lost while braking from speed ``v < 0`` to 0 under full thrust (>= 0)."""
@@ -236,11 +248,17 @@ class LanderTimeOptimalController(Controller):
         v_next = v - self.env.g * dt
         h_next = h + v * dt - 0.5 * self.env.g * dt**2
         burn = (v_next < 0) & (h_next <= self.stopping_distance(v_next, m) + self.margin)
+        if self.cutoff is not None:
+            burn &= ~((h < self.cutoff) & (v > -self.cutoff_speed))
         return np.where(burn, self.env.max_thrust, 0.0)[:, None]
 
     def config(self):
         """Description including the margin."""
-        return super().config() | {"margin": self.margin}
+        return super().config() | {
+            "margin": self.margin,
+            "cutoff": self.cutoff,
+            "cutoff_speed": self.cutoff_speed,
+        }
 
 
 class AcrobotHybridController(Controller):
@@ -358,6 +376,11 @@ def _ackermann_lqr(env, v_ref: float = 1.0, **kw):
     return c
 
 
+def _lander_toc_cutoff(env, cutoff: float = 0.01, **kw):
+    # v1 (the absorbing landed state): the engine cut 1 cm above the ground.
+    return LanderTimeOptimalController(env, cutoff=cutoff, **kw)
+
+
 _REGISTRY: dict[tuple[str, str], Callable[..., Controller]] = {
     ("rl_roa/Pendulum-v0", "lqr"): _pendulum_lqr,
     ("rl_roa/Quadrotor1D-v0", "pd"): QuadrotorPDController,
@@ -365,6 +388,7 @@ _REGISTRY: dict[tuple[str, str], Callable[..., Controller]] = {
     ("rl_roa/Ackermann-v0", "corke"): CorkePoseController,
     ("rl_roa/Ackermann-v0", "lqr"): _ackermann_lqr,
     ("rl_roa/LunarLander1D-v0", "toc"): LanderTimeOptimalController,
+    ("rl_roa/LunarLander1D-v1", "toc"): _lander_toc_cutoff,
     ("rl_roa/Acrobot-v0", "lqr"): _acrobot_lqr,
     ("rl_roa/Acrobot-v0", "hybrid"): _acrobot_hybrid,
 }

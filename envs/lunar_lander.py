@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from rl_roa.envs.base import BenchmarkEnv
 
-__all__ = ["LunarLander1DEnv"]
+__all__ = ["LunarLander1DEnv", "LunarLander1DLandedEnv"]
 
 
 class LunarLander1DEnv(BenchmarkEnv):
@@ -108,4 +108,37 @@ class LunarLander1DEnv(BenchmarkEnv):
         crashed = (nxt[0] <= 0.0) & (nxt[1] < -self.crash_speed)
         nxt[0, crashed] = self.CRASH_HEIGHT
         np.maximum(nxt[2], self.dry_mass, out=nxt[2])
+        return nxt
+
+
+class LunarLander1DLandedEnv(LunarLander1DEnv):
+    r"""``rl_roa/LunarLander1D-v1``: v0 with one absorbing *landed* state.
+
+    In v0 a soft touchdown freezes the lander where it touched down, so the landed states
+    form a continuum of fixed points on the face h = 0 — in the same cells as fuel-less
+    states just above the ground that crash, and joined by the cover rule into one
+    recurrent set that reaches the sink: no box outer approximation finds an attractor
+    (benchmarks/RESULTS.md §4). Here a soft touchdown ends the flight: the state goes to
+    ``LANDED_STATE`` = (0.05, 0, 0.75) and stays there. That point lies inside the goal and
+    off the boundary of X (a GP's σ box around a point on h = 0 would always leave X), so
+    every success ends in one attractor, while crashes still leave X. The height, speed
+    and mass of the landed state carry no physics; only success does. The ``"toc"``
+    controller of this id also cuts the engine just above the ground (see
+    :class:`~rl_roa.envs.controllers.LanderTimeOptimalController`), instead of hovering
+    there on bang-bang switching until the fuel is gone.
+
+    Version history: v1 — the absorbing landed state (v0 unchanged).
+    """
+
+    ENV_ID = "rl_roa/LunarLander1D-v1"
+    #: Where a soft touchdown goes, for good: in the goal, not on the boundary of X.
+    LANDED_STATE = (0.05, 0.0, 0.75)
+
+    def _substep_t(self, x, u):
+        """v0's step, then a soft touchdown (h = 0, descending) becomes the landed state."""
+        landed = np.asarray(self.LANDED_STATE, dtype=np.float64)[:, None]
+        stay = np.all(x == landed, axis=0)
+        nxt = super()._substep_t(x, u)
+        soft = (nxt[0] <= 0.0) & (nxt[0] > self.CRASH_HEIGHT) & (nxt[1] <= 0.0)
+        nxt[:, soft | stay] = landed
         return nxt

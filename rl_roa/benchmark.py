@@ -118,13 +118,19 @@ ROWS: tuple[Row, ...] = (
     Row(
         "land-toc",
         "Land (TOC)",
-        "rl_roa/LunarLander1D-v0",
+        # v1: one absorbing landed state (v0's landed continuum touches the crashes, so
+        # no outer approximation has an attractor there; RESULTS.md §4). A long τ (5 s)
+        # lets most descents near the ground end within one step of the map: GPMG seed 0
+        # 0.62 at τ = 3 s (600 + 6 × 50 samples), 0.75 at τ = 5 s (400 + 3 × 50).
+        "rl_roa/LunarLander1D-v1",
         "toc",
         15,
         ("gpmg", "topmg"),
         {"topmg": (1.0, 1e6), "gpmg": (0.79, 300_000)},
-        gpmg=(1000, 10, 50),
-        escape="ignore",
+        gpmg=(400, 3, 50),
+        tau=5.0,
+        padding=0.0,
+        gpmg_kwargs={"checks": 4, "audit": 40, "calibrate": False},
     ),
     Row(
         "ack-learned",

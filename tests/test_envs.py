@@ -194,6 +194,38 @@ def test_lander_toc_lands_softly_from_nominal_start():
     assert not phi.system.in_state_space(z[None])[0]
 
 
+def test_lander_v1_soft_landings_end_in_one_absorbing_state():
+    phi = closed_loop_map("rl_roa/LunarLander1D-v1", "toc", tau=3.0)
+    landed = np.asarray(phi.system.LANDED_STATE)
+    assert phi.system.goal.contains(landed[None])[0] and phi.system.in_state_space(landed[None])[0]
+    # From near the ground (no hovering: the engine is cut 1 cm up), given on the ground
+    # softly, and from the landed state itself: all end at the landed state.
+    x = np.array([[0.3, 0.0, 0.75], [1.0, -1.0, 0.9], [0.0, -0.3, 0.6], landed])
+    np.testing.assert_array_equal(phi(x), np.broadcast_to(landed, x.shape))
+    # Crashes still leave X (given on the ground too fast, or falling without fuel).
+    y = phi(np.array([[0.0, -0.8, 0.6], [1.0, -5.0, 0.5]]))
+    assert np.all(y[:, 0] == phi.system.CRASH_HEIGHT)
+    assert not phi.system.in_state_space(y).any()
+
+
+def test_lander_v1_topmg_certifies_the_landed_attractor_soundly():
+    # v0's landed continuum gives no attractor under the conservative rule; v1's absorbing
+    # state does, and what TopMG certifies does land (each cell's corners and centre).
+    from rl_roa import TrueMap, analyze
+    from rl_roa.refine import goal_attractor
+
+    phi = closed_loop_map("rl_roa/LunarLander1D-v1", "toc", tau=3.0)
+    grid = default_grid("rl_roa/LunarLander1D-v1", subdiv=14)  # none at 16 cells in h
+    res = analyze(TrueMap(phi), grid)
+    goal = phi.system.goal
+    node = goal_attractor(res, goal.center, goal.halfwidth)
+    assert node is not None and res.coverage(node) > 0.05
+    cells = np.flatnonzero(res.labels == node)
+    pts = np.concatenate([grid.cell_centers(cells), grid.cell_box(cells)[0]])
+    far = closed_loop_map("rl_roa/LunarLander1D-v1", "toc", tau=20.0)
+    np.testing.assert_array_equal(far(pts), np.broadcast_to(phi.system.LANDED_STATE, pts.shape))
+
+
 def test_lander_stopping_distance_matches_simulation():
     ctrl = get_controller("rl_roa/LunarLander1D-v0", "toc")
     env = ctrl.env
