@@ -1,4 +1,4 @@
-"""Vertical lunar lander ``rl_roa/LunarLander1D-v0`` (paper Table I, "Land"; Meditch 1964)."""
+"""Vertical lunar lander ``rl_roa/LunarLander1D-v0`` and ``-v1`` (paper Table I; Meditch 1964)."""
 
 from __future__ import annotations
 
@@ -122,23 +122,38 @@ class LunarLander1DLandedEnv(LunarLander1DEnv):
     ``LANDED_STATE`` = (0.05, 0, 0.75) and stays there. That point lies inside the goal and
     off the boundary of X (a GP's σ box around a point on h = 0 would always leave X), so
     every success ends in one attractor, while crashes still leave X. The height, speed
-    and mass of the landed state carry no physics; only success does. The ``"toc"``
+    and mass of the landed state carry no physics; only success does, and its coordinates
+    lie on no face of any power-of-two grid of X (on a face, its image would touch cells
+    whose ground corners crash). The ``"toc"``
     controller of this id also cuts the engine just above the ground (see
     :class:`~rl_roa.envs.controllers.LanderTimeOptimalController`), instead of hovering
-    there on bang-bang switching until the fuel is gone.
+    there on bang-bang switching until the fuel is gone. ``DEFAULT_TAU`` is 5 s: most
+    descents near the ground then end within one step of the map. Box maps with padding
+    need padding × cell height below 0.05 m (the landed state's height), or its image
+    leaves X.
+
+    Gymnasium warns that v0 is "out of date" once v1 is registered; v0 stays the paper's
+    dynamics, v1 is the one to analyse.
 
     Version history: v1 — the absorbing landed state (v0 unchanged).
     """
 
     ENV_ID = "rl_roa/LunarLander1D-v1"
-    #: Where a soft touchdown goes, for good: in the goal, not on the boundary of X.
-    LANDED_STATE = (0.05, 0.0, 0.75)
+    #: Where a soft touchdown goes, for good: in the goal, off X's boundary and off every
+    #: face of a power-of-two grid of X.
+    LANDED_STATE = (0.05, 0.1, 0.76)
+    DEFAULT_TAU = 5.0
+
+    def params(self):
+        """Physical parameters and the landed state (ground-truth caches key on these)."""
+        return super().params() | {"landed_state": list(self.LANDED_STATE)}
 
     def _substep_t(self, x, u):
         """v0's step, then a soft touchdown (h = 0, descending) becomes the landed state."""
         landed = np.asarray(self.LANDED_STATE, dtype=np.float64)[:, None]
-        stay = np.all(x == landed, axis=0)
+        # Within float32 rounding (an observation fed back through reset) it stays.
+        stay = np.all(np.abs(x - landed) <= 1e-6, axis=0)
         nxt = super()._substep_t(x, u)
-        soft = (nxt[0] <= 0.0) & (nxt[0] > self.CRASH_HEIGHT) & (nxt[1] <= 0.0)
+        soft = (x[0] >= 0.0) & (nxt[0] <= 0.0) & (nxt[0] > self.CRASH_HEIGHT) & (nxt[1] <= 0.0)
         nxt[:, soft | stay] = landed
         return nxt

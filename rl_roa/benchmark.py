@@ -46,7 +46,7 @@ class Row:
     tau: float | None = None
     padding: float = 1.0
     # "ignore" where the dynamics keep X invariant and the attractor lies on X's boundary
-    # (car at its speed limit, landed lander): the authors' labelling.
+    # (car at its speed limit): the authors' labelling.
     escape: str = "conservative"
     baseline_kwargs: dict[str, Any] = field(default_factory=dict)
     # Passed to gpmg (e.g. counterexample checks and the final audit).

@@ -208,22 +208,34 @@ def test_lander_v1_soft_landings_end_in_one_absorbing_state():
     assert not phi.system.in_state_space(y).any()
 
 
-def test_lander_v1_topmg_certifies_the_landed_attractor_soundly():
+@pytest.mark.parametrize("subdiv", [12, 14])  # 12: the benchmark's --quick grid
+def test_lander_v1_topmg_certifies_the_landed_attractor_soundly(subdiv):
     # v0's landed continuum gives no attractor under the conservative rule; v1's absorbing
-    # state does, and what TopMG certifies does land (each cell's corners and centre).
+    # state does, and every certified cell lands: 8 interior points a cell, simulated (the
+    # latest landing from anywhere in X takes about 8 s).
     from rl_roa import TrueMap, analyze
     from rl_roa.refine import goal_attractor
 
-    phi = closed_loop_map("rl_roa/LunarLander1D-v1", "toc", tau=3.0)
-    grid = default_grid("rl_roa/LunarLander1D-v1", subdiv=14)  # none at 16 cells in h
+    phi = closed_loop_map("rl_roa/LunarLander1D-v1", "toc")  # τ = 5 s, the env's default
+    grid = default_grid("rl_roa/LunarLander1D-v1", subdiv=subdiv)
     res = analyze(TrueMap(phi), grid)
     goal = phi.system.goal
     node = goal_attractor(res, goal.center, goal.halfwidth)
-    assert node is not None and res.coverage(node) > 0.05
-    cells = np.flatnonzero(res.labels == node)
-    pts = np.concatenate([grid.cell_centers(cells), grid.cell_box(cells)[0]])
-    far = closed_loop_map("rl_roa/LunarLander1D-v1", "toc", tau=20.0)
+    assert node is not None and res.coverage(node) > 0.1
+    pts = grid.sub_cell_points(8, np.flatnonzero(res.labels == node))
+    far = closed_loop_map("rl_roa/LunarLander1D-v1", "toc", tau=12.0)
     np.testing.assert_array_equal(far(pts), np.broadcast_to(phi.system.LANDED_STATE, pts.shape))
+
+
+def test_lander_v1_landed_state_is_an_absorbing_episode_state():
+    env = gym.make("rl_roa/LunarLander1D-v1").unwrapped
+    landed = np.asarray(env.LANDED_STATE)
+    # Fed back as a float32 observation, full thrust: it stays (reward 0 in the goal).
+    obs, _ = env.reset(seed=0, options={"state": landed.astype(np.float32)})
+    for _ in range(3):
+        obs, reward, terminated, _, info = env.step(np.array([1.0], dtype=np.float32))
+    np.testing.assert_array_equal(info["state"], landed)
+    assert reward == 0 and not terminated
 
 
 def test_lander_stopping_distance_matches_simulation():
