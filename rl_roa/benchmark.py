@@ -120,14 +120,15 @@ ROWS: tuple[Row, ...] = (
         "Land (TOC)",
         # v1: one absorbing landed state (v0's landed continuum touches the crashes, so
         # no outer approximation has an attractor there; RESULTS.md §4). A long τ (5 s)
-        # lets most descents near the ground end within one step of the map: GPMG seed 0
-        # 0.62 at τ = 3 s (600 + 6 × 50 samples), 0.75 at τ = 5 s (400 + 3 × 50).
+        # lets most descents near the ground end within one step of the map (GPMG mean of
+        # 3 seeds 0.62 at τ = 3 s with 600 + 6 × 50 samples; at τ = 5 s 0.69 with
+        # 400 + 3 × 50, 0.77 with 300 + 5 × 40, 0.53 with 250 + 7 × 35).
         "rl_roa/LunarLander1D-v1",
         "toc",
         15,
         ("gpmg", "topmg"),
         {"topmg": (1.0, 1e6), "gpmg": (0.79, 300_000)},
-        gpmg=(400, 3, 50),
+        gpmg=(300, 5, 40),
         tau=5.0,
         padding=0.0,
         gpmg_kwargs={"checks": 4, "audit": 40, "calibrate": False},
