@@ -205,12 +205,16 @@ class Counterexamples:
         Those that did not reach the attractor's Morse set (or left X) within the horizon.
     starts : ndarray, shape (failed, M)
         Initial states of the failed trajectories.
+    budget_cut : bool
+        The propagation budget stopped the test early (fewer draws started than asked, or
+        trajectories cut short and counted in ``failed``).
     """
 
     pairs: Pairs
     checked: int
     failed: int
     starts: np.ndarray
+    budget_cut: bool = False
 
     def summary(self, confidence: float = 0.95) -> dict[str, Any]:
         """``audit_checked``, ``counterexamples`` and ``precision_bound``, for reports."""
@@ -243,6 +247,8 @@ def search_counterexamples(
     horizon: int = 20,
     hold: int = 1,
     rng: np.random.Generator,
+    max_propagations: int | None = None,
+    step_cost: int = 1,
 ) -> Counterexamples:
     """Test the certificate of ``goal`` on the true map, and keep what the test shows.
 
@@ -259,6 +265,12 @@ def search_counterexamples(
     basin runs into the missed equilibrium and keeps sampling exactly there, so its
     segments are the data that repair the map; trajectories that pass cost ``hold`` + the
     time to reach.
+
+    With ``max_propagations`` the test never spends more, counting ``step_cost``
+    propagations per state and τ-step: only as many of the ``n`` draws start as the first
+    step can pay for (the others are not checked), and trajectories still running when the
+    next step cannot be paid for count as failed — not shown to reach, so the precision
+    bound stays conservative.
     """
     grid = result.grid
     target = np.zeros(grid.n_cells, dtype=bool)
@@ -270,6 +282,15 @@ def search_counterexamples(
     cells = rng.choice(certified, size=n)  # i.i.d. draws, as the bound assumes
     lo, _ = grid.cell_box(cells)
     starts = lo + rng.random((n, grid.ndim)) * grid.width
+    cut = False
+    if max_propagations is not None:
+        # A prefix of i.i.d. draws is still i.i.d.: the bound holds for the ones started.
+        affordable = max(0, int(max_propagations)) // max(1, int(step_cost))
+        cut = affordable < n
+        n = min(n, affordable)
+        starts = starts[:n]
+        if n == 0:
+            return Counterexamples(empty, 0, 0, np.empty((0, grid.ndim)), budget_cut=True)
     x = starts.copy()
     alive = np.arange(n)  # trajectories still running
     streak = np.zeros(n, dtype=np.int64)
@@ -278,6 +299,12 @@ def search_counterexamples(
     for _ in range(horizon):
         if alive.size == 0:
             break
+        if (
+            max_propagations is not None
+            and pairs.propagations + alive.size * step_cost > max_propagations
+        ):
+            cut = True
+            break  # out of budget: the ones still running count as failed below
         y, cost = propagate(step, x[alive])
         pairs = pairs + pairs_from_images(x[alive], y, grid, cost)
         cell = grid.point_to_cell(np.where(np.isfinite(y), y, np.inf))
@@ -293,7 +320,7 @@ def search_counterexamples(
         failed[alive[stalled]] = True
         alive = alive[(streak[alive] < hold) & ~stalled]
     failed[alive] = True
-    return Counterexamples(pairs, n, int(failed.sum()), starts[failed])
+    return Counterexamples(pairs, n, int(failed.sum()), starts[failed], budget_cut=cut)
 
 
 def strict_fallback(
@@ -306,6 +333,8 @@ def strict_fallback(
     horizon: int = 20,
     confidence: float = 0.95,
     rng: np.random.Generator,
+    max_propagations: int | None = None,
+    step_cost: int = 1,
 ) -> tuple[AnalysisResult, Counterexamples, Pairs]:
     """After a failed test of a ``downset`` certificate, test its ``strict`` reading.
 
@@ -317,7 +346,18 @@ def strict_fallback(
     and the pairs the second test ran.
     """
     strict = result.relabel("strict")
-    second = search_counterexamples(step, strict, goal, n, horizon=horizon, rng=rng)
+    second = search_counterexamples(
+        step,
+        strict,
+        goal,
+        n,
+        horizon=horizon,
+        rng=rng,
+        max_propagations=max_propagations,
+        step_cost=step_cost,
+    )
+    if second.checked == 0:  # no budget left for the second test
+        return result, tested, second.pairs
     if second.precision_bound(confidence) > tested.precision_bound(confidence):
         strict.metadata["rule_fallback"] = "strict"
         return strict, second, second.pairs
@@ -379,9 +419,11 @@ def gpmg(
         Half-widths of the goal box: the goal attractor must lie in it (up to two cells,
         see :func:`goal_attractor`).
     budget : int, optional
-        Stop at the first round whose data would cross this many propagations; that data
-        is kept in ``pairs`` (its propagations were spent) but not fitted, so
-        ``propagations`` may end above the budget by one round.
+        A hard cap on the propagations spent: each round's new states are trimmed to what
+        is left (at the map's ``steps_per_call`` a state, else the initial rollouts' mean
+        cost), and the checks and the audit get only the rest (see ``max_propagations`` of
+        :func:`search_counterexamples`). GPMG stops when a round cannot add a state, or
+        when an audit was cut short by the budget (its cut trajectories count as failed).
     patience : int, optional
         Stop when the goal's RoA has not changed for this many rounds.
     true_fraction : ndarray, shape (n_cells,), optional
@@ -425,9 +467,16 @@ def gpmg(
     pairs = Pairs(np.empty((0, grid.ndim)), np.empty((0, grid.ndim)))
     if initial_pairs is not None:
         pairs = pairs + initial_pairs
+    known_cost = getattr(step, "steps_per_call", None)
+    if budget is not None and known_cost:
+        samples = min(samples, max(0, budget - pairs.propagations) // int(known_cost))
     if samples > 0:
         start = sample_states(grid, samples, method=initial, seed=rng)
+        spent = pairs.propagations
         pairs = pairs + rollout_pairs(step, start, grid)
+        if not known_cost:
+            known_cost = -(-(pairs.propagations - spent) // samples)  # ceil of the mean
+    cost = max(1, int(known_cost or 1))  # propagations per state and τ-step
     if pairs.n_pairs < grid.ndim + 1:
         raise ValueError(
             f"GPMG needs at least M + 1 = {grid.ndim + 1} pairs to fit the GP, got "
@@ -452,9 +501,15 @@ def gpmg(
                 target = goal
                 if target is None and goal_point is not None:
                     target = result.node_containing(goal_point)
+                n_new = per_round
+                if budget is not None:
+                    n_new = min(per_round, max(0, budget - pairs.propagations) // cost)
+                    if n_new == 0:
+                        over_budget = True
+                        break
                 new_x = propose_states(
                     result,
-                    per_round,
+                    n_new,
                     strategy=strategy,
                     goal=target,
                     sigma=gmap.center_sigma,
@@ -463,14 +518,29 @@ def gpmg(
                 new = rollout_pairs(step, new_x, grid)
             n_checks = checks if r <= rounds else audit
             if n_checks and goal is not None:
+                left = None
+                if budget is not None:
+                    left = budget - pairs.propagations - new.propagations
                 tested = search_counterexamples(
-                    step, result, goal, n_checks, horizon=check_horizon, rng=rng
+                    step,
+                    result,
+                    goal,
+                    n_checks,
+                    horizon=check_horizon,
+                    rng=rng,
+                    max_propagations=left,
+                    step_cost=cost,
                 )
                 # Logged on the entry of the map tested (after its callback was called).
                 history[-1].update(checked=tested.checked, counterexamples=tested.failed)
                 new = new + tested.pairs
                 if r <= rounds:
                     tested = None  # a round's checks are no audit of the final map
+                elif tested.budget_cut:
+                    pairs = pairs + new  # the audit the budget allowed is the last word
+                    over_budget = True
+                    tested = tested if tested.checked else None
+                    break
                 elif tested.failed == 0 or audit_round > audit_rounds:
                     pairs = pairs + new  # spent and kept, but not in the final fit
                     break  # the final certificate passed its audit, or no re-analysis left
@@ -541,6 +611,8 @@ def gpmg(
             horizon=check_horizon,
             confidence=confidence,
             rng=rng,
+            max_propagations=None if budget is None else budget - pairs.propagations,
+            step_cost=cost,
         )
         pairs = pairs + spent
         if result.rule == "strict":

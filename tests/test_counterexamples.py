@@ -189,3 +189,52 @@ def test_a_recurrent_set_passed_through_by_downset_falls_back_to_strict():
     # The strict certificate is a subset of the downset one, and still a large share of it.
     assert np.all(result.labels[strict.labels == goal] == goal)
     assert strict.compare(goal, truth.true_fraction)["roa_ratio"] > 0.5
+
+
+@pytest.mark.parametrize("budget", [75, 97, 140, 400])
+def test_the_budget_is_a_hard_cap_on_rounds_checks_and_audit(budget):
+    step = Counted(bistable)
+    run = gpmg(
+        step,
+        GRID,
+        samples=60,
+        rounds=5,
+        per_round=10,
+        checks=4,
+        audit=40,
+        budget=budget,
+        goal_point=[1.0, 0.0],
+        seed=0,
+        fit_kwargs={"max_iter": 30},
+    )
+    assert run.pairs.propagations == step.propagations <= budget
+    finished = len(run.history) > 5 and run.audit is not None and not run.audit.budget_cut
+    # Either the run ended on its own (rounds done, audit passed in full) or the budget
+    # stopped it with less left than one more test step of the audit's draws.
+    assert finished or budget - step.propagations < 40
+
+
+def test_a_test_cut_short_by_the_budget_counts_the_unfinished_as_failed():
+    result, goal = _right_certificate(bistable)
+
+    def test(cap):
+        step = Counted(bistable)
+        out = search_counterexamples(
+            step, result, goal, 50, rng=np.random.default_rng(3), max_propagations=cap
+        )
+        assert step.propagations == out.pairs.propagations
+        return out
+
+    full = test(None)
+    assert full.failed == 0 and not full.budget_cut
+    steps = full.pairs.propagations
+    assert steps > 50  # some trajectories need more than one τ-step
+    exact = test(steps)  # exactly enough: the same test
+    assert not exact.budget_cut and exact.failed == 0 and exact.pairs.propagations == steps
+    assert test(0).checked == 0
+    few = test(20)  # only 20 of the 50 draws can start
+    assert few.budget_cut and few.checked == 20 and few.pairs.propagations <= 20
+    cut = test(steps - 1)  # all start; the last step cannot be paid for
+    assert cut.budget_cut and cut.checked == 50 and cut.pairs.propagations <= steps - 1
+    assert cut.failed >= 1  # the unfinished are failures, not passes
+    assert cut.precision_bound() < full.precision_bound()
