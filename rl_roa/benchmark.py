@@ -119,19 +119,20 @@ ROWS: tuple[Row, ...] = (
         "land-toc",
         "Land (TOC)",
         # v1: one absorbing landed state (v0's landed continuum touches the crashes, so
-        # no outer approximation has an attractor there; RESULTS.md §4). A long τ (5 s)
-        # lets most descents near the ground end within one step of the map (GPMG mean of
-        # 3 seeds 0.62 at τ = 3 s with 600 + 6 × 50 samples; at τ = 5 s 0.69 with
-        # 400 + 3 × 50, 0.77 with 300 + 5 × 40, 0.53 with 250 + 7 × 35).
+        # no outer approximation has an attractor there; RESULTS.md §4). A long τ lets
+        # most descents near the ground end within one step of the map; the longer, the
+        # more the GP smooths the jump at "landed within τ" into false positives (GPMG,
+        # 300 + 5 × 40 samples, mean of 3 seeds: τ = 5 s 0.77 / FP 0.13, 5.5 s 0.82 /
+        # FP 0.17, 6 s (250 + 5 × 35) 0.89 / FP 0.23; τ = 3 s 0.62).
         "rl_roa/LunarLander1D-v1",
         "toc",
         15,
         ("gpmg", "topmg"),
         {"topmg": (1.0, 1e6), "gpmg": (0.79, 300_000)},
         gpmg=(300, 5, 40),
-        tau=5.0,
+        tau=5.5,
         padding=0.0,
-        gpmg_kwargs={"checks": 4, "audit": 40, "calibrate": False},
+        gpmg_kwargs={"checks": 4, "audit": 40, "calibrate": False, "budget": 300_000},
     ),
     Row(
         "ack-learned",
