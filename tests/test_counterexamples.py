@@ -142,7 +142,8 @@ def test_a_failing_audit_recomputes_the_map_within_audit_rounds():
     assert run.pairs.propagations == step.propagations
 
 
-def test_a_budget_stop_reports_no_audit():
+def _budgeted_run(budget):
+    """GPMG on the bistable system with checks and an audit, under ``budget``."""
     step = Counted(bistable)
     run = gpmg(
         step,
@@ -152,11 +153,16 @@ def test_a_budget_stop_reports_no_audit():
         per_round=10,
         checks=4,
         audit=40,
-        budget=60 + 15,
+        budget=budget,
         goal_point=[1.0, 0.0],
         seed=0,
         fit_kwargs={"max_iter": 30},
     )
+    return run, step
+
+
+def test_a_budget_stop_reports_no_audit():
+    run, step = _budgeted_run(60 + 15)
     assert run.audit is None and "audit" not in run.analysis.metadata
     assert run.pairs.propagations == step.propagations
 
@@ -193,20 +199,7 @@ def test_a_recurrent_set_passed_through_by_downset_falls_back_to_strict():
 
 @pytest.mark.parametrize("budget", [75, 97, 140, 400])
 def test_the_budget_is_a_hard_cap_on_rounds_checks_and_audit(budget):
-    step = Counted(bistable)
-    run = gpmg(
-        step,
-        GRID,
-        samples=60,
-        rounds=5,
-        per_round=10,
-        checks=4,
-        audit=40,
-        budget=budget,
-        goal_point=[1.0, 0.0],
-        seed=0,
-        fit_kwargs={"max_iter": 30},
-    )
+    run, step = _budgeted_run(budget)
     assert run.pairs.propagations == step.propagations <= budget
     finished = len(run.history) > 5 and run.audit is not None and not run.audit.budget_cut
     # Either the run ended on its own (rounds done, audit passed in full) or the budget
