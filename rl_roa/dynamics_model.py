@@ -672,11 +672,14 @@ class _PathwiseSamples:
                 self.anchors = Us
             rhs = (y[:, None, :] - f0 - eps).transpose(1, 2)  # (M, N, S)
             v = torch.cholesky_solve(rhs, gp._L)  # (M, N, S)
+            # Coefficients times the output scale: displacement() then needs the
+            # correlation only, one pass over its (M, S P, basis) block fewer.
+            scale = gp._outputscale[:, None, None]
             if prior == "rff":
-                self.v = v.transpose(1, 2).reshape(m * s, -1, 1)  # (M S, N, 1)
+                self.v = (v * scale).transpose(1, 2).reshape(m * s, -1, 1)  # (M S, N, 1)
             else:
                 a[:, :n, :] += v  # Z is the head of U: one coefficient vector per sample
-                self.coef = a.transpose(1, 2).reshape(m * s, -1, 1)  # (M S, N + A, 1)
+                self.coef = (a * scale).transpose(1, 2).reshape(m * s, -1, 1)  # (M S, N+A, 1)
 
     @staticmethod
     def _anchor_features(gp: GPSurrogate, Z: np.ndarray, k: int, rng) -> np.ndarray:
@@ -711,11 +714,9 @@ class _PathwiseSamples:
             fb = feats[None].expand(m, s, p, df).reshape(m * s, p, df)
             out = self._prior(fb)
             k = _matern_cross(scaled, self.train, self.nu, exact=False)  # (M, S P, N)
-            k.mul_(self.outputscale[:, None, None])
             out += torch.bmm(k.reshape(m * s, p, -1), self.v)[..., 0]
         else:
             k = _matern_cross(scaled, self.anchors, self.nu, exact=False)  # (M, S P, N + A)
-            k.mul_(self.outputscale[:, None, None])
             out = torch.bmm(k.reshape(m * s, p, -1), self.coef)[..., 0]
         g = out.reshape(m, s, p).permute(1, 2, 0)  # (S, P, M)
         y_std = torch.as_tensor(self.gp._y_std, dtype=_DTYPE)
