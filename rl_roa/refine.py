@@ -57,7 +57,8 @@ class GPMGResult:
         GP σ at the cell centres of the final map.
     audit : Counterexamples or None
         The test of the final certificate on the true map (``gpmg(audit=...)``), None when
-        the final map was never tested.
+        the final map was never tested; ``audit.budget_cut`` when the budget stopped it
+        early (its ``cut`` trajectories count as failed).
     """
 
     analysis: AnalysisResult
@@ -206,8 +207,10 @@ class Counterexamples:
     starts : ndarray, shape (failed, M)
         Initial states of the failed trajectories.
     budget_cut : bool
-        The propagation budget stopped the test early (fewer draws started than asked, or
-        trajectories cut short and counted in ``failed``).
+        The propagation budget stopped the test early: fewer draws started than asked, or
+        trajectories were cut short.
+    cut : int
+        Trajectories cut short by the budget, counted in ``failed`` (not shown to reach).
     """
 
     pairs: Pairs
@@ -215,12 +218,15 @@ class Counterexamples:
     failed: int
     starts: np.ndarray
     budget_cut: bool = False
+    cut: int = 0
 
     def summary(self, confidence: float = 0.95) -> dict[str, Any]:
         """``audit_checked``, ``counterexamples`` and ``precision_bound``, for reports."""
         return {
             "audit_checked": self.checked,
             "counterexamples": self.failed,
+            "audit_cut": self.cut,
+            "audit_budget_cut": self.budget_cut,
             "precision_bound": self.precision_bound(confidence),
         }
 
@@ -266,12 +272,15 @@ def search_counterexamples(
     segments are the data that repair the map; trajectories that pass cost ``hold`` + the
     time to reach.
 
-    With ``max_propagations`` the test never spends more, counting ``step_cost``
-    propagations per state and τ-step: only as many of the ``n`` draws start as the first
-    step can pay for (the others are not checked), and trajectories still running when the
-    next step cannot be paid for count as failed — not shown to reach, so the precision
-    bound stays conservative.
+    With ``max_propagations`` the test spends at most that, counting ``step_cost``
+    propagations per state and τ-step (a bound on the true cost, e.g. the map's
+    ``steps_per_call``): only as many of the ``n`` draws start as the first step can pay for
+    (the others are not checked; a prefix of i.i.d. draws is still i.i.d.), and at each
+    later step the running trajectories the budget cannot pay for stop and count as failed
+    (``cut``) — not shown to reach, so the precision bound stays conservative.
     """
+    if int(step_cost) != step_cost or step_cost < 1:
+        raise ValueError(f"step_cost must be an integer >= 1, got {step_cost!r}")
     grid = result.grid
     target = np.zeros(grid.n_cells, dtype=bool)
     target[result.morse_set_cells(goal)] = True
@@ -282,11 +291,12 @@ def search_counterexamples(
     cells = rng.choice(certified, size=n)  # i.i.d. draws, as the bound assumes
     lo, _ = grid.cell_box(cells)
     starts = lo + rng.random((n, grid.ndim)) * grid.width
-    cut = False
-    if max_propagations is not None:
-        # A prefix of i.i.d. draws is still i.i.d.: the bound holds for the ones started.
-        affordable = max(0, int(max_propagations)) // max(1, int(step_cost))
-        cut = affordable < n
+    step_cost = int(step_cost)
+    limited = max_propagations is not None
+    started_all = True
+    if limited:
+        affordable = max(0, int(max_propagations)) // step_cost
+        started_all = affordable >= n
         n = min(n, affordable)
         starts = starts[:n]
         if n == 0:
@@ -295,16 +305,18 @@ def search_counterexamples(
     alive = np.arange(n)  # trajectories still running
     streak = np.zeros(n, dtype=np.int64)
     failed = np.zeros(n, dtype=bool)
+    n_cut = 0
     pairs = empty
     for _ in range(horizon):
+        if limited:  # run on the ones the budget pays for; the rest stop, failed
+            room = (int(max_propagations) - pairs.propagations) // step_cost
+            if room < alive.size:
+                stopped = alive[max(0, room) :]
+                failed[stopped] = True
+                n_cut += stopped.size
+                alive = alive[: max(0, room)]
         if alive.size == 0:
             break
-        if (
-            max_propagations is not None
-            and pairs.propagations + alive.size * step_cost > max_propagations
-        ):
-            cut = True
-            break  # out of budget: the ones still running count as failed below
         y, cost = propagate(step, x[alive])
         pairs = pairs + pairs_from_images(x[alive], y, grid, cost)
         cell = grid.point_to_cell(np.where(np.isfinite(y), y, np.inf))
@@ -320,7 +332,14 @@ def search_counterexamples(
         failed[alive[stalled]] = True
         alive = alive[(streak[alive] < hold) & ~stalled]
     failed[alive] = True
-    return Counterexamples(pairs, n, int(failed.sum()), starts[failed], budget_cut=cut)
+    return Counterexamples(
+        pairs,
+        n,
+        int(failed.sum()),
+        starts[failed],
+        budget_cut=not started_all or n_cut > 0,
+        cut=n_cut,
+    )
 
 
 def strict_fallback(
@@ -343,7 +362,9 @@ def strict_fallback(
     through by the ``downset`` rule (DESIGN §1.6 assumes such sets have measure zero). The
     strict rule excludes every cell that can reach it. Returns the labelling with the
     higher precision bound (the strict one marked ``metadata["rule_fallback"]``), its test,
-    and the pairs the second test ran.
+    and the pairs the second test ran. ``max_propagations`` and ``step_cost`` limit the
+    second test as in :func:`search_counterexamples`; when it cannot start at all, the
+    ``downset`` labelling and its test are returned.
     """
     strict = result.relabel("strict")
     second = search_counterexamples(
@@ -419,11 +440,14 @@ def gpmg(
         Half-widths of the goal box: the goal attractor must lie in it (up to two cells,
         see :func:`goal_attractor`).
     budget : int, optional
-        A hard cap on the propagations spent: each round's new states are trimmed to what
-        is left (at the map's ``steps_per_call`` a state, else the initial rollouts' mean
-        cost), and the checks and the audit get only the rest (see ``max_propagations`` of
-        :func:`search_counterexamples`). GPMG stops when a round cannot add a state, or
-        when an audit was cut short by the budget (its cut trajectories count as failed).
+        A cap on the propagations spent: the initial states and each round's new states are
+        trimmed to what is left, and the checks and the audit get only the rest (see
+        ``max_propagations`` of :func:`search_counterexamples`). GPMG stops when a round
+        cannot add a state, or when an audit was cut short by the budget (its cut
+        trajectories count as failed). The cap is hard when ``step`` has
+        ``steps_per_call`` (a bound on a state's cost, as :class:`ClosedLoopMap` has);
+        otherwise a state's cost is estimated by the largest mean cost of a batch of
+        rollouts so far, and a round may spend more than estimated.
     patience : int, optional
         Stop when the goal's RoA has not changed for this many rounds.
     true_fraction : ndarray, shape (n_cells,), optional
@@ -468,19 +492,27 @@ def gpmg(
     if initial_pairs is not None:
         pairs = pairs + initial_pairs
     known_cost = getattr(step, "steps_per_call", None)
+    asked = samples
     if budget is not None and known_cost:
         samples = min(samples, max(0, budget - pairs.propagations) // int(known_cost))
+    cost = max(1, int(known_cost or 1))  # propagations per state and τ-step
+
+    def observed(batch: Pairs, n_states: int) -> int:
+        # Without steps_per_call: the largest mean cost per state of a batch so far.
+        if known_cost or n_states == 0:
+            return cost
+        return max(cost, -(-batch.propagations // n_states))
+
     if samples > 0:
         start = sample_states(grid, samples, method=initial, seed=rng)
-        spent = pairs.propagations
-        pairs = pairs + rollout_pairs(step, start, grid)
-        if not known_cost:
-            known_cost = -(-(pairs.propagations - spent) // samples)  # ceil of the mean
-    cost = max(1, int(known_cost or 1))  # propagations per state and τ-step
+        fresh = rollout_pairs(step, start, grid)
+        pairs = pairs + fresh
+        cost = observed(fresh, samples)
     if pairs.n_pairs < grid.ndim + 1:
         raise ValueError(
             f"GPMG needs at least M + 1 = {grid.ndim + 1} pairs to fit the GP, got "
-            f"{pairs.n_pairs} (samples={samples}"
+            f"{pairs.n_pairs} (samples={asked}"
+            + ("" if samples == asked else f", {samples} within budget={budget}")
             + ("" if initial_pairs is None else f", initial_pairs={initial_pairs.n_pairs}")
             + ")"
         )
@@ -516,6 +548,7 @@ def gpmg(
                     rng=rng,
                 )
                 new = rollout_pairs(step, new_x, grid)
+                cost = observed(new, len(new_x))
             n_checks = checks if r <= rounds else audit
             if n_checks and goal is not None:
                 left = None
@@ -630,6 +663,8 @@ def gpmg(
         result.metadata["audit"] = {
             "checked": tested.checked,
             "failed": tested.failed,
+            "cut": tested.cut,
+            "budget_cut": tested.budget_cut,
             "precision_bound": tested.precision_bound(confidence),
         }
     return GPMGResult(result, gp, pairs, goal, history, gmap.center_sigma, tested)

@@ -227,7 +227,49 @@ def test_a_test_cut_short_by_the_budget_counts_the_unfinished_as_failed():
     assert test(0).checked == 0
     few = test(20)  # only 20 of the 50 draws can start
     assert few.budget_cut and few.checked == 20 and few.pairs.propagations <= 20
-    cut = test(steps - 1)  # all start; the last step cannot be paid for
-    assert cut.budget_cut and cut.checked == 50 and cut.pairs.propagations <= steps - 1
-    assert cut.failed >= 1  # the unfinished are failures, not passes
+    cut = test(steps - 1)  # all start; the last step pays for all running but one
+    assert cut.budget_cut and cut.checked == 50 and cut.pairs.propagations == steps - 1
+    assert cut.cut == 1 and cut.failed == 1  # the one stopped is a failure, not a pass
     assert cut.precision_bound() < full.precision_bound()
+    with pytest.raises(ValueError, match="step_cost"):
+        search_counterexamples(bistable, result, goal, 5, rng=np.random.default_rng(0), step_cost=0)
+
+
+class CountedSteps(Counted):
+    """Five propagations a state, declared like ClosedLoopMap.steps_per_call."""
+
+    steps_per_call = 5
+
+    def __call__(self, x):
+        self.propagations += 5 * len(x)
+        return self.step(x)
+
+
+@pytest.mark.parametrize("budget", [400, 700, 1000])
+def test_a_map_that_declares_its_cost_is_held_to_the_budget(budget):
+    step = CountedSteps(bistable)
+    run = gpmg(
+        step,
+        GRID,
+        samples=60,
+        rounds=5,
+        per_round=10,
+        checks=4,
+        audit=40,
+        budget=budget,
+        goal_point=[1.0, 0.0],
+        seed=0,
+        fit_kwargs={"max_iter": 30},
+    )
+    assert run.pairs.propagations == step.propagations <= budget
+    assert run.pairs.n_pairs >= min(60, budget // 5) - 5  # the initial states fit (few exit)
+
+
+def test_an_audit_cut_by_the_budget_is_reported_as_cut():
+    run, step = _budgeted_run(200)
+    assert step.propagations <= 200
+    audit = run.analysis.metadata["audit"]
+    assert run.audit is not None and run.audit.budget_cut and audit["budget_cut"]
+    assert audit["cut"] == run.audit.cut > 0 and audit["failed"] >= audit["cut"]
+    assert "rule_fallback" not in run.history[-1]  # no second test without budget
+    assert run.audit.summary()["audit_cut"] == run.audit.cut
