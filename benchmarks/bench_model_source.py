@@ -83,6 +83,14 @@ def run_env(env_id, subdiv, n_transitions, max_pairs, n_features, corners, quick
         "propagations": phi.propagations,
         "seconds": time.perf_counter() - t,
     }
+    # The same Morse graph under rule="strict": the best a sound certificate gets on this
+    # grid where a recurrent set of positive volume is not an attractor (Pendulum-v1).
+    res_strict = res_top.relabel("strict")
+    node_strict, s_strict = score(res_strict, system, truth)
+    strict_mask = (
+        res_strict.labels == node_strict if node_strict is not None else np.zeros(grid.n_cells)
+    )
+    rows["TopMG strict (true map)"] = s_strict | {"propagations": phi.propagations, "seconds": 0.0}
 
     # Probe source: GPMG with rollouts at the paper's budget.
     phi = closed_loop_map(env_id, ctrl, tau=tau)
@@ -139,10 +147,15 @@ def run_env(env_id, subdiv, n_transitions, max_pairs, n_features, corners, quick
         "extrapolating_share": mmap.diagnostics["extrapolating_share"],
         "n_samples": mmap.n_samples,
     }
-    if node_top is not None:
-        inter = np.count_nonzero(est & top_mask)
-        rows["model source"]["ratio_vs_topmg"] = inter / max(1, np.count_nonzero(top_mask))
-        rows["model source"]["beyond_topmg"] = np.count_nonzero(est & ~top_mask) / grid.n_cells
+    for key, node_ref, mask in (
+        ("topmg", node_top, top_mask),
+        ("topmg_strict", node_strict, strict_mask),
+    ):
+        if node_ref is not None:
+            mask = mask.astype(bool)
+            inter = np.count_nonzero(est & mask)
+            rows["model source"][f"ratio_vs_{key}"] = inter / max(1, np.count_nonzero(mask))
+            rows["model source"][f"beyond_{key}"] = np.count_nonzero(est & ~mask) / grid.n_cells
     return {
         "env": env_id,
         "grid": grid.n_cells,
@@ -224,10 +237,17 @@ def main() -> None:
             f"{m['extrapolating_share']:.3f}"
             + (
                 f"; against TopMG's RoA: ratio {m['ratio_vs_topmg']:.3f}, beyond it "
-                f"{m['beyond_topmg']:.4f} of X."
+                f"{m['beyond_topmg']:.4f} of X"
                 if "ratio_vs_topmg" in m
-                else "."
-            ),
+                else ""
+            )
+            + (
+                f"; against TopMG's strict RoA: ratio {m['ratio_vs_topmg_strict']:.3f}, "
+                f"beyond it {m['beyond_topmg_strict']:.4f} of X"
+                if "ratio_vs_topmg_strict" in m
+                else ""
+            )
+            + ".",
             "",
         ]
     Path(args.out).write_text("\n".join(lines) + "\n")
