@@ -142,9 +142,9 @@ def test_a_failing_audit_recomputes_the_map_within_audit_rounds():
     assert run.pairs.propagations == step.propagations
 
 
-def _budgeted_run(budget):
+def _budgeted_run(budget, step=None):
     """GPMG on the bistable system with checks and an audit, under ``budget``."""
-    step = Counted(bistable)
+    step = Counted(bistable) if step is None else step
     run = gpmg(
         step,
         GRID,
@@ -247,20 +247,7 @@ class CountedSteps(Counted):
 
 @pytest.mark.parametrize("budget", [400, 700, 1000])
 def test_a_map_that_declares_its_cost_is_held_to_the_budget(budget):
-    step = CountedSteps(bistable)
-    run = gpmg(
-        step,
-        GRID,
-        samples=60,
-        rounds=5,
-        per_round=10,
-        checks=4,
-        audit=40,
-        budget=budget,
-        goal_point=[1.0, 0.0],
-        seed=0,
-        fit_kwargs={"max_iter": 30},
-    )
+    run, step = _budgeted_run(budget, CountedSteps(bistable))
     assert run.pairs.propagations == step.propagations <= budget
     assert run.pairs.n_pairs >= min(60, budget // 5) - 5  # the initial states fit (few exit)
 
