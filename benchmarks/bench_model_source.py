@@ -78,7 +78,8 @@ def run_env(env_id, subdiv, n_transitions, max_pairs, n_features, corners, quick
     t = time.perf_counter()
     res_top = analyze(phi, grid)
     node_top, s_top = score(res_top, system, truth)
-    top_mask = res_top.labels == node_top if node_top is not None else np.zeros(grid.n_cells)
+    none = np.zeros(grid.n_cells, dtype=bool)
+    top_mask = res_top.labels == node_top if node_top is not None else none
     rows["TopMG (true map)"] = s_top | {
         "propagations": phi.propagations,
         "seconds": time.perf_counter() - t,
@@ -87,9 +88,7 @@ def run_env(env_id, subdiv, n_transitions, max_pairs, n_features, corners, quick
     # grid where a recurrent set of positive volume is not an attractor (Pendulum-v1).
     res_strict = res_top.relabel("strict")
     node_strict, s_strict = score(res_strict, system, truth)
-    strict_mask = (
-        res_strict.labels == node_strict if node_strict is not None else np.zeros(grid.n_cells)
-    )
+    strict_mask = res_strict.labels == node_strict if node_strict is not None else none
     rows["TopMG strict (true map)"] = s_strict | {"propagations": phi.propagations, "seconds": 0.0}
 
     # Probe source: GPMG with rollouts at the paper's budget.
@@ -152,7 +151,6 @@ def run_env(env_id, subdiv, n_transitions, max_pairs, n_features, corners, quick
         ("topmg_strict", node_strict, strict_mask),
     ):
         if node_ref is not None:
-            mask = mask.astype(bool)
             inter = np.count_nonzero(est & mask)
             rows["model source"][f"ratio_vs_{key}"] = inter / max(1, np.count_nonzero(mask))
             rows["model source"][f"beyond_{key}"] = np.count_nonzero(est & ~mask) / grid.n_cells
