@@ -309,12 +309,11 @@ def search_counterexamples(
     pairs = empty
     for _ in range(horizon):
         if limited:  # run on the ones the budget pays for; the rest stop, failed
-            room = (int(max_propagations) - pairs.propagations) // step_cost
+            room = max(0, (int(max_propagations) - pairs.propagations) // step_cost)
             if room < alive.size:
-                stopped = alive[max(0, room) :]
-                failed[stopped] = True
-                n_cut += stopped.size
-                alive = alive[: max(0, room)]
+                failed[alive[room:]] = True
+                n_cut += alive.size - room
+                alive = alive[:room]
         if alive.size == 0:
             break
         y, cost = propagate(step, x[alive])
