@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from rl_roa.envs.base import BenchmarkEnv
 
-__all__ = ["AckermannEnv"]
+__all__ = ["AckermannEnv", "AckermannParkEnv"]
 
 
 class AckermannEnv(BenchmarkEnv):
@@ -78,3 +78,51 @@ class AckermannEnv(BenchmarkEnv):
         np.tan(u[1], out=out[2])
         out[2] *= v * (1.0 / self.wheelbase)
         return out
+
+
+class AckermannParkEnv(AckermannEnv):
+    r"""``rl_roa/Ackermann-v1``: v0 with a car that can park and a position goal.
+
+    v0's goal is a pose (``|theta| <= 0.25``) and its speed is zero only at the action's
+    lower bound. A forward-only car cannot rest on a pose box that a box outer approximation
+    accepts (``train/policies/README.md`` has the argument), and SAC's tanh squashing keeps
+    the mean action off the bound, so the learned car creeps around the goal forever and
+    the closed loop has no rest point. Two changes, as in a real drive train:
+
+    * **Standstill band.** Speed actions ``a[0] <= STANDSTILL_ACTION`` (-0.5) give V = 0;
+      above it V rises linearly to ``max_speed`` at ``a[0] = 1``. Parking is then an open
+      set of actions that a policy can learn, not one point at the bound.
+    * **Position goal.** ``|x|, |y| <= 0.5`` with the heading free (the paper calls its
+      Ackermann attractor "torus-like", periodic in theta): a parked car is in the goal
+      whatever its heading.
+
+    The kinematics, X, time step and horizons are v0's. Analytic controllers of v0 drive the
+    same trajectories here (:meth:`normalised_action` maps V > 0 above the band).
+
+    Version history: v1 — standstill band and position goal (v0 unchanged).
+    """
+
+    ENV_ID = "rl_roa/Ackermann-v1"
+    GOAL_HALFWIDTH = (0.5, 0.5, np.pi)
+    #: Speed actions at or below this stand still (V = 0).
+    STANDSTILL_ACTION = -0.5
+
+    def params(self):
+        """Physical parameters and the standstill band (ground-truth caches key on these)."""
+        return super().params() | {"standstill_action": self.STANDSTILL_ACTION}
+
+    def physical_action(self, actions) -> np.ndarray:
+        """v0's map, except the speed: 0 up to ``STANDSTILL_ACTION``, then linear to V max."""
+        u = super().physical_action(actions)
+        a0 = np.clip(np.asarray(actions, dtype=np.float64)[..., 0], -1.0, 1.0)
+        band = self.STANDSTILL_ACTION
+        u[..., 0] = self.max_speed * np.clip((a0 - band) / (1.0 - band), 0.0, 1.0)
+        return u
+
+    def normalised_action(self, physical) -> np.ndarray:
+        """Inverse of :meth:`physical_action`; V = 0 maps to the band's upper edge."""
+        a = super().normalised_action(physical)
+        v = np.asarray(physical, dtype=np.float64)[..., 0]
+        band = self.STANDSTILL_ACTION
+        a[..., 0] = band + (1.0 - band) * np.clip(v / self.max_speed, 0.0, 1.0)
+        return a

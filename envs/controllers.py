@@ -387,6 +387,7 @@ _REGISTRY: dict[tuple[str, str], Callable[..., Controller]] = {
     ("rl_roa/MountainCar-v0", "energy"): MountainCarEnergyController,
     ("rl_roa/Ackermann-v0", "corke"): CorkePoseController,
     ("rl_roa/Ackermann-v0", "lqr"): _ackermann_lqr,
+    ("rl_roa/Ackermann-v1", "corke"): CorkePoseController,
     ("rl_roa/LunarLander1D-v0", "toc"): LanderTimeOptimalController,
     ("rl_roa/LunarLander1D-v1", "toc"): _lander_toc_cutoff,
     ("rl_roa/Acrobot-v0", "lqr"): _acrobot_lqr,

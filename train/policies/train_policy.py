@@ -8,6 +8,10 @@
 * ``--shaping K``: the env's sparse reward (0 in the goal, -1 outside) plus
   ``-K * sum(((x - goal) / (high - low))**2)`` (wrapped angles) computed from
   ``info["state"]``; ``K = 1`` is the env's own ``reward="shaped"``.
+  Dims the goal leaves free (``rl_roa/Ackermann-v1``'s heading) are not shaped.
+* ``--idle-penalty W``: ``-W`` on every step that stands still (speed action at or below the
+  env's ``STANDSTILL_ACTION``, ``rl_roa/Ackermann-v1``) and ends outside the goal: a car that
+  can park must not learn to park anywhere (``IdlePenalty``).
 * ``--speed-penalty W [--speed-power P]``: ``-W * s**P`` with ``s = (a[0] + 1) / 2``
   (Ackermann: the speed share) on every step.
 * ``--rest-penalty W [--rest-eps E]``: ``-W * sqrt(s)`` (or ``-W * log(1 + s / E)``) on
@@ -92,8 +96,42 @@ class GoalRestPenalty(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
+class IdlePenalty(gym.Wrapper):
+    """Subtract ``weight`` on each step that stands still and ends outside the goal.
+
+    For envs with a standstill band (``STANDSTILL_ACTION``, ``rl_roa/Ackermann-v1``): the
+    sparse reward is -1 per step outside the goal whatever the car does, and with
+    termination costly, stopping where it stands is a safe local optimum (SAC found it on
+    both seeds tried without this cost). Charging standstill outside the goal leaves parking
+    in the goal the only rest that pays.
+    """
+
+    def __init__(self, env: gym.Env, weight: float) -> None:
+        super().__init__(env)
+        band = getattr(env.unwrapped, "STANDSTILL_ACTION", None)
+        if band is None:
+            raise ValueError(
+                f"{env.unwrapped.spec.id if env.unwrapped.spec else env.unwrapped!r} has no "
+                "standstill band (STANDSTILL_ACTION); --idle-penalty needs one "
+                "(rl_roa/Ackermann-v1)"
+            )
+        self.weight = float(weight)
+        self.band = float(band)
+
+    def step(self, action):
+        """Step; standing still outside the goal costs ``weight``."""
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        a0 = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -1.0, 1.0))
+        if a0 <= self.band and not info["in_goal"]:
+            reward = float(reward) - self.weight
+        return obs, reward, terminated, truncated, info
+
+
 class GoalShaping(gym.Wrapper):
-    """Add ``-scale * sum(((x - goal) / (high - low))**2)`` to the reward (from info["state"])."""
+    """Add ``-scale * sum(((x - goal) / (high - low))**2)`` to the reward (from info["state"]).
+
+    Dims the goal box covers whole (a free heading) get no term: they have no target.
+    """
 
     def __init__(self, env: gym.Env, scale: float) -> None:
         super().__init__(env)
@@ -101,6 +139,8 @@ class GoalShaping(gym.Wrapper):
         self.scale = float(scale)
         self.goal = system.goal
         self.width = system.state_space.high - system.state_space.low
+        free = system.periodic & (2.0 * np.asarray(self.goal.halfwidth) >= self.width)
+        self.width = np.where(free, np.inf, self.width)
 
     def step(self, action):
         """Step; the reward gets the shaping term of the new state."""
@@ -164,6 +204,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--shaping", type=float, default=1.0)
     p.add_argument("--termination-penalty", type=float, default=0.0)
     p.add_argument(
+        "--idle-penalty",
+        type=float,
+        default=0.0,
+        help="cost per step standing still outside the goal (rl_roa/Ackermann-v1)",
+    )
+    p.add_argument(
         "--speed-penalty", type=float, default=0.0, help="cost on a[0] (Ackermann: speed)"
     )
     p.add_argument("--speed-power", type=float, default=1.0, help="exponent of --speed-penalty")
@@ -203,6 +249,8 @@ def main(argv: list[str] | None = None) -> None:
         env = gym.make(args.env, reward="sparse")
         if args.shaping:
             env = GoalShaping(env, args.shaping)
+        if args.idle_penalty:
+            env = IdlePenalty(env, args.idle_penalty)
         if args.speed_penalty:
             env = SpeedPenalty(env, args.speed_penalty, args.speed_power)
         if args.rest_penalty:
