@@ -137,12 +137,23 @@ ROWS: tuple[Row, ...] = (
     Row(
         "ack-learned",
         "Ack (Learned)",
-        "rl_roa/Ackermann-v0",
-        str(POLICIES / "ackermann_sac.zip"),
+        # v1: a standstill band and a position goal (heading free). On v0's pose goal no
+        # forward-only car has an attractor a box outer approximation accepts, and the
+        # learned v0 car creeps around the goal (train/policies/README.md).
+        "rl_roa/Ackermann-v1",
+        str(POLICIES / "ackermann_park_sac.zip"),
         15,
         ("gpmg", "topmg"),
         {"lnn": (0.91, 704.6e6), "topmg": (1.0, 520e6), "gpmg": (1.0, 10_000)},
-        gpmg=(600, 10, 20),
+        # The audit states the certificate's confidence within the paper's 10k budget.
+        gpmg=(450, 10, 15),
+        gpmg_kwargs={
+            "checks": 2,
+            "audit": 20,
+            "check_horizon": 10,
+            "calibrate": False,
+            "budget": 10_000,
+        },
     ),
     Row(
         "ack-lqr",

@@ -116,6 +116,32 @@ def test_nan_action_and_bad_arguments():
         get_controller("rl_roa/Ackermann-v0", "toc")
 
 
+def test_ackermann_v1_parks_and_leaves_heading_free():
+    v0, v1 = make_env("rl_roa/Ackermann-v0"), make_env("rl_roa/Ackermann-v1")
+    a0 = np.array([-1.0, -0.7, -0.5, 0.25, 1.0, 2.0])
+    speed = v1.physical_action(np.stack([a0, np.zeros_like(a0)], axis=1))[:, 0]
+    np.testing.assert_allclose(speed, [0.0, 0.0, 0.0, 15.0, 30.0, 30.0])
+    # Below the band the car stands still, wherever it is and however it steers.
+    rng = np.random.default_rng(3)
+    xs = random_states(v1, 50, rng)
+    parked = np.stack([rng.uniform(-1, -0.5, 50), rng.uniform(-1, 1, 50)], axis=1)
+    np.testing.assert_array_equal(v1.step_batch(xs, parked), xs)
+    # Any heading counts as in the goal; v0 wants the origin pose.
+    pose = np.array([[0.3, -0.4, 3.0]])
+    assert v1.goal.contains(pose)[0] and not v0.goal.contains(pose)[0]
+    env = gym.make("rl_roa/Ackermann-v1").unwrapped
+    env.reset(seed=0, options={"state": pose[0]})
+    assert env.step(np.array([-0.9, 0.4], dtype=np.float32))[1] == 0.0
+    # Analytic controllers act through normalised_action, which maps V > 0 above the band:
+    # Corke drives the same car on v1 as on v0.
+    y0, y1 = xs.copy(), xs.copy()
+    c0, c1 = get_controller(v0, "corke"), get_controller(v1, "corke")
+    assert np.all(c1(xs)[:, 0] >= v1.STANDSTILL_ACTION)
+    for _ in range(30):
+        y0, y1 = v0.step_batch(y0, c0(y0)), v1.step_batch(y1, c1(y1))
+    np.testing.assert_allclose(y1, y0, atol=1e-9)
+
+
 def test_actions_are_scaled_and_clipped():
     raw = make_env("rl_roa/Pendulum-v0")
     np.testing.assert_allclose(

@@ -117,3 +117,27 @@ def test_td3_zip(tmp_path):
     states = _states(16)
     expected, _ = model.predict(resolve_system(ENV).obs_from_state(states), deterministic=True)
     np.testing.assert_allclose(controller(states), expected, rtol=0, atol=1e-6)
+
+
+def test_committed_parking_car_parks_in_the_goal():
+    # The ack-learned row's policy (train/policies/README.md), simulated: from the goal box
+    # it parks in or just beside it (a learned policy: 6 of these 50 stop up to 0.13 m
+    # outside); from most of X it drives to the goal and parks (truth: 0.90 of X).
+    from rl_roa.envs import make_env
+
+    from rl_roa.benchmark import POLICIES
+
+    env = make_env("rl_roa/Ackermann-v1")
+    pi = load_controller(str(POLICIES / "ackermann_park_sac.zip"), "rl_roa/Ackermann-v1")
+    rng = np.random.default_rng(0)
+    goal = env.goal.center + rng.uniform(-1, 1, (50, 3)) * env.goal.halfwidth
+    x = np.concatenate([goal, rng.uniform(env.state_space.low, env.state_space.high, (300, 3))])
+    alive = np.ones(len(x), dtype=bool)
+    for _ in range(int(40.0 / env.dt)):
+        x[alive] = env.step_batch(x[alive], pi(x[alive]))
+        alive &= env.in_state_space(x)
+    still = alive & (pi(x)[:, 0] <= env.STANDSTILL_ACTION)
+    near = np.max(np.abs(x[:, :2]), axis=1) <= env.goal.halfwidth[0] + 0.2
+    assert (still & near)[:50].all()
+    parked = still & env.goal.contains(x)
+    assert parked[:50].mean() > 0.8 and parked[50:].mean() > 0.8

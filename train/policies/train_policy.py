@@ -21,7 +21,7 @@
   (``ground_truth_roa``) times the TopMG ``roa_ratio`` of the goal attractor (zero when the
   policy's attractor misses the goal point, e.g. a mountain car pinned to the wall at full
   speed, or does not lie in the goal box grown as in the benchmark's ``goal_attractor``).
-  The best-scoring checkpoint is saved to ``--save``.
+  The best-scoring checkpoint (ties: the larger share) is saved to ``--save``.
 """
 
 from __future__ import annotations
@@ -273,7 +273,7 @@ def main(argv: list[str] | None = None) -> None:
             device="cpu",
         )
     history: list[dict] = []
-    best = {"score": -1.0}
+    best = {"score": -1.0, "share": -1.0}
     t0 = time.perf_counter()
 
     class Eval(BaseCallback):
@@ -288,7 +288,9 @@ def main(argv: list[str] | None = None) -> None:
                 if args.checkpoints:
                     Path(args.checkpoints).mkdir(parents=True, exist_ok=True)
                     self.model.save(Path(args.checkpoints) / f"step{self.num_timesteps}.zip")
-                if s["score"] > best["score"]:
+                # Ties (score 0: TopMG finds no goal attractor on the small grid) go to the
+                # larger true-RoA share, so --save keeps the most useful checkpoint.
+                if (s["score"], s["share"]) > (best["score"], best["share"]):
                     best.update(s)
                     self.model.save(args.save)
             return True
