@@ -2,10 +2,11 @@
 
     python benchmarks/bench_callback.py --steps 20000 --eval-freq 5000
 
-Trains SAC on rl_roa/Pendulum-v0 twice from the same seed (without the callback, then with
-it at default settings except eval_freq), reports the wall times and the overhead
-(with - without) / without, then compares the data sources of the fit ("probe", "recorded",
-"both") on the final policy by the GP's hold-out RMSE. Writes benchmarks/results_callback.md.
+Trains SAC on rl_roa/Pendulum-v0 (shaped reward, termination penalty -100) twice from the
+same seed (without the callback, then with it at default settings except eval_freq),
+reports the wall times and the overhead (with - without) / without, then compares the data
+sources of the fit ("probe", "recorded", "both") on the final policy by the GP's hold-out
+RMSE. Writes benchmarks/results_callback.md.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import numpy as np
 import rl_roa.envs  # noqa: F401
 import torch
 from rl_roa.callbacks import RoACallback, TransitionRecorder
-from rl_roa.callbacks.training import seed_everything
+from rl_roa.callbacks.training import TerminationPenalty, seed_everything
 from stable_baselines3 import SAC
 
 HERE = Path(__file__).resolve().parent
@@ -47,9 +48,15 @@ class TimedRoACallback(RoACallback):
             self.inside += time.perf_counter() - t
 
 
-def train(steps: int, seed: int, net_arch: list[int], callback: RoACallback | None):
+def train(steps: int, seed: int, net_arch: list[int], callback: RoACallback | None, penalty: float):
     seed_everything(seed)
-    env = TransitionRecorder(gym.make("rl_roa/Pendulum-v0", reward="shaped"))
+    env = gym.make("rl_roa/Pendulum-v0", reward="shaped")
+    if penalty:
+        # Without it SAC learns to spin the pendulum out of X (ending the episode is cheaper
+        # than staying outside the goal), and the callback then analyses a policy whose
+        # probe rollouts mostly leave X: cheap analyses, an overhead figure that flatters.
+        env = TerminationPenalty(env, penalty)
+    env = TransitionRecorder(env)
     model = SAC("MlpPolicy", env, policy_kwargs={"net_arch": net_arch}, seed=seed, verbose=0)
     t, c = time.perf_counter(), time.process_time()
     model.learn(steps, callback=callback)
@@ -63,6 +70,7 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--net-arch", type=str, default="256,256")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--termination-penalty", type=float, default=-100.0)
     p.add_argument("--out", type=Path, default=HERE / "results_callback.md")
     p.add_argument("--log-path", type=Path, default=None, help="callback log_path (report)")
     args = p.parse_args()
@@ -70,10 +78,10 @@ def main() -> None:
     warnings.simplefilter("ignore")
     arch = [int(n) for n in args.net_arch.split(",")]
 
-    _, t_plain, c_plain = train(args.steps, args.seed, arch, None)
+    _, t_plain, c_plain = train(args.steps, args.seed, arch, None, args.termination_penalty)
     print(f"without callback: {t_plain:.1f} s wall, {c_plain:.1f} s CPU")
     cb = TimedRoACallback(eval_freq=args.eval_freq, log_path=args.log_path)
-    model, t_cb, c_cb = train(args.steps, args.seed, arch, cb)
+    model, t_cb, c_cb = train(args.steps, args.seed, arch, cb, args.termination_penalty)
     overhead = (t_cb - t_plain) / t_plain
     overhead_cpu = (c_cb - c_plain) / c_plain
     # Within the same run: time inside the callback against the rest of that run. Robust to
@@ -105,7 +113,8 @@ def main() -> None:
         f"Machine: {platform.processor() or platform.machine()}, torch threads {args.threads}, "
         "2 cores shared with other jobs (wall times are noisy).",
         f"Command: `python benchmarks/bench_callback.py --steps {args.steps} "
-        f"--eval-freq {args.eval_freq} --net-arch {args.net_arch}`",
+        f"--eval-freq {args.eval_freq} --net-arch {args.net_arch} "
+        f"--termination-penalty {args.termination_penalty:g}` (shaped reward)",
         "",
         "| run | steps | evaluations | wall (s) | CPU (s) | inside the callback (s) |",
         "|---|---|---|---|---|---|",

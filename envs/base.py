@@ -12,7 +12,9 @@ Conventions
   coordinates (angles) are kept wrapped into ``[low, high)``.
 * **Action** is normalised: ``Box(-1, 1, (U,))``. :meth:`BenchmarkEnv.physical_action` maps it
   affinely onto ``[action_low, action_high]`` (the physical bounds) after clipping to
-  ``[-1, 1]``. Controllers in :mod:`rl_roa.envs.controllers` return normalised actions too, so
+  ``[-1, 1]``; a system may override it (``rl_roa/Ackermann-v1``'s standstill band), and then
+  :meth:`BenchmarkEnv.normalised_action` must invert it on the physical range.
+  Controllers in :mod:`rl_roa.envs.controllers` return normalised actions too, so
   an RL policy and an analytic controller are interchangeable.
 * **Time**: one call of ``step`` advances ``dt`` seconds (the control period, a zero-order hold)
   in ``n_substeps = dt / sim_dt`` integrator steps of ``sim_dt``. One integrator step of one
@@ -159,6 +161,16 @@ class BoxGoal:
             half = self.period[p] / 2
             d[..., p] = np.mod(d[..., p] + half, self.period[p]) - half
         return d
+
+    @property
+    def free(self) -> np.ndarray:
+        """Dims the goal leaves free, bool of shape (M,).
+
+        An infinite halfwidth, or a periodic dim the box covers whole (``rl_roa/Ackermann-v1``'s
+        heading). Distances to the goal (shaped rewards) skip them: they have no target value.
+        """
+        hw = np.asarray(self.halfwidth, dtype=np.float64)
+        return np.isinf(hw) | (np.asarray(self.periodic) & (2.0 * hw >= self.period))
 
     def contains(self, states) -> np.ndarray:
         """Whether each state lies in the goal region.
@@ -416,7 +428,7 @@ class BenchmarkEnv(gym.Env[np.ndarray, np.ndarray]):
         r = np.where(in_goal, 0.0, -1.0)
         if self.reward_mode == "shaped":
             scale = self.state_space.high - self.state_space.low
-            d = self.goal.difference(x) / scale
+            d = np.where(self.goal.free, 0.0, self.goal.difference(x) / scale)
             with np.errstate(invalid="ignore"):
                 r = r - np.sum(d**2, axis=1)
             r = np.where(np.isfinite(r), r, -1.0 - self.state_dim)

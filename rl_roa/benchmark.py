@@ -136,7 +136,7 @@ ROWS: tuple[Row, ...] = (
     ),
     Row(
         "ack-learned",
-        "Ack (Learned)",
+        "Ack (Learned, v1)",
         # v1: a standstill band and a position goal (heading free). On v0's pose goal no
         # forward-only car has an attractor a box outer approximation accepts, and the
         # learned v0 car creeps around the goal (train/policies/README.md).

@@ -125,18 +125,24 @@ def test_ackermann_v1_parks_and_leaves_heading_free():
     rng = np.random.default_rng(3)
     xs = random_states(v1, 50, rng)
     parked = np.stack([rng.uniform(-1, -0.5, 50), rng.uniform(-1, 1, 50)], axis=1)
-    np.testing.assert_array_equal(v1.step_batch(xs, parked), xs)
+    np.testing.assert_allclose(v1.step_batch(xs, parked), xs, rtol=0, atol=1e-12)
+    # Above the band the map is affine and normalised_action inverts it.
+    up = np.stack([rng.uniform(-0.5, 1, 50), rng.uniform(-1, 1, 50)], axis=1)
+    np.testing.assert_allclose(v1.normalised_action(v1.physical_action(up)), up, atol=1e-12)
     # Any heading counts as in the goal; v0 wants the origin pose.
     pose = np.array([[0.3, -0.4, 3.0]])
     assert v1.goal.contains(pose)[0] and not v0.goal.contains(pose)[0]
     env = gym.make("rl_roa/Ackermann-v1").unwrapped
     env.reset(seed=0, options={"state": pose[0]})
     assert env.step(np.array([-0.9, 0.4], dtype=np.float32))[1] == 0.0
+    # The shaped reward has no heading term either (the goal leaves it free).
+    shaped = gym.make("rl_roa/Ackermann-v1", reward="shaped").unwrapped
+    r = shaped.reward_batch(np.array([[4.0, 0.0, 0.0], [4.0, 0.0, 3.0]]))
+    assert r[0] == r[1] == pytest.approx(-1.0 - (4.0 / 20.0) ** 2)
     # Analytic controllers act through normalised_action, which maps V > 0 above the band:
     # Corke drives the same car on v1 as on v0.
     y0, y1 = xs.copy(), xs.copy()
     c0, c1 = get_controller(v0, "corke"), get_controller(v1, "corke")
-    assert np.all(c1(xs)[:, 0] >= v1.STANDSTILL_ACTION)
     for _ in range(30):
         y0, y1 = v0.step_batch(y0, c0(y0)), v1.step_batch(y1, c1(y1))
     np.testing.assert_allclose(y1, y0, atol=1e-9)

@@ -28,6 +28,9 @@ def test_idle_penalty_charges_standing_still_outside_the_goal_only():
     assert _reward(env, [0.2, 0.1, 3.0], [-1.0, 0.0]) == 0.0  # parked in the goal: free
     with pytest.raises(ValueError, match="standstill"):
         train_policy.IdlePenalty(gym.make("rl_roa/Pendulum-v0"), 2.0)
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="weight"):
+            train_policy.IdlePenalty(gym.make("rl_roa/Ackermann-v1"), bad)
 
 
 def test_goal_shaping_skips_the_free_heading():

@@ -1,4 +1,4 @@
-"""Why no Ackermann controller passes the ``ack-learned`` goal rule: TopMG on ideal stoppers.
+"""Why no Ackermann controller passes the v0 (pose-goal) goal rule: TopMG on ideal stoppers.
 
     python train/policies/ack_rest_check.py
 

@@ -3,8 +3,10 @@
     python train/policies/eval_ack_row.py runs/ack_rest/log_ckpt/step50000.zip --methods topmg
 
 Runs ``rl_roa.benchmark.run_method`` on the ``ack-learned`` row with its controller replaced
-by the given zip (same grid, ground truth, GPMG budget and escape rule) and prints one JSON
-line per method. Used to pick the committed ``ackermann_sac.zip`` among checkpoints.
+by the given zip (same env, grid, ground truth, GPMG budget and escape rule) and prints one
+JSON line per method. The row runs ``rl_roa/Ackermann-v1`` (since session 6), so candidates
+must be policies of that env; used to pick the committed ``ackermann_park_sac.zip`` (and
+earlier, on v0, ``ackermann_sac.zip``) among checkpoints.
 """
 
 from __future__ import annotations

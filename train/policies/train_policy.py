@@ -21,7 +21,8 @@
   (``ground_truth_roa``) times the TopMG ``roa_ratio`` of the goal attractor (zero when the
   policy's attractor misses the goal point, e.g. a mountain car pinned to the wall at full
   speed, or does not lie in the goal box grown as in the benchmark's ``goal_attractor``).
-  The best-scoring checkpoint (ties: the larger share) is saved to ``--save``.
+  The best-scoring checkpoint (ties: one that parks, for envs with a standstill band, then
+  the larger share) is saved to ``--save``.
 """
 
 from __future__ import annotations
@@ -102,11 +103,13 @@ class IdlePenalty(gym.Wrapper):
     For envs with a standstill band (``STANDSTILL_ACTION``, ``rl_roa/Ackermann-v1``): the
     sparse reward is -1 per step outside the goal whatever the car does, and with
     termination costly, stopping where it stands is a safe local optimum (SAC found it on
-    both seeds tried without this cost). Charging standstill outside the goal leaves parking
-    in the goal the only rest that pays.
+    both seeds of a scratch run without this cost, band at a[0] <= 0). Charging standstill
+    outside the goal leaves parking in the goal the only rest that pays.
     """
 
     def __init__(self, env: gym.Env, weight: float) -> None:
+        if not (np.isfinite(weight) and weight >= 0):
+            raise ValueError(f"weight must be finite and >= 0, got {weight!r}")
         super().__init__(env)
         band = getattr(env.unwrapped, "STANDSTILL_ACTION", None)
         if band is None:
@@ -138,9 +141,9 @@ class GoalShaping(gym.Wrapper):
         system = env.unwrapped
         self.scale = float(scale)
         self.goal = system.goal
-        self.width = system.state_space.high - system.state_space.low
-        free = system.periodic & (2.0 * np.asarray(self.goal.halfwidth) >= self.width)
-        self.width = np.where(free, np.inf, self.width)
+        self.width = np.where(
+            self.goal.free, np.inf, system.state_space.high - system.state_space.low
+        )
 
     def step(self, action):
         """Step; the reward gets the shaping term of the new state."""
@@ -175,18 +178,26 @@ def score(model, env_id: str, subdiv: int) -> dict[str, float]:
     x = np.asarray(system.goal.center, dtype=np.float64)[None]
     for _ in range(int(round(30.0 / system.dt))):
         x = system.step_batch(x, controller(x))
-    rest = float(np.max(np.abs(system.goal.difference(x)[0]) / grid.period))
+    rest = float(
+        np.max(
+            np.abs(system.goal.difference(x)[0]) / grid.period, where=~system.goal.free, initial=0.0
+        )
+    )
     # Largest first action (normalised) after 30 s from the corners and centre of the goal box.
     corners = np.array(np.meshgrid(*[(-1.0, 0.0, 1.0)] * grid.ndim)).reshape(grid.ndim, -1).T
     x = system.goal.center + corners * system.goal.halfwidth
     for _ in range(int(round(30.0 / system.dt))):
         x = system.step_batch(x, controller(x))
     a_rest = float(np.max(controller(x)[:, 0]))
+    # A car with a standstill band (Ackermann-v1) parks there, or its goal has no rest point.
+    band = getattr(system, "STANDSTILL_ACTION", None)
+    parks = band is None or a_rest <= band
     return {
         "share": share,
         "topmg_ratio": ratio,
         "rest": rest,
         "rest_a0": a_rest,
+        "parks": bool(parks),
         "score": share * min(ratio, 1.0),
     }
 
@@ -273,7 +284,7 @@ def main(argv: list[str] | None = None) -> None:
             device="cpu",
         )
     history: list[dict] = []
-    best = {"score": -1.0, "share": -1.0}
+    best = {"score": -1.0, "parks": False, "share": -1.0}
     t0 = time.perf_counter()
 
     class Eval(BaseCallback):
@@ -288,9 +299,10 @@ def main(argv: list[str] | None = None) -> None:
                 if args.checkpoints:
                     Path(args.checkpoints).mkdir(parents=True, exist_ok=True)
                     self.model.save(Path(args.checkpoints) / f"step{self.num_timesteps}.zip")
-                # Ties (score 0: TopMG finds no goal attractor on the small grid) go to the
-                # larger true-RoA share, so --save keeps the most useful checkpoint.
-                if (s["score"], s["share"]) > (best["score"], best["share"]):
+                # Ties (score 0: TopMG finds no goal attractor on the small grid) go to a
+                # checkpoint that parks, then to the larger true-RoA share.
+                key = ("score", "parks", "share")
+                if tuple(s[k] for k in key) > tuple(best[k] for k in key):
                     best.update(s)
                     self.model.save(args.save)
             return True
