@@ -71,10 +71,21 @@ def main() -> None:
     p.add_argument("--net-arch", type=str, default="256,256")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--termination-penalty", type=float, default=-100.0)
+    p.add_argument(
+        "--keep-denormals",
+        action="store_true",
+        help="do not flush denormal floats to zero (torch's default)",
+    )
     p.add_argument("--out", type=Path, default=HERE / "results_callback.md")
     p.add_argument("--log-path", type=Path, default=None, help="callback log_path (report)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
+    # SAC's float32 updates on this pendulum run into denormal numbers, which x86 handles
+    # slowly: measured here, 3,000 steps took 53 s with denormals and 37 s flushed. How many
+    # arise depends on the training trajectory, and the callback changes that trajectory
+    # (it draws random numbers), so with denormals the two runs differ by +-15 % whatever
+    # the callback costs. Flushing them makes the comparison measure the callback.
+    flushed = not args.keep_denormals and torch.set_flush_denormal(True)
     warnings.simplefilter("ignore")
     arch = [int(n) for n in args.net_arch.split(",")]
 
@@ -114,7 +125,9 @@ def main() -> None:
         "2 cores shared with other jobs (wall times are noisy).",
         f"Command: `python benchmarks/bench_callback.py --steps {args.steps} "
         f"--eval-freq {args.eval_freq} --net-arch {args.net_arch} "
-        f"--termination-penalty {args.termination_penalty:g}` (shaped reward)",
+        f"--termination-penalty {args.termination_penalty:g}"
+        f"{'' if flushed else ' --keep-denormals'}` (shaped reward; denormals "
+        f"{'flushed to zero' if flushed else 'kept'})",
         "",
         "| run | steps | evaluations | wall (s) | CPU (s) | inside the callback (s) |",
         "|---|---|---|---|---|---|",

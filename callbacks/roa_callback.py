@@ -14,7 +14,9 @@ RoAAnalysisWarning
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import random
 import time
 import warnings
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -24,6 +26,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch
 from rl_roa.callbacks.closed_loop import (
     ClosedLoopMap,
     PolicyFunction,
@@ -148,6 +151,23 @@ def _frozen_normalizer(vec_normalize):
 def _as_true_fraction(value) -> np.ndarray:
     frac = getattr(value, "true_fraction", value)
     return np.asarray(frac, dtype=np.float64).reshape(-1)
+
+
+@contextlib.contextmanager
+def _training_rng_kept():
+    """Restore the global random generators (torch CPU, numpy's legacy one, ``random``).
+
+    The analysis draws from them (gpytorch's Lanczos probe vectors use torch's global
+    generator), and training draws from them too (SB3 samples actions and minibatches with
+    them): without this, adding the callback would change what is trained.
+    """
+    np_state, py_state = np.random.get_state(), random.getstate()  # noqa: NPY002
+    with torch.random.fork_rng(devices=[]):
+        try:
+            yield
+        finally:
+            np.random.set_state(np_state)  # noqa: NPY002
+            random.setstate(py_state)
 
 
 class RoACallback(BaseCallback):
@@ -294,6 +314,9 @@ class RoACallback(BaseCallback):
         a waiting one (counted in :attr:`superseded`); the last one is awaited at the end of
         training. The analysis is numpy, SciPy and torch work that mostly releases the GIL,
         so a second core runs it beside the training (``benchmarks/results_callback.md``).
+        A synchronous evaluation restores the global random generators, so training with the
+        callback trains the same weights as without it; a background one draws from them
+        while training does, so runs are not repeatable bit for bit.
     strict : bool, default False
         Re-raise analysis errors instead of logging and counting them.
     verbose : int, default 0
@@ -721,7 +744,8 @@ class RoACallback(BaseCallback):
         Also sets :attr:`last_result`. Raises whatever the analysis raises; the periodic
         evaluations catch it unless ``strict``.
         """
-        entry, result, sigma = self._analyze(self._snapshot(detach=False))
+        with _training_rng_kept():
+            entry, result, sigma = self._analyze(self._snapshot(detach=False))
         self.last_result, self.last_sigma = result, sigma
         return entry
 
@@ -947,7 +971,10 @@ class RoACallback(BaseCallback):
     def _run(self, snap: _Snapshot):
         """``_analyze`` with its failure caught (unless ``strict``): a triple or the error."""
         try:
-            return self._analyze(snap)
+            if self.background:
+                return self._analyze(snap)
+            with _training_rng_kept():
+                return self._analyze(snap)
         except Exception as exc:  # noqa: BLE001 - training must go on (unless strict)
             if self.strict:
                 raise

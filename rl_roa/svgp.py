@@ -42,6 +42,7 @@ Use it through ``GPSurrogate.fit(..., method="svgp")`` or ``method="auto"`` (SVG
 from __future__ import annotations
 
 import copy
+import functools
 import math
 import time
 from pathlib import Path
@@ -98,6 +99,22 @@ def _matern(a: torch.Tensor, b: torch.Tensor, nu: float) -> torch.Tensor:
     else:
         poly = s.add_(1.0)
     return poly.mul_(e)
+
+
+def _keeps_global_rng(fit):
+    """Run ``fit`` with torch's global generator restored afterwards.
+
+    The fit seeds it (gpytorch draws the variational parameters' initial values from it);
+    a caller training a policy beside it, such as :class:`~rl_roa.callbacks.RoACallback`
+    inside SB3's loop, must not have its own random stream reset.
+    """
+
+    @functools.wraps(fit)
+    def wrapper(*args, **kwargs):
+        with torch.random.fork_rng(devices=[]):
+            return fit(*args, **kwargs)
+
+    return wrapper
 
 
 def _kmeans(F: np.ndarray, k: int, rng: np.random.Generator, iters: int = 10) -> np.ndarray:
@@ -319,6 +336,7 @@ class SVGPSurrogate(SurrogateBase):
 
     # ------------------------------------------------------------------ fitting
     @classmethod
+    @_keeps_global_rng
     def fit(
         cls,
         X,

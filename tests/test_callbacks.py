@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import rl_roa.envs  # noqa: F401  (registers rl_roa/... ids)
 import torch
+from _sb3 import state_dict_copy
 from rl_roa.callbacks import (
     ClosedLoopMap,
     PolicyFunction,
@@ -21,7 +22,13 @@ from rl_roa.callbacks import (
     resolve_system,
     simulated_ground_truth,
 )
-from rl_roa.callbacks.training import TrainConfig, make_training_vec_env, run_name, train_sac
+from rl_roa.callbacks.training import (
+    TrainConfig,
+    make_training_vec_env,
+    run_name,
+    seed_everything,
+    train_sac,
+)
 from stable_baselines3 import SAC
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
@@ -324,3 +331,26 @@ def test_policy_is_queried_through_vec_normalize(tmp_path):
     np.testing.assert_allclose(controller(states), want, rtol=1e-6)
     first = venv.normalize_obs(system.obs_from_state(cb._probe_x))
     np.testing.assert_allclose(seen[0], first, rtol=1e-6)  # first control step of the probes
+
+
+def test_callback_leaves_training_unchanged(tmp_path):
+    # A monitoring callback must not change what is trained. The inducing-point GP seeds
+    # torch's global generator, which SB3 samples actions and minibatches from, so the
+    # callback keeps the global generators' states around a synchronous evaluation.
+    def train(callback):
+        seed_everything(0)
+        env = TransitionRecorder(gym.make("rl_roa/Pendulum-v0"))
+        model = SAC(
+            "MlpPolicy", env, policy_kwargs={"net_arch": [16]}, learning_starts=100,
+            batch_size=64, seed=0, device="cpu",
+        )  # fmt: skip
+        model.learn(400, callback=callback)
+        return state_dict_copy(model.policy)
+
+    cb = RoACallback(
+        eval_freq=200, final_analysis=False, gp_kwargs={"method": "svgp", "max_iter": 20}, **FAST
+    )
+    with_cb, without = train(cb), train(None)
+    assert len(cb.history) == 2 and not any("error" in h for h in cb.history)
+    assert with_cb.keys() == without.keys()
+    assert all(torch.equal(with_cb[k], without[k]) for k in without)

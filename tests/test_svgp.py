@@ -108,6 +108,16 @@ def test_collapse_false_keeps_adams_q_and_is_still_calibrated():
     assert 0.85 <= share <= 1.0, share
 
 
+def test_fit_leaves_torchs_global_generator_alone():
+    # The fit seeds torch's generator for gpytorch's initial values; SB3 training beside it
+    # (RoACallback) samples from the same generator and must not be reset.
+    X = sample_states(SQUARE, 300, method="uniform", seed=7)
+    torch.manual_seed(123)
+    before = torch.get_rng_state()
+    SVGPSurrogate.fit(X, smooth_map(X), SQUARE, n_inducing=32, **FAST)
+    assert torch.equal(torch.get_rng_state(), before)
+
+
 def test_bad_arguments():
     X = sample_states(SQUARE, 50, seed=0)
     with pytest.raises(ValueError, match="method"):
