@@ -48,7 +48,25 @@ class TimedRoACallback(RoACallback):
             self.inside += time.perf_counter() - t
 
 
-def train(steps: int, seed: int, net_arch: list[int], callback: RoACallback | None, penalty: float):
+def flush_denormals() -> bool:
+    """Flush float32 denormals to zero for the runs; ``True`` when the CPU supports it.
+
+    SAC's float32 updates on this pendulum meet denormal numbers, which x86 handles slowly
+    (3,000 steps: 53 s kept, 37 s flushed). With them kept, the same kernels ran 6-7 % slower
+    in the run with the callback although its training was the same, and the pair of runs
+    differed by +14 % with 3.9 s spent in the callback: noise that swamps what the callback
+    costs. Flushed, the gap is the time inside the callback.
+    """
+    return bool(torch.set_flush_denormal(True))
+
+
+def train(
+    steps: int,
+    seed: int,
+    net_arch: list[int],
+    callback: RoACallback | None,
+    penalty: float = -100.0,
+):
     seed_everything(seed)
     env = gym.make("rl_roa/Pendulum-v0", reward="shaped")
     if penalty:
@@ -80,12 +98,7 @@ def main() -> None:
     p.add_argument("--log-path", type=Path, default=None, help="callback log_path (report)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    # SAC's float32 updates on this pendulum run into denormal numbers, which x86 handles
-    # slowly: measured here, 3,000 steps took 53 s with denormals and 37 s flushed. How many
-    # arise depends on the training trajectory, and the callback changes that trajectory
-    # (it draws random numbers), so with denormals the two runs differ by +-15 % whatever
-    # the callback costs. Flushing them makes the comparison measure the callback.
-    flushed = not args.keep_denormals and torch.set_flush_denormal(True)
+    flushed = not args.keep_denormals and flush_denormals()
     warnings.simplefilter("ignore")
     arch = [int(n) for n in args.net_arch.split(",")]
 

@@ -132,6 +132,7 @@ def bench_callback(quick: bool) -> dict:
     import bench_callback as BC
 
     torch.set_num_threads(1)
+    BC.flush_denormals()
     steps, every = (3000, 1000) if quick else (20_000, 5_000)
     arch = [64, 64] if quick else [256, 256]
     with warnings.catch_warnings():
