@@ -946,6 +946,10 @@ class RoACallback(BaseCallback):
             rec("roa/recorded_envs", float(entry.get("recorded_envs", 0)))
         rec("roa/failures", float(self.failures))
 
+    def _names(self) -> tuple[str, ...] | None:
+        """The system's state names for figure axes (None: ``x0``, ``x1``, ...)."""
+        return getattr(self.system, "state_names", None) or None
+
     def _log_figure(self, key: str, fig) -> None:
         self._roa_logger.record(key, Figure(fig, close=True), exclude=_FIG_EXCLUDE)
 
@@ -1092,7 +1096,10 @@ class RoACallback(BaseCallback):
         except ImportError as exc:  # the report module is optional for the callback
             warnings.warn(f"no RoA figure: {exc}", UserWarning, stacklevel=2)
             return
-        self._log_figure(key, plot_roa(self.last_result, title=self._figure_title(timesteps)))
+        self._log_figure(
+            key,
+            plot_roa(self.last_result, title=self._figure_title(timesteps), names=self._names()),
+        )
 
     @staticmethod
     def _figure_title(timesteps: int) -> str:
@@ -1256,12 +1263,15 @@ class RoACallback(BaseCallback):
             sigma=self.last_sigma,
             extra=extra,
             title="rl-roa: regions of attraction of the policy",
+            names=self._names(),
         )
         # Coverage over training against timesteps: replaces the engine's history.png, drawn
         # against propagations (about the same at every evaluation, so meaningless here).
         fig_hist = plot_history(ok, Path(folder) / "history.png", x="timesteps")
         title = self._figure_title(self.last_result.metadata.get("timesteps", self.num_timesteps))
-        self._log_figure("roa/report/roa", plot_roa(self.last_result, title=title))
+        self._log_figure(
+            "roa/report/roa", plot_roa(self.last_result, title=title, names=self._names())
+        )
         self._log_figure("roa/report/morse_graph", plot_morse_graph(self.last_result))
         self._log_figure("roa/report/coverage", fig_hist)
         self._roa_logger.dump(self.num_timesteps)

@@ -166,6 +166,7 @@ def _analyze(args: argparse.Namespace) -> int:
         t_truth,
         sigma=sigma,
         history=history,
+        names=getattr(system, "state_names", None),
     )
 
 
@@ -251,7 +252,18 @@ def _analyze_model(args, system, grid, controller, truth, t_truth, out: Path) ->
         "samples": mmap.n_samples,
     }
     info = {"model": model.info, "map": mmap.diagnostics}
-    return _report(result, node, truth, out, head, middle, seconds, t_truth, extra={"model": info})
+    return _report(
+        result,
+        node,
+        truth,
+        out,
+        head,
+        middle,
+        seconds,
+        t_truth,
+        extra={"model": info},
+        names=getattr(system, "state_names", None),
+    )
 
 
 def _report(
@@ -267,6 +279,7 @@ def _report(
     sigma=None,
     history=(),
     extra: dict | None = None,
+    names=None,
 ) -> int:
     """Summary table, figures, ``analysis.json`` and ``result.json`` of one analysis."""
     from rl_roa.report import plot_history, plot_morse_graph, plot_roa, plot_sigma
@@ -287,10 +300,10 @@ def _report(
     }
     if truth is not None and node is not None:
         summary.update(result.compare(node, truth.true_fraction))
-    plot_roa(result, out / "roa.png").clf()
+    plot_roa(result, out / "roa.png", names=names).clf()
     plot_morse_graph(result, out / "morse_graph.png").clf()
     if sigma is not None:
-        plot_sigma(grid, sigma, out / "sigma.png").clf()
+        plot_sigma(grid, sigma, out / "sigma.png", names=names).clf()
     history = list(history)
     if history:
         plot_history(history, out / "coverage.png").clf()

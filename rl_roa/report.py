@@ -131,9 +131,7 @@ def plot_roa(
         + ["Morse sets"]
     )
     ax.legend(handles, labels, loc="upper right", fontsize=7, framealpha=0.8)
-    names = names or [f"x{d}" for d in range(grid.ndim)]
-    ax.set_xlabel(names[dims[0]])
-    ax.set_ylabel(names[dims[1]])
+    _label_axes(ax, grid, dims, names)
     ax.set_title(title or f"Regions of attraction ({grid.n_cells:,} cells)")
     return _finish(fig, path)
 
@@ -177,8 +175,24 @@ def plot_morse_graph(result, path=None, *, ax=None):
     return _finish(fig, path)
 
 
-def plot_sigma(grid, sigma, path=None, *, dims: tuple[int, int] = (0, 1), at=None, ax=None):
-    """Heat map of the GP's largest per-output σ at the cell centres."""
+def _label_axes(ax, grid, dims: tuple[int, int], names: Sequence[str] | None) -> None:
+    """State names on the two plotted axes (``x0``, ``x1``, ... when none are given)."""
+    names = names or [f"x{d}" for d in range(grid.ndim)]
+    ax.set_xlabel(names[dims[0]])
+    ax.set_ylabel(names[dims[1]])
+
+
+def plot_sigma(
+    grid,
+    sigma,
+    path=None,
+    *,
+    dims: tuple[int, int] = (0, 1),
+    at=None,
+    ax=None,
+    names: Sequence[str] | None = None,
+):
+    """Heat map of the GP's largest per-output σ at the cell centres (axes: ``names``)."""
     s = np.max(np.asarray(sigma).reshape(grid.n_cells, -1), axis=1)
     img = _project(grid, s, dims, at)
     if ax is None:
@@ -188,6 +202,7 @@ def plot_sigma(grid, sigma, path=None, *, dims: tuple[int, int] = (0, 1), at=Non
     extent = [grid.lower[dims[0]], grid.upper[dims[0]], grid.lower[dims[1]], grid.upper[dims[1]]]
     im = ax.imshow(img.T, origin="lower", extent=extent, aspect="auto", cmap="magma")
     fig.colorbar(im, ax=ax, label="max σ")
+    _label_axes(ax, grid, dims, names)
     ax.set_title("GP posterior σ at cell centres")
     return _finish(fig, path)
 
@@ -219,19 +234,20 @@ def write_report(
     sigma=None,
     extra: dict | None = None,
     title: str = "rl-roa verification report",
+    names: Sequence[str] | None = None,
 ) -> Path:
     """A report directory: ``index.html``, PNG figures and ``report.json``.
 
-    Returns the path of ``index.html``.
+    ``names`` labels the state axes of the maps. Returns the path of ``index.html``.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     figures = {
-        "roa.png": plot_roa(result, out / "roa.png"),
+        "roa.png": plot_roa(result, out / "roa.png", names=names),
         "morse_graph.png": plot_morse_graph(result, out / "morse_graph.png"),
     }
     if sigma is not None:
-        figures["sigma.png"] = plot_sigma(result.grid, sigma, out / "sigma.png")
+        figures["sigma.png"] = plot_sigma(result.grid, sigma, out / "sigma.png", names=names)
     if history:
         figures["history.png"] = plot_history(history, out / "history.png")
     for fig in figures.values():
