@@ -52,10 +52,11 @@ def flush_denormals() -> bool:
     """Flush float32 denormals to zero for the runs; ``True`` when the CPU supports it.
 
     SAC's float32 updates on this pendulum meet denormal numbers, which x86 handles slowly
-    (3,000 steps: 53 s kept, 37 s flushed). With them kept, the same kernels ran 6-7 % slower
-    in the run with the callback although its training was the same, and the pair of runs
-    differed by +14 % with 3.9 s spent in the callback: noise that swamps what the callback
-    costs. Flushed, the gap is the time inside the callback.
+    (3,000 steps: 52-53 s kept, 37 s flushed). With them kept, one 20k pair of runs differed
+    by +14 % with 3.9 s spent in the callback, and a profiled 3k pair showed the same kernels
+    6-7 % slower in the run with the callback (cause not understood). Flushed, the gap was
+    the time inside the callback. The flush (FTZ/DAZ) also applies to the analysis's float64
+    work, so the figure is the callback's cost in that floating-point mode.
     """
     return bool(torch.set_flush_denormal(True))
 

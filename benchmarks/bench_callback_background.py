@@ -47,7 +47,9 @@ def main() -> None:
             if background is None
             else TimedRoACallback(eval_freq=args.eval_freq, background=background)
         )
-        _, wall, cpu = train(args.steps, args.seed, arch, cb)
+        # No termination penalty and denormals kept: the configuration its committed
+        # results were measured in (bench_callback.py has since moved to both).
+        _, wall, cpu = train(args.steps, args.seed, arch, cb, penalty=0.0)
         inside = 0.0 if cb is None else cb.inside
         analyses = 0.0 if cb is None else sum(h.get("seconds", 0.0) for h in cb.history)
         evals = 0 if cb is None else len(cb.history)

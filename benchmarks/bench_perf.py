@@ -132,7 +132,7 @@ def bench_callback(quick: bool) -> dict:
     import bench_callback as BC
 
     torch.set_num_threads(1)
-    BC.flush_denormals()
+    flushed = BC.flush_denormals()
     steps, every = (3000, 1000) if quick else (20_000, 5_000)
     arch = [64, 64] if quick else [256, 256]
     with warnings.catch_warnings():
@@ -149,6 +149,7 @@ def bench_callback(quick: bool) -> dict:
         "inside": cb.inside,
         "overhead_wall": (t_cb - t_plain) / t_plain,
         "overhead_inside": cb.inside / (t_cb - cb.inside),
+        "setup": "termination penalty -100, denormals " + ("flushed" if flushed else "kept"),
     }
 
 
@@ -228,6 +229,8 @@ def report(engines, fit, pred, n_pairs, callback, quick: bool, wall: float) -> s
         lines += [
             "",
             "## Callback overhead (SAC, rl_roa/Pendulum-v0, callback defaults)",
+            "",
+            f"Training: shaped reward, {c['setup']}.",
             "",
             f"{c['steps']:,} steps, `eval_freq={c['eval_freq']}` ({c['evaluations']} "
             f"evaluations): without {c['plain']:.1f} s, with {c['with']:.1f} s; inside the "

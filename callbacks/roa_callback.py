@@ -14,9 +14,7 @@ RoAAnalysisWarning
 
 from __future__ import annotations
 
-import contextlib
 import copy
-import random
 import time
 import warnings
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -26,7 +24,6 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import torch
 from rl_roa.callbacks.closed_loop import (
     ClosedLoopMap,
     PolicyFunction,
@@ -42,6 +39,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from rl_roa.analysis import AnalysisResult
 from rl_roa.data import Pairs, rollout_pairs, sample_states, segment_trajectories
 from rl_roa.grid import Grid
+from rl_roa.rng import global_rng_kept
 
 __all__ = [
     "HISTORY_KEYS",
@@ -151,23 +149,6 @@ def _frozen_normalizer(vec_normalize):
 def _as_true_fraction(value) -> np.ndarray:
     frac = getattr(value, "true_fraction", value)
     return np.asarray(frac, dtype=np.float64).reshape(-1)
-
-
-@contextlib.contextmanager
-def _training_rng_kept():
-    """Restore the global random generators (torch CPU, numpy's legacy one, ``random``).
-
-    The analysis draws from them (gpytorch's Lanczos probe vectors use torch's global
-    generator), and training draws from them too (SB3 samples actions and minibatches with
-    them): without this, adding the callback would change what is trained.
-    """
-    np_state, py_state = np.random.get_state(), random.getstate()  # noqa: NPY002
-    with torch.random.fork_rng(devices=[]):
-        try:
-            yield
-        finally:
-            np.random.set_state(np_state)  # noqa: NPY002
-            random.setstate(py_state)
 
 
 class RoACallback(BaseCallback):
@@ -314,9 +295,10 @@ class RoACallback(BaseCallback):
         a waiting one (counted in :attr:`superseded`); the last one is awaited at the end of
         training. The analysis is numpy, SciPy and torch work that mostly releases the GIL,
         so a second core runs it beside the training (``benchmarks/results_callback.md``).
-        A synchronous evaluation restores the global random generators, so training with the
-        callback trains the same weights as without it; a background one draws from them
-        while training does, so runs are not repeatable bit for bit.
+        A synchronous evaluation restores the global random generators
+        (:func:`rl_roa.rng.global_rng_kept`), so that adding the callback does not change
+        the training's random stream (the inducing-point GP seeds them); the background
+        worker cannot, as training draws from them at the same time.
     strict : bool, default False
         Re-raise analysis errors instead of logging and counting them.
     verbose : int, default 0
@@ -744,7 +726,7 @@ class RoACallback(BaseCallback):
         Also sets :attr:`last_result`. Raises whatever the analysis raises; the periodic
         evaluations catch it unless ``strict``.
         """
-        with _training_rng_kept():
+        with global_rng_kept():
             entry, result, sigma = self._analyze(self._snapshot(detach=False))
         self.last_result, self.last_sigma = result, sigma
         return entry
@@ -972,12 +954,16 @@ class RoACallback(BaseCallback):
             self._queued = snap
         return True
 
-    def _run(self, snap: _Snapshot):
-        """``_analyze`` with its failure caught (unless ``strict``): a triple or the error."""
+    def _run(self, snap: _Snapshot, keep_rng: bool = True):
+        """``_analyze`` with its failure caught (unless ``strict``): a triple or the error.
+
+        ``keep_rng``: restore the global random generators afterwards (not in the background
+        worker, where training draws from them at the same time).
+        """
         try:
-            if self.background:
+            if not keep_rng:
                 return self._analyze(snap)
-            with _training_rng_kept():
+            with global_rng_kept():
                 return self._analyze(snap)
         except Exception as exc:  # noqa: BLE001 - training must go on (unless strict)
             if self.strict:
@@ -987,7 +973,7 @@ class RoACallback(BaseCallback):
     def _submit(self, snap: _Snapshot) -> None:
         if self._executor is None:
             self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rl-roa")
-        self._in_flight = (snap, self._executor.submit(self._run, snap))
+        self._in_flight = (snap, self._executor.submit(self._run, snap, False))
 
     def _collect(self, wait: bool) -> bool:
         """Log the background analysis once it is done, and start the queued one.

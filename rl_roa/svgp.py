@@ -51,6 +51,7 @@ import numpy as np
 import torch
 
 from rl_roa.grid import Grid
+from rl_roa.rng import global_rng_kept
 from rl_roa.surrogate import SurrogateBase
 
 __all__ = ["SVGPSurrogate", "resolve_device"]
@@ -102,16 +103,17 @@ def _matern(a: torch.Tensor, b: torch.Tensor, nu: float) -> torch.Tensor:
 
 
 def _keeps_global_rng(fit):
-    """Run ``fit`` with torch's global generator restored afterwards.
+    """Run ``fit`` inside :func:`rl_roa.rng.global_rng_kept`.
 
-    The fit seeds it (gpytorch draws the variational parameters' initial values from it);
-    a caller training a policy beside it, such as :class:`~rl_roa.callbacks.RoACallback`
-    inside SB3's loop, must not have its own random stream reset.
+    The fit seeds torch's generators for a repeatable result (on CUDA, linear_operator's CG
+    probe vectors draw from them); a caller training a policy beside it, such as
+    :class:`~rl_roa.callbacks.RoACallback` inside SB3's loop, must not have its random
+    stream reset.
     """
 
     @functools.wraps(fit)
     def wrapper(*args, **kwargs):
-        with torch.random.fork_rng(devices=[]):
+        with global_rng_kept():
             return fit(*args, **kwargs)
 
     return wrapper

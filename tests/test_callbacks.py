@@ -348,7 +348,10 @@ def test_callback_leaves_training_unchanged(tmp_path):
         return state_dict_copy(model.policy)
 
     cb = RoACallback(
-        eval_freq=200, final_analysis=False, gp_kwargs={"method": "svgp", "max_iter": 20}, **FAST
+        eval_freq=200,
+        final_analysis=False,
+        gp_kwargs={"method": "svgp", "svgp_options": {"max_epochs": 2}},
+        **FAST,
     )
     with_cb, without = train(cb), train(None)
     assert len(cb.history) == 2 and not any("error" in h for h in cb.history)
