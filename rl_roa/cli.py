@@ -252,18 +252,8 @@ def _analyze_model(args, system, grid, controller, truth, t_truth, out: Path) ->
         "samples": mmap.n_samples,
     }
     info = {"model": model.info, "map": mmap.diagnostics}
-    return _report(
-        result,
-        node,
-        truth,
-        out,
-        head,
-        middle,
-        seconds,
-        t_truth,
-        extra={"model": info},
-        names=getattr(system, "state_names", None),
-    )
+    outputs = {"extra": {"model": info}, "names": getattr(system, "state_names", None)}
+    return _report(result, node, truth, out, head, middle, seconds, t_truth, **outputs)
 
 
 def _report(
