@@ -14,6 +14,7 @@ RoAAnalysisWarning
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import time
 import warnings
@@ -961,9 +962,7 @@ class RoACallback(BaseCallback):
         worker, where training draws from them at the same time).
         """
         try:
-            if not keep_rng:
-                return self._analyze(snap)
-            with global_rng_kept():
+            with global_rng_kept() if keep_rng else contextlib.nullcontext():
                 return self._analyze(snap)
         except Exception as exc:  # noqa: BLE001 - training must go on (unless strict)
             if self.strict:

@@ -42,7 +42,6 @@ Use it through ``GPSurrogate.fit(..., method="svgp")`` or ``method="auto"`` (SVG
 from __future__ import annotations
 
 import copy
-import functools
 import math
 import time
 from pathlib import Path
@@ -100,23 +99,6 @@ def _matern(a: torch.Tensor, b: torch.Tensor, nu: float) -> torch.Tensor:
     else:
         poly = s.add_(1.0)
     return poly.mul_(e)
-
-
-def _keeps_global_rng(fit):
-    """Run ``fit`` inside :func:`rl_roa.rng.global_rng_kept`.
-
-    The fit seeds torch's generators for a repeatable result (on CUDA, linear_operator's CG
-    probe vectors draw from them); a caller training a policy beside it, such as
-    :class:`~rl_roa.callbacks.RoACallback` inside SB3's loop, must not have its random
-    stream reset.
-    """
-
-    @functools.wraps(fit)
-    def wrapper(*args, **kwargs):
-        with global_rng_kept():
-            return fit(*args, **kwargs)
-
-    return wrapper
 
 
 def _kmeans(F: np.ndarray, k: int, rng: np.random.Generator, iters: int = 10) -> np.ndarray:
@@ -338,7 +320,9 @@ class SVGPSurrogate(SurrogateBase):
 
     # ------------------------------------------------------------------ fitting
     @classmethod
-    @_keeps_global_rng
+    # The fit seeds torch's generators for a repeatable result (on CUDA, linear_operator's
+    # CG probes draw from them); SB3 training beside it (RoACallback) must keep its stream.
+    @global_rng_kept()
     def fit(
         cls,
         X,
