@@ -83,3 +83,26 @@ def test_observation_policy_closed_loop_on_stock_pendulum():
     assert ad.goal.contains(y).all()
     assert phi.propagations == 2 * 100  # 0.05 s a stock step
     assert closed_loop_map("Pendulum-v1", ObservationPolicy(policy, ad), tau=1.0).system.dt == 0.05
+
+
+@pytest.mark.parametrize("offset", [0.05, 0.2, 0.4])
+def test_stock_lqr_leaves_saturated_centres_that_never_reach_the_goal(offset):
+    # Why issue 10's Pendulum-v1 row is capped (results_model_source.md): where the clipped
+    # torque is constant the flow is conservative, and gravity balances the 2 N m limit at
+    # |theta| = pi - asin(0.4) with cos(theta) < 0, a centre. Orbits around it stay saturated
+    # and never come near the upright goal, for any linear gain strong enough to hold it.
+    from rl_roa.envs.adapters import PendulumV1Adapter, StockPendulumLQR
+
+    ad = PendulumV1Adapter()
+    ctrl = StockPendulumLQR(ad)
+    gravity, authority = 1.5 * ad.g / ad.l, 3 * ad.max_torque / (ad.m * ad.l**2)
+    centre = np.pi - np.arcsin(authority / gravity)
+    x = np.array([[centre + offset, 0.0], [-(centre + offset), 0.0]])
+    nearest = np.inf
+    for _ in range(int(200 / ad.dt)):  # 200 s, ten times the ground truth's horizon
+        u = ctrl(x)
+        assert np.all(np.abs(u) == ad.max_torque)
+        x = ad.step_batch(x, u)
+        nearest = min(nearest, np.abs(np.mod(x[:, 0] + np.pi, 2 * np.pi) - np.pi).min())
+        assert not ad.goal.contains(x).any()
+    assert nearest > 2.0  # every orbit stays more than 2 rad from upright
