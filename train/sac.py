@@ -56,7 +56,8 @@ class Args:
         default=1_000, metadata={"help": "random-action steps before learning"}
     )
     source: str = field(
-        default="probe", metadata={"help": "RoA data: 'probe', 'recorded' or 'both'"}
+        default="probe",
+        metadata={"help": "RoA data: 'probe', 'recorded', 'both' or 'model' (no env interaction)"},
     )
     probe_budget: int = field(
         default=40_000, metadata={"help": "propagations per RoA evaluation for the probe rollouts"}
