@@ -20,7 +20,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["TransitionRecorder", "STATE_SOURCES"]
+__all__ = ["TransitionRecorder", "STATE_SOURCES", "join_transitions"]
 
 #: Where the recorder may read the true state from, in the order ``"auto"`` tries them.
 STATE_SOURCES = ("info", "unwrapped", "fn", "observation")
@@ -257,6 +257,29 @@ class TransitionRecorder(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstr
     def __len__(self) -> int:
         """Transitions currently held."""
         return self._rings["states"].size
+
+
+#: The per-step columns :func:`join_transitions` joins across sub-envs.
+TRANSITION_KEYS = ("states", "actions", "next_states", "terminated", "truncated", "dt")
+
+
+def join_transitions(buffers, last: int | None = None) -> dict[str, np.ndarray] | None:
+    """Sub-envs' :meth:`TransitionRecorder.get_transitions` dicts joined, or None if all empty.
+
+    ``buffers`` is e.g. ``vec_env.env_method("get_transitions")``; ``last`` keeps only the
+    most recent ``last`` rows of the join. Rows of different sub-envs are not consecutive:
+    use the result for one-step models, not as trajectories (for those,
+    :func:`transitions_to_trajectories` per sub-env). The dict saves with ``np.savez`` and
+    loads with :func:`rl_roa.cli.load_transitions` (``rl-roa analyze --source model --data``).
+    """
+    buffers = [b for b in buffers if len(b["states"])]
+    if not buffers:
+        return None
+    out = {k: np.concatenate([b[k] for b in buffers]) for k in TRANSITION_KEYS}
+    if last is not None:
+        keep = slice(max(0, len(out["states"]) - int(last)), None)
+        out = {k: v[keep] for k, v in out.items()}
+    return out
 
 
 def transitions_to_trajectories(

@@ -31,7 +31,11 @@ from rl_roa.callbacks.closed_loop import (
     resolve_system,
     system_grid,
 )
-from rl_roa.callbacks.recorder import TransitionRecorder, transitions_to_trajectories
+from rl_roa.callbacks.recorder import (
+    TransitionRecorder,
+    join_transitions,
+    transitions_to_trajectories,
+)
 from rl_roa.callbacks.selection import package_versions, policy_sha256
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Figure, HParam, Logger
@@ -629,13 +633,9 @@ class RoACallback(BaseCallback):
     # ------------------------------------------------------------------ data
     def _recorded_transitions(self) -> tuple[dict[str, np.ndarray] | None, int]:
         """All sub-envs' recorded ``(x, u, x')`` (the most recent ``max_model_transitions``)."""
-        buffers = [b for b in self.training_env.env_method("get_transitions") if len(b["states"])]
-        if not buffers:
-            return None, 0
-        keys = ("states", "actions", "next_states", "terminated", "truncated", "dt")
-        out = {k: np.concatenate([b[k] for b in buffers]) for k in keys}
-        keep = slice(max(0, len(out["states"]) - self.max_model_transitions), None)
-        return {k: v[keep] for k, v in out.items()}, len(buffers)
+        buffers = self.training_env.env_method("get_transitions")
+        out = join_transitions(buffers, last=self.max_model_transitions)
+        return out, sum(len(b["states"]) > 0 for b in buffers)
 
     def _recorded_pairs(self) -> tuple[Pairs, int]:
         buffers = self.training_env.env_method("get_transitions")

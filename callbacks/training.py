@@ -25,7 +25,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
-from rl_roa.callbacks.recorder import TransitionRecorder
+from rl_roa.callbacks.recorder import TransitionRecorder, join_transitions
 from rl_roa.callbacks.roa_callback import RoACallback
 
 __all__ = [
@@ -227,6 +227,8 @@ class TrainResult:
     report_path: Path | None
     seconds: float
     config: dict[str, Any]
+    transitions_path: Path | None = None
+    """The recorded transitions (``transitions.npz``), None when nothing was recorded."""
 
 
 def train_sac(config: TrainConfig, *, run_dir: str | Path | None = None) -> TrainResult:
@@ -238,7 +240,8 @@ def train_sac(config: TrainConfig, *, run_dir: str | Path | None = None) -> Trai
     run_dir : str or Path, optional
         The run folder; default ``config.out / run_name(...)``. It receives the TensorBoard
         events (``tb/``), the callback's ``evaluations.npz`` and report (``roa/``), the
-        policy (``model.zip``) and ``config.json``.
+        policy (``model.zip``), the recorded transitions (``transitions.npz``, for
+        ``rl-roa analyze --source model --data``) and ``config.json``.
 
     Returns
     -------
@@ -297,9 +300,15 @@ def train_sac(config: TrainConfig, *, run_dir: str | Path | None = None) -> Trai
         kwargs.update(config.callback_kwargs)  # explicit extras win
         callback = RoACallback(eval_every_timesteps=config.roa_every, **kwargs)
     t0 = time.perf_counter()
+    transitions_path = run_dir / "transitions.npz"
     try:
         model.learn(config.total_timesteps, callback=callback, tb_log_name="sac")
     finally:
+        # What the recorder holds, for `rl-roa analyze --source model --data` afterwards
+        # (kept even when training stopped on an error: nothing recorded is lost).
+        recorded = join_transitions(env.env_method("get_transitions"))
+        if recorded is not None:
+            np.savez(transitions_path, **recorded)
         env.close()
     seconds = time.perf_counter() - t0
     model_path = run_dir / "model.zip"
@@ -312,4 +321,5 @@ def train_sac(config: TrainConfig, *, run_dir: str | Path | None = None) -> Trai
         report_path=None if callback is None else callback.report_path,
         seconds=seconds,
         config=asdict(config),
+        transitions_path=transitions_path if transitions_path.exists() else None,
     )

@@ -258,6 +258,15 @@ def test_train_sac_saves_policy_and_report(tmp_path):
     assert (result.run_dir / "roa" / "evaluations.npz").exists()
     SAC.load(result.model_path)
     assert run_name("a/b", "x", 3, when=5) == "a_b__x__3__5"
+    # The recorder's buffer is saved for `rl-roa analyze --source model --data`, and holds
+    # the env's own transitions.
+    from rl_roa.cli import load_transitions
+
+    data = load_transitions(result.transitions_path)
+    assert len(data["states"]) == 300 and data["dt"] == pytest.approx(0.05)
+    system = gym.make("rl_roa/Pendulum-v0").unwrapped
+    stepped = system.step_batch(data["states"], data["actions"])  # the env's own actions
+    np.testing.assert_allclose(stepped, data["next_states"], atol=1e-9)
 
 
 def test_train_script_smoke(tmp_path):
