@@ -59,13 +59,13 @@ def _forbidden(*args, **kwargs):
     raise AssertionError("the model source called the true dynamics")
 
 
-def analyze_without_dynamics(monkeypatch, box_map, grid):
+def analyze_without_dynamics(monkeypatch, box_map, grid, **kwargs):
     """``analyze`` with every true pendulum step raising: the model source must not propagate."""
     with monkeypatch.context() as mp:
         mp.setattr(PendulumEnv, "step_batch", _forbidden)
         mp.setattr(PendulumV1Adapter, "step_batch", _forbidden)
         mp.setattr(PendulumV1Adapter, "_stock_step", _forbidden)
-        return analyze(box_map, grid)
+        return analyze(box_map, grid, **kwargs)
 
 
 # ---------------------------------------------------------------------- pieces
@@ -234,6 +234,64 @@ def _stock_closed_loop(ad, ctrl, n=20):
         return ad.wrap(x)
 
     return phi
+
+
+def test_pendulum_v1_sac_certified_from_its_own_training_transitions(monkeypatch):
+    """The issue's premise on Gymnasium's Pendulum-v1: no env step beyond SAC's own training.
+
+    ``train/policies/pendulum_v1_sac.zip`` and the 15,000 transitions its recorder kept
+    (``train_sac`` saves them). Closed with the SAC policy (a swing-up: every state reaches
+    the goal), the model source must recover >= 0.9 of the true map's RoA. As that RoA is
+    all of X, the same model is then closed with two policies it never saw, whose RoAs are
+    not: the stock LQR (strict rule; a third of X oscillates for ever) and zero torque.
+    Each must match the true map's RoA (>= 0.9 of it, <= 2 % of X beyond) and certify no
+    more than 2 % of X outside the simulated truth.
+    """
+    pytest.importorskip("stable_baselines3")
+    from pathlib import Path
+
+    from rl_roa.callbacks import policy_controller
+
+    from rl_roa.cli import load_transitions
+
+    policies = Path(__file__).resolve().parents[1] / "train" / "policies"
+    ad = PendulumV1Adapter()
+    grid = ad.default_grid((32, 32))
+    ctrl = policy_controller(policies / "pendulum_v1_sac.zip", V1)
+    data = load_transitions(policies / "pendulum_v1_sac_transitions.npz")
+    assert len(data["states"]) == 15_000
+    model = DynamicsModel.fit(
+        data["states"], data["actions"], data["next_states"], grid, ad.dt,
+        dones=data["dones"], max_pairs=200, action_bounds=([-2], [2]), seed=0,
+    )  # fmt: skip
+    mmap = model.closed_loop_map(ctrl, 1.0, confidence=0.9, outside="clip", **FAST)
+    res = analyze_without_dynamics(monkeypatch, mmap, grid)
+    node = goal_attractor(res, ad.goal.center, ad.goal.halfwidth)
+    assert node is not None
+    est = res.labels == node
+    true_res = analyze(closed_loop_map(V1, ctrl, tau=1.0), grid)
+    ref = true_res.labels == goal_attractor(true_res, ad.goal.center, ad.goal.halfwidth)
+    assert np.count_nonzero(est & ref) >= 0.9 * np.count_nonzero(ref)
+    assert np.count_nonzero(est & ~ref) <= 0.02 * grid.n_cells
+    assert mmap.propagations == 0
+    assert mmap.diagnostics["extrapolating_share"] < 0.2  # SAC's data spreads over X
+
+    def zero_torque(states):
+        return np.zeros((len(states), 1))
+
+    for other in (StockPendulumLQR(ad), zero_torque):
+        omap = model.closed_loop_map(other, 1.0, confidence=0.9, outside="clip", **FAST)
+        res = analyze_without_dynamics(monkeypatch, omap, grid, rule="strict")
+        node = goal_attractor(res, ad.goal.center, ad.goal.halfwidth)
+        est = res.labels == node if node is not None else np.zeros(grid.n_cells, bool)
+        true_res = analyze(closed_loop_map(V1, other, tau=1.0), grid, rule="strict")
+        true_node = goal_attractor(true_res, ad.goal.center, ad.goal.halfwidth)
+        ref = true_res.labels == true_node if true_node is not None else np.zeros_like(est)
+        truth = ground_truth_roa(V1, other, grid, progress=False, use_cache=False).true_fraction
+        assert truth.mean() < 0.9  # so that certifying too much would show
+        assert np.count_nonzero(est & ref) >= 0.9 * np.count_nonzero(ref)
+        assert np.count_nonzero(est & ~ref) <= 0.02 * grid.n_cells
+        assert np.count_nonzero(est & (truth < 1.0)) <= 0.02 * grid.n_cells
 
 
 @pytest.mark.parametrize("region", ["all of X", "one quarter of X"])

@@ -52,6 +52,7 @@ class Args:
     net_arch: str = field(
         default="256,256", metadata={"help": "hidden layer sizes of actor and critics"}
     )
+    learning_rate: float = field(default=3e-4, metadata={"help": "SAC's Adam learning rate"})
     learning_starts: int = field(
         default=1_000, metadata={"help": "random-action steps before learning"}
     )
@@ -94,6 +95,7 @@ def main(argv: list[str] | None = None) -> None:
         reward=args.reward,
         termination_penalty=args.termination_penalty,
         net_arch=[int(n) for n in args.net_arch.split(",") if n],
+        learning_rate=args.learning_rate,
         learning_starts=args.learning_starts,
         source=args.source,
         probe_budget=args.probe_budget,
@@ -105,6 +107,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"trained {args.steps} steps in {result.seconds:.0f} s; policy: {result.model_path}")
     if result.report_path is not None:
         print(f"RoA report: {result.report_path}")
+    if result.transitions_path is not None:
+        print(f"recorded transitions: {result.transitions_path}")
     print(f"tensorboard --logdir {args.out}")
 
 
