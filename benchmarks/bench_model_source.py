@@ -14,7 +14,12 @@ Scores against the simulated ground truth (:func:`rl_roa.envs.ground_truth.groun
 and, for Pendulum-v1, against TopMG's RoA (see the notes in the results file). Writes
 ``benchmarks/results_model_source.md``.
 
-Usage: ``python benchmarks/bench_model_source.py [--subdiv 14] [--quick]``
+``--envs Pendulum-v1:sac`` runs the committed SAC policy of stock Pendulum-v1
+(``train/policies/pendulum_v1_sac.zip``) with the transitions its recorder kept while it
+was trained (``pendulum_v1_sac_transitions.npz``) as the model's data: nothing is stepped
+beyond the training.
+
+Usage: ``python benchmarks/bench_model_source.py [--subdiv 14] [--quick] [--envs ...]``
 """
 
 from __future__ import annotations
@@ -26,16 +31,19 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from rl_roa.callbacks import policy_controller
 from rl_roa.envs.adapters import StockPendulumLQR
 from rl_roa.envs.closed_loop import as_system, closed_loop_map, default_grid
 from rl_roa.envs.controllers import get_controller
 from rl_roa.envs.ground_truth import ground_truth_roa
 
 from rl_roa import analyze
+from rl_roa.cli import load_transitions
 from rl_roa.dynamics_model import DynamicsModel
 from rl_roa.refine import goal_attractor, gpmg
 
 OUT = Path(__file__).resolve().parent / "results_model_source.md"
+POLICIES = Path(__file__).resolve().parents[1] / "train" / "policies"
 
 
 def random_transitions(system, grid, n, action_low, action_high, seed):
@@ -55,10 +63,20 @@ def score(res, system, truth):
     return node, out
 
 
-def run_env(env_id, subdiv, n_transitions, max_pairs, n_features, corners, quick):
+def run_env(spec, subdiv, n_transitions, max_pairs, n_features, corners, quick):
+    env_id, _, policy = spec.partition(":")
     system = as_system(env_id)
     grid = default_grid(system, subdiv=subdiv)
-    if env_id == "Pendulum-v1":
+    recorded = None
+    if policy and (policy, env_id) != ("sac", "Pendulum-v1"):
+        raise SystemExit(f"unknown env spec {spec!r} (known: Pendulum-v1:sac)")
+    if policy == "sac":  # SAC's own policy and the transitions its recorder kept in training
+        ctrl = policy_controller(POLICIES / "pendulum_v1_sac.zip", env_id)
+        recorded = load_transitions(POLICIES / "pendulum_v1_sac_transitions.npz")
+        n_transitions = len(recorded["states"])
+        a_lo, a_hi = -system.max_torque, system.max_torque
+        outside = "clip"
+    elif env_id == "Pendulum-v1":
         ctrl = StockPendulumLQR(system)
         a_lo, a_hi = -system.max_torque, system.max_torque
         outside = "clip"  # the stock env clips the speed to exactly X's bound
@@ -110,8 +128,13 @@ def run_env(env_id, subdiv, n_transitions, max_pairs, n_features, corners, quick
         "pairs": run.pairs.n_pairs,
     }
 
-    # Model source: recorded random transitions only.
-    x, u, y = random_transitions(system, grid, n_transitions, a_lo, a_hi, seed=1)
+    # Model source: recorded transitions only.
+    if recorded is None:
+        x, u, y = random_transitions(system, grid, n_transitions, a_lo, a_hi, seed=1)
+        data = f"{n_transitions:,} uniform random states and actions, one step each"
+    else:
+        x, u, y = recorded["states"], recorded["actions"], recorded["next_states"]
+        data = f"the {n_transitions:,} transitions SAC's recorder kept while training the policy"
     t = time.perf_counter()
     model = DynamicsModel.fit(
         x, u, y, grid, system.dt, max_pairs=max_pairs, action_bounds=([a_lo], [a_hi]), seed=0
@@ -155,7 +178,8 @@ def run_env(env_id, subdiv, n_transitions, max_pairs, n_features, corners, quick
             rows["model source"][f"ratio_vs_{key}"] = inter / max(1, np.count_nonzero(mask))
             rows["model source"][f"beyond_{key}"] = np.count_nonzero(est & ~mask) / grid.n_cells
     return {
-        "env": env_id,
+        "env": spec,
+        "data": data,
         "grid": grid.n_cells,
         "true_share": gt.volume_fraction,
         "ground_truth_seconds": t_gt,
@@ -202,8 +226,8 @@ def main() -> None:
         "# Model source vs probe source (issue 10)",
         "",
         f"`benchmarks/bench_model_source.py --subdiv {args.subdiv}` (1 torch thread, "
-        f"{time.strftime('%Y-%m-%d %H:%M')}). Model source: {args.transitions:,} one-step "
-        "transitions of a uniform random behaviour policy from uniform random states, "
+        f"{time.strftime('%Y-%m-%d %H:%M')}). Model source: recorded one-step transitions "
+        '(each section\'s "Model data"), '
         f"{args.max_pairs} of them in the GP (farthest-point), S samples "
         f"(prior exact at the training inputs + {args.features} anchors), "
         f"corners = `{args.corners}`, tau = 1 s; "
@@ -229,6 +253,8 @@ def main() -> None:
             )
         m = r["rows"]["model source"]
         lines += [
+            "",
+            f"Model data: {r['data']}.",
             "",
             f"Model: held-out one-step RMSE per dim {np.round(m['holdout_rmse_per_dim'], 6)}, "
             f"S = {m['n_samples']}, fit {m['fit_seconds']:.1f} s, extrapolating cells "

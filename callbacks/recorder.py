@@ -266,8 +266,9 @@ TRANSITION_KEYS = ("states", "actions", "next_states", "terminated", "truncated"
 def join_transitions(buffers, last: int | None = None) -> dict[str, np.ndarray] | None:
     """Sub-envs' :meth:`TransitionRecorder.get_transitions` dicts joined, or None if all empty.
 
-    ``buffers`` is e.g. ``vec_env.env_method("get_transitions")``; ``last`` keeps only the
-    most recent ``last`` rows of the join. Rows of different sub-envs are not consecutive:
+    ``buffers`` is e.g. ``vec_env.env_method("get_transitions")``; ``last`` keeps at most
+    ``last`` rows, the most recent of each sub-env in equal shares (a sub-env with fewer
+    gives all it has). Rows of different sub-envs are not consecutive:
     use the result for one-step models, not as trajectories (for those,
     :func:`transitions_to_trajectories` per sub-env). The dict saves with ``np.savez`` and
     loads with :func:`rl_roa.cli.load_transitions` (``rl-roa analyze --source model --data``).
@@ -275,11 +276,16 @@ def join_transitions(buffers, last: int | None = None) -> dict[str, np.ndarray] 
     buffers = [b for b in buffers if len(b["states"])]
     if not buffers:
         return None
-    out = {k: np.concatenate([b[k] for b in buffers]) for k in TRANSITION_KEYS}
-    if last is not None:
-        keep = slice(max(0, len(out["states"]) - int(last)), None)
-        out = {k: v[keep] for k, v in out.items()}
-    return out
+    n = len(buffers)
+    if last is None:
+        shares = [len(b["states"]) for b in buffers]
+    else:
+        shares = [int(last) // n + (i < int(last) % n) for i in range(n)]
+    parts = [
+        {k: b[k][max(0, len(b[k]) - q) :] for k in TRANSITION_KEYS}
+        for b, q in zip(buffers, shares, strict=True)
+    ]
+    return {k: np.concatenate([p[k] for p in parts]) for k in TRANSITION_KEYS}
 
 
 def transitions_to_trajectories(

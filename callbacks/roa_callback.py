@@ -244,7 +244,8 @@ class RoACallback(BaseCallback):
         ``source="model"``: transitions in the GP, spread over the state space (the rest
         are held out for ``roa/model_rmse``).
     max_model_transitions : int, default 20_000
-        ``source="model"``: most recent recorded transitions considered.
+        ``source="model"``: most recent recorded transitions considered (shared over the
+        sub-envs).
     refine_rounds : int, default 0
         Refinement rounds (paper, Step 4) per evaluation, each adding ``refine_points``
         states inside and around the goal's RoA.
@@ -632,7 +633,10 @@ class RoACallback(BaseCallback):
 
     # ------------------------------------------------------------------ data
     def _recorded_transitions(self) -> tuple[dict[str, np.ndarray] | None, int]:
-        """All sub-envs' recorded ``(x, u, x')`` (the most recent ``max_model_transitions``)."""
+        """All sub-envs' recorded ``(x, u, x')``, at most ``max_model_transitions`` of them.
+
+        The most recent of each sub-env in equal shares (:func:`join_transitions`).
+        """
         buffers = self.training_env.env_method("get_transitions")
         out = join_transitions(buffers, last=self.max_model_transitions)
         return out, sum(len(b["states"]) > 0 for b in buffers)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import random
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -231,6 +232,23 @@ class TrainResult:
     """The recorded transitions (``transitions.npz``), None when nothing was recorded."""
 
 
+def _save_recorded(env, path: Path) -> Path | None:
+    """The recorders' transitions as ``path`` (for ``rl-roa analyze --source model --data``).
+
+    Returns None when nothing was recorded or the save failed; a failure only warns, so it
+    never hides how training ended.
+    """
+    try:
+        recorded = join_transitions(env.env_method("get_transitions"))
+        if recorded is None:
+            return None
+        np.savez(path, **recorded)
+    except Exception as err:  # noqa: BLE001 - a lost save must not mask the training's outcome
+        warnings.warn(f"could not save the recorded transitions to {path}: {err!r}", stacklevel=3)
+        return None
+    return path
+
+
 def train_sac(config: TrainConfig, *, run_dir: str | Path | None = None) -> TrainResult:
     """Train SAC with the transition recorder and the RoA callback; save the policy.
 
@@ -300,16 +318,15 @@ def train_sac(config: TrainConfig, *, run_dir: str | Path | None = None) -> Trai
         kwargs.update(config.callback_kwargs)  # explicit extras win
         callback = RoACallback(eval_every_timesteps=config.roa_every, **kwargs)
     t0 = time.perf_counter()
-    transitions_path = run_dir / "transitions.npz"
+    saved = None
     try:
         model.learn(config.total_timesteps, callback=callback, tb_log_name="sac")
     finally:
-        # What the recorder holds, for `rl-roa analyze --source model --data` afterwards
-        # (kept even when training stopped on an error: nothing recorded is lost).
-        recorded = join_transitions(env.env_method("get_transitions"))
-        if recorded is not None:
-            np.savez(transitions_path, **recorded)
-        env.close()
+        # Saved even when training stopped on an error: nothing recorded is lost.
+        try:
+            saved = _save_recorded(env, run_dir / "transitions.npz")
+        finally:
+            env.close()
     seconds = time.perf_counter() - t0
     model_path = run_dir / "model.zip"
     model.save(model_path)
@@ -321,5 +338,5 @@ def train_sac(config: TrainConfig, *, run_dir: str | Path | None = None) -> Trai
         report_path=None if callback is None else callback.report_path,
         seconds=seconds,
         config=asdict(config),
-        transitions_path=transitions_path if transitions_path.exists() else None,
+        transitions_path=saved,
     )

@@ -264,9 +264,41 @@ def test_train_sac_saves_policy_and_report(tmp_path):
 
     data = load_transitions(result.transitions_path)
     assert len(data["states"]) == 300 and data["dt"] == pytest.approx(0.05)
-    system = gym.make("rl_roa/Pendulum-v0").unwrapped
-    stepped = system.step_batch(data["states"], data["actions"])  # the env's own actions
+    assert data["dones"].sum() == 1  # the one truncated episode of 300 steps survives
+    env = gym.make("rl_roa/Pendulum-v0")
+    stepped = env.unwrapped.step_batch(data["states"], data["actions"])  # the env's own actions
     np.testing.assert_allclose(stepped, data["next_states"], atol=1e-9)
+    env.close()
+
+
+class _Crashes(gym.Wrapper):
+    """Pendulum-v1 whose 151st step raises, as a crashing simulator would."""
+
+    def __init__(self, **kwargs):
+        super().__init__(gym.make("Pendulum-v1"))
+        self.steps = 0
+
+    def step(self, action):
+        self.steps += 1
+        if self.steps > 150:
+            raise RuntimeError("simulator crashed")
+        return self.env.step(action)
+
+
+def test_train_sac_keeps_the_recording_when_training_fails(tmp_path):
+    gym.register("test/CrashingPendulum-v0", entry_point=_Crashes, max_episode_steps=200)
+    try:
+        config = TrainConfig(
+            env_id="test/CrashingPendulum-v0", total_timesteps=300, roa_every=0, net_arch=[8]
+        )
+        with pytest.raises(RuntimeError, match="simulator crashed"):  # the real error
+            train_sac(config, run_dir=tmp_path / "run")
+    finally:
+        gym.registry.pop("test/CrashingPendulum-v0")
+    from rl_roa.cli import load_transitions
+
+    data = load_transitions(tmp_path / "run" / "transitions.npz")
+    assert len(data["states"]) == 150 and data["dt"] == pytest.approx(0.05)
 
 
 def test_train_script_smoke(tmp_path):

@@ -243,7 +243,8 @@ def test_pendulum_v1_sac_certified_from_its_own_training_transitions(monkeypatch
     (``train_sac`` saves them). Closed with the SAC policy (a swing-up: every state reaches
     the goal), the model source must recover >= 0.9 of the true map's RoA. As that RoA is
     all of X, the same model is then closed with two policies it never saw, whose RoAs are
-    not: the stock LQR (strict rule; a third of X oscillates for ever) and zero torque.
+    not: the stock LQR (strict rule; a third of X misses the goal within 20 s) and zero
+    torque (no goal attractor at all).
     Each must match the true map's RoA (>= 0.9 of it, <= 2 % of X beyond) and certify no
     more than 2 % of X outside the simulated truth.
     """
@@ -279,14 +280,15 @@ def test_pendulum_v1_sac_certified_from_its_own_training_transitions(monkeypatch
     def zero_torque(states):
         return np.zeros((len(states), 1))
 
-    for other in (StockPendulumLQR(ad), zero_torque):
+    for other, has_roa in ((StockPendulumLQR(ad), True), (zero_torque, False)):
         omap = model.closed_loop_map(other, 1.0, confidence=0.9, outside="clip", **FAST)
         res = analyze_without_dynamics(monkeypatch, omap, grid, rule="strict")
         node = goal_attractor(res, ad.goal.center, ad.goal.halfwidth)
         est = res.labels == node if node is not None else np.zeros(grid.n_cells, bool)
         true_res = analyze(closed_loop_map(V1, other, tau=1.0), grid, rule="strict")
         true_node = goal_attractor(true_res, ad.goal.center, ad.goal.halfwidth)
-        ref = true_res.labels == true_node if true_node is not None else np.zeros_like(est)
+        assert (true_node is not None) == has_roa and (node is not None) == has_roa
+        ref = true_res.labels == true_node if has_roa else np.zeros_like(est)
         truth = ground_truth_roa(V1, other, grid, progress=False, use_cache=False).true_fraction
         assert truth.mean() < 0.9  # so that certifying too much would show
         assert np.count_nonzero(est & ref) >= 0.9 * np.count_nonzero(ref)

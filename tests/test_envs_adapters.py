@@ -90,7 +90,8 @@ def test_stock_lqr_leaves_saturated_centres_that_never_reach_the_goal(offset):
     # Why issue 10's Pendulum-v1 row is capped (results_model_source.md): where the clipped
     # torque is constant the flow is conservative, and gravity balances the 2 N m limit at
     # |theta| = pi - asin(0.4) with cos(theta) < 0, a centre. Orbits around it stay saturated
-    # and never come near the upright goal, for any linear gain strong enough to hold it.
+    # and never come near the upright goal. Any linear gain that holds the upright
+    # (k1 > 5) saturates near the centre; checked here for the stock LQR.
     from rl_roa.envs.adapters import PendulumV1Adapter, StockPendulumLQR
 
     ad = PendulumV1Adapter()

@@ -201,3 +201,26 @@ def test_reachable_through_vec_env_methods(vec_cls, order):
         assert [len(b["states"]) for b in venv.env_method("get_transitions")] == [0, 0]
     finally:
         venv.close()
+
+
+def test_join_transitions_keeps_each_sub_envs_most_recent_rows():
+    from rl_roa.callbacks.recorder import join_transitions
+
+    venv = DummyVecEnv([lambda: TransitionRecorder(gym.make("Pendulum-v1")) for _ in range(2)])
+    venv.seed(0)
+    venv.reset()
+    for _ in range(30):
+        venv.step(np.zeros((2, 1), dtype=np.float32))
+    buffers = venv.env_method("get_transitions")
+    joined = join_transitions(buffers)
+    assert len(joined["states"]) == 60
+    np.testing.assert_array_equal(joined["states"][30:], buffers[1]["states"])
+    recent = join_transitions(buffers, last=11)  # 6 + 5: the newest of each sub-env
+    np.testing.assert_array_equal(recent["states"][:6], buffers[0]["states"][-6:])
+    np.testing.assert_array_equal(recent["next_states"][6:], buffers[1]["next_states"][-5:])
+    empty = {k: v[:0] for k, v in buffers[0].items() if v.ndim}
+    assert join_transitions([empty, empty]) is None
+    np.testing.assert_array_equal(
+        join_transitions([empty, buffers[1]])["states"], buffers[1]["states"]
+    )
+    venv.close()

@@ -4,7 +4,8 @@
         --out runs
 
 Writes ``runs/{env}__{exp}__{seed}__{time}/``: TensorBoard events (``tb/``), the RoA history
-and report (``roa/evaluations.npz``, ``roa/report/index.html``), ``model.zip`` and
+and report (``roa/evaluations.npz``, ``roa/report/index.html``), ``model.zip``, the recorded
+transitions (``transitions.npz``, for ``rl-roa analyze --source model --data``) and
 ``config.json``. Watch it with ``tensorboard --logdir runs``.
 
 The whole algorithm is Stable-Baselines3's SAC; what this script adds is the
