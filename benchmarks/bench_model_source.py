@@ -17,7 +17,8 @@ and, for Pendulum-v1, against TopMG's RoA (see the notes in the results file). W
 ``--envs Pendulum-v1:sac`` runs the committed SAC policy of stock Pendulum-v1
 (``train/policies/pendulum_v1_sac.zip``) with the transitions its recorder kept while it
 was trained (``pendulum_v1_sac_transitions.npz``) as the model's data: nothing is stepped
-beyond the training.
+beyond the training. ``--envs Pendulum-v1@sac``: the same data, closed with the stock LQR
+(a current policy the data never saw).
 
 Usage: ``python benchmarks/bench_model_source.py [--subdiv 14] [--quick] [--envs ...]``
 """
@@ -44,6 +45,10 @@ from rl_roa.refine import goal_attractor, gpmg
 
 OUT = Path(__file__).resolve().parent / "results_model_source.md"
 POLICIES = Path(__file__).resolve().parents[1] / "train" / "policies"
+SAC_ZIP = "train/policies/pendulum_v1_sac.zip"
+#: ``ENV[:POLICY][@DATA]`` beyond a plain env id: (env, policy, data).
+KNOWN_SPECS = {("Pendulum-v1", "sac", ""), ("Pendulum-v1", "", "sac")}
+SPEC_NAMES = ("Pendulum-v1:sac", "Pendulum-v1@sac")
 
 
 def random_transitions(system, grid, n, action_low, action_high, seed):
@@ -64,16 +69,18 @@ def score(res, system, truth):
 
 
 def run_env(spec, subdiv, n_transitions, max_pairs, n_features, corners, quick):
-    env_id, _, policy = spec.partition(":")
+    env_and_policy, _, data_name = spec.partition("@")
+    env_id, _, policy = env_and_policy.partition(":")
+    if (policy or data_name) and (env_id, policy, data_name) not in KNOWN_SPECS:
+        raise SystemExit(f"unknown env spec {spec!r} (known: {', '.join(SPEC_NAMES)})")
     system = as_system(env_id)
     grid = default_grid(system, subdiv=subdiv)
     recorded = None
-    if policy and (policy, env_id) != ("sac", "Pendulum-v1"):
-        raise SystemExit(f"unknown env spec {spec!r} (known: Pendulum-v1:sac)")
-    if policy == "sac":  # SAC's own policy and the transitions its recorder kept in training
-        ctrl = policy_controller(POLICIES / "pendulum_v1_sac.zip", env_id)
+    if policy == "sac" or data_name == "sac":  # the transitions SAC's recorder kept in training
         recorded = load_transitions(POLICIES / "pendulum_v1_sac_transitions.npz")
         n_transitions = len(recorded["states"])
+    if policy == "sac":  # SAC's own policy
+        ctrl = policy_controller(POLICIES / "pendulum_v1_sac.zip", env_id)
         a_lo, a_hi = -system.max_torque, system.max_torque
         outside = "clip"
     elif env_id == "Pendulum-v1":
@@ -134,7 +141,7 @@ def run_env(spec, subdiv, n_transitions, max_pairs, n_features, corners, quick):
         data = f"{n_transitions:,} uniform random states and actions, one step each"
     else:
         x, u, y = recorded["states"], recorded["actions"], recorded["next_states"]
-        data = f"the {n_transitions:,} transitions SAC's recorder kept while training the policy"
+        data = f"the {n_transitions:,} transitions SAC's recorder kept while {SAC_ZIP} was trained"
     t = time.perf_counter()
     model = DynamicsModel.fit(
         x, u, y, grid, system.dt, max_pairs=max_pairs, action_bounds=([a_lo], [a_hi]), seed=0
