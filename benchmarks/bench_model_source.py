@@ -2,9 +2,10 @@
 
 For ``rl_roa/Pendulum-v0`` and Gymnasium's ``Pendulum-v1`` (through its adapter):
 
-- **model source** — transitions of a noisy random behaviour policy (uniform random states
-  and actions, one env step each: the only propagations), a :class:`DynamicsModel` fitted
-  to them, closed with the LQR controller (the "current policy") through
+- **model source** — recorded transitions (by default a noisy random behaviour policy:
+  uniform random states and actions, one env step each, the only propagations; see
+  ``--envs`` below for SAC's training data), a :class:`DynamicsModel` fitted to them,
+  closed with the current policy (the LQR by default) through
   :meth:`DynamicsModel.closed_loop_map`, analysed on a 2^14 grid;
 - **probe source** — GPMG with rollouts of the true closed loop (:func:`rl_roa.refine.gpmg`,
   Sobol initial states, the paper's budget of 1,200 pairs x tau / sim_dt propagations);

@@ -14,7 +14,7 @@ The buffer is reachable through any SB3 ``VecEnv``::
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -263,18 +263,21 @@ class TransitionRecorder(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstr
 TRANSITION_KEYS = ("states", "actions", "next_states", "terminated", "truncated", "dt")
 
 
-def join_transitions(buffers, last: int | None = None) -> dict[str, np.ndarray] | None:
-    """Sub-envs' :meth:`TransitionRecorder.get_transitions` dicts joined, or None if all empty.
+def join_transitions(
+    buffers: Iterable[Mapping[str, np.ndarray]], last: int | None = None
+) -> dict[str, np.ndarray] | None:
+    """Sub-envs' :meth:`TransitionRecorder.get_transitions` dicts joined; None if no rows.
 
     ``buffers`` is e.g. ``vec_env.env_method("get_transitions")``; ``last`` keeps at most
     ``last`` rows, the most recent of each sub-env in equal shares (a sub-env with fewer
-    gives all it has). Rows of different sub-envs are not consecutive:
+    gives all it has; its unused share is not passed on — sub-envs of a vec env step in
+    lockstep). Rows of different sub-envs are not consecutive:
     use the result for one-step models, not as trajectories (for those,
     :func:`transitions_to_trajectories` per sub-env). The dict saves with ``np.savez`` and
     loads with :func:`rl_roa.cli.load_transitions` (``rl-roa analyze --source model --data``).
     """
     buffers = [b for b in buffers if len(b["states"])]
-    if not buffers:
+    if not buffers or (last is not None and int(last) <= 0):
         return None
     n = len(buffers)
     if last is None:

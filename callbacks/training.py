@@ -16,6 +16,7 @@ train_sac
 
 from __future__ import annotations
 
+import os
 import random
 import time
 import warnings
@@ -235,15 +236,22 @@ class TrainResult:
 def _save_recorded(env, path: Path) -> Path | None:
     """The recorders' transitions as ``path`` (for ``rl-roa analyze --source model --data``).
 
-    Returns None when nothing was recorded or the save failed; a failure only warns, so it
-    never hides how training ended.
+    Returns None when nothing was recorded, when a subprocess env is mid-step (after a
+    failure there its workers cannot answer), or when the save failed; a failure only
+    warns, so it never hides how training ended. Written to a temporary file first, so a
+    failed save leaves no partial file.
     """
+    if getattr(env, "waiting", False):
+        return None
+    tmp = path.with_name(path.stem + ".partial.npz")
     try:
         recorded = join_transitions(env.env_method("get_transitions"))
         if recorded is None:
             return None
-        np.savez(path, **recorded)
+        np.savez(tmp, **recorded)
+        os.replace(tmp, path)
     except Exception as err:  # noqa: BLE001 - a lost save must not mask the training's outcome
+        tmp.unlink(missing_ok=True)
         warnings.warn(f"could not save the recorded transitions to {path}: {err!r}", stacklevel=3)
         return None
     return path
@@ -318,15 +326,21 @@ def train_sac(config: TrainConfig, *, run_dir: str | Path | None = None) -> Trai
         kwargs.update(config.callback_kwargs)  # explicit extras win
         callback = RoACallback(eval_every_timesteps=config.roa_every, **kwargs)
     t0 = time.perf_counter()
-    saved = None
+    transitions = run_dir / "transitions.npz"
+    transitions.unlink(missing_ok=True)  # a reused run folder: never report an old recording
     try:
         model.learn(config.total_timesteps, callback=callback, tb_log_name="sac")
-    finally:
-        # Saved even when training stopped on an error: nothing recorded is lost.
+    except BaseException:
+        # Saved even when training stopped on an error (with in-process envs nothing
+        # recorded is lost); neither the save nor closing may replace that error.
+        _save_recorded(env, transitions)
         try:
-            saved = _save_recorded(env, run_dir / "transitions.npz")
-        finally:
             env.close()
+        except Exception as err:  # noqa: BLE001 - e.g. a crashed subprocess worker
+            warnings.warn(f"closing the envs after the failure: {err!r}", stacklevel=2)
+        raise
+    saved = _save_recorded(env, transitions)
+    env.close()
     seconds = time.perf_counter() - t0
     model_path = run_dir / "model.zip"
     model.save(model_path)

@@ -264,7 +264,7 @@ def test_train_sac_saves_policy_and_report(tmp_path):
 
     data = load_transitions(result.transitions_path)
     assert len(data["states"]) == 300 and data["dt"] == pytest.approx(0.05)
-    assert data["dones"].sum() == 1  # the one truncated episode of 300 steps survives
+    assert data["dones"].sum() == 1  # the truncation at step 200 (of 300) survives
     env = gym.make("rl_roa/Pendulum-v0")
     stepped = env.unwrapped.step_batch(data["states"], data["actions"])  # the env's own actions
     np.testing.assert_allclose(stepped, data["next_states"], atol=1e-9)
@@ -285,19 +285,36 @@ class _Crashes(gym.Wrapper):
         return self.env.step(action)
 
 
-def test_train_sac_keeps_the_recording_when_training_fails(tmp_path):
+@pytest.mark.parametrize("save_fails", [False, True])
+def test_train_sac_keeps_the_recording_when_training_fails(tmp_path, monkeypatch, save_fails):
+    import rl_roa.callbacks.training as training
+
+    if save_fails:
+
+        def broken_savez(*args, **kwargs):
+            raise OSError("disk full")
+
+        monkeypatch.setattr(training.np, "savez", broken_savez)
     gym.register("test/CrashingPendulum-v0", entry_point=_Crashes, max_episode_steps=200)
+    config = TrainConfig(
+        env_id="test/CrashingPendulum-v0", total_timesteps=300, roa_every=0, net_arch=[8]
+    )
     try:
-        config = TrainConfig(
-            env_id="test/CrashingPendulum-v0", total_timesteps=300, roa_every=0, net_arch=[8]
-        )
         with pytest.raises(RuntimeError, match="simulator crashed"):  # the real error
-            train_sac(config, run_dir=tmp_path / "run")
+            if save_fails:
+                with pytest.warns(UserWarning, match="could not save.*disk full"):
+                    train_sac(config, run_dir=tmp_path / "run")
+            else:
+                train_sac(config, run_dir=tmp_path / "run")
     finally:
         gym.registry.pop("test/CrashingPendulum-v0")
+    saved = tmp_path / "run" / "transitions.npz"
+    if save_fails:
+        assert not saved.exists() and not list((tmp_path / "run").glob("*.partial*"))
+        return
     from rl_roa.cli import load_transitions
 
-    data = load_transitions(tmp_path / "run" / "transitions.npz")
+    data = load_transitions(saved)
     assert len(data["states"]) == 150 and data["dt"] == pytest.approx(0.05)
 
 
