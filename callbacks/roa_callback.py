@@ -263,6 +263,10 @@ class RoACallback(BaseCallback):
         Bytes; grids estimated above it raise :class:`rl_roa.GridTooLargeError`.
     gp_kwargs : dict, optional
         Passed to :meth:`rl_roa.GPSurrogate.fit`.
+    model_map_kwargs : dict, optional
+        ``source="model"``: passed to :meth:`rl_roa.dynamics_model.DynamicsModel.closed_loop_map`
+        (e.g. ``corners``, ``n_features``, ``outside``; the default ``outside`` is the
+        system's ``model_outside``, ``"clip"`` for stock Pendulum-v1 and mountain car).
     seed : int, default 0
         Seed of the probe and hold-out states, the GP fit and the refinement.
     log_path : str or Path, optional
@@ -383,6 +387,7 @@ class RoACallback(BaseCallback):
         rule: str = "downset",
         memory_limit: int | None = None,
         gp_kwargs: dict | None = None,
+        model_map_kwargs: dict | None = None,
         seed: int = 0,
         log_path: str | Path | None = None,
         best_model_save_path: str | Path | None = None,
@@ -474,6 +479,7 @@ class RoACallback(BaseCallback):
         self.rule = rule
         self.memory_limit = memory_limit
         self.gp_kwargs = dict(gp_kwargs or {})
+        self.model_map_kwargs = dict(model_map_kwargs or {})
         self.seed = int(seed)
         self.final_analysis = bool(final_analysis)
         self.background = bool(background)
@@ -871,8 +877,14 @@ class RoACallback(BaseCallback):
             seed=self.seed,
             fit_kwargs=self.gp_kwargs or None,
         )
+        map_kwargs = {"outside": getattr(self.system, "model_outside", "escape")}
+        map_kwargs.update(self.model_map_kwargs)
         mmap = model.closed_loop_map(
-            controller, self.tau, confidence=self.confidence, seed=self.seed + snap.index
+            controller,
+            self.tau,
+            confidence=self.confidence,
+            seed=self.seed + snap.index,
+            **map_kwargs,
         )
         result = analyze(mmap, self.grid, rule=self.rule, memory_limit=self.memory_limit)
         diag = mmap.diagnostics
@@ -1234,6 +1246,8 @@ class RoACallback(BaseCallback):
                 "refine_rounds": self.refine_rounds,
                 "refine_points": self.refine_points,
                 "gp_kwargs": self.gp_kwargs,
+                "model_map_kwargs": self.model_map_kwargs,
+                "model_outside": getattr(self.system, "model_outside", "escape"),
                 "eval_freq": self.eval_freq,
                 "eval_every_timesteps": self.eval_every_timesteps,
             },

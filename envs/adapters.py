@@ -52,10 +52,15 @@ class StateAdapter:
         One stock step; one propagation per step (``n_substeps = 1``).
     action_space : gymnasium.spaces.Box
         The stock action space.
+    model_outside : {"escape", "clip"}
+        What a learned model's step beyond X means (``DynamicsModel.closed_loop_map``'s
+        ``outside``): ``"clip"`` where the stock step itself clamps the state onto X's
+        bounds, so that a model overshooting a bound by its error does not "escape".
     """
 
     env_id: str = ""
     n_substeps = 1
+    model_outside = "escape"
 
     def __init__(self, env: gym.Env | None = None) -> None:
         if env is None:
@@ -140,6 +145,7 @@ class PendulumV1Adapter(StateAdapter):
     """
 
     env_id = "Pendulum-v1"
+    model_outside = "clip"  # the stock step clips the speed to +-8, X's bound
 
     def __init__(self, env: gym.Env | None = None) -> None:
         super().__init__(env)
@@ -213,6 +219,7 @@ class MountainCarContinuousAdapter(StateAdapter):
     """
 
     env_id = "MountainCarContinuous-v0"
+    model_outside = "clip"  # the stock step clips position and speed to X's bounds
     dt = sim_dt = 0.1
 
     def __init__(self, env: gym.Env | None = None) -> None:

@@ -228,7 +228,7 @@ def _analyze_model(args, system, grid, controller, truth, t_truth, out: Path) ->
         tau,
         confidence=args.confidence,
         corners=args.corners,
-        outside=args.outside,
+        outside=args.outside or getattr(system, "model_outside", "escape"),
         seed=args.seed,
     )
     result = analyze(mmap, grid, rule=args.rule, escape=args.escape, show_progress=True)
@@ -423,8 +423,9 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument(
         "--outside",
         choices=("escape", "clip"),
-        default="escape",
-        help="model states beyond X: escape (sink) or clip (systems saturating at X)",
+        default=None,
+        help="model states beyond X: escape (sink) or clip (systems saturating at X); "
+        "default: the system's (clip for stock Pendulum-v1 and mountain car)",
     )
     a.add_argument("--out", default="out/analyze")
     a.set_defaults(func=_analyze)

@@ -1050,6 +1050,7 @@ class ModelMap:
             "model_rmse": model.info.get("holdout_rmse", float("nan")),
             "n_samples": self.n_samples,
             "n_steps": self.n_steps,
+            "outside": self.outside,
             "confidence": self.confidence,
             "confidence_achieved": self.confidence_achieved,
             "trajectories": int(n_traj),

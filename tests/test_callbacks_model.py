@@ -43,3 +43,23 @@ def test_model_source_needs_the_recorder(tmp_path):
     cb = RoACallback(eval_freq=100, source="model")
     with pytest.raises(ValueError, match="TransitionRecorder"):
         model.learn(100, callback=cb)
+
+
+@pytest.mark.parametrize("override", [None, "escape"])
+def test_model_source_follows_the_systems_bounds_rule(tmp_path, override):
+    # Stock Pendulum-v1 clips its speed to X's bound: the model map clamps too, unless the
+    # user says otherwise.
+    env = TransitionRecorder(gym.make("Pendulum-v1"))
+    grid = resolve_system("Pendulum-v1").default_grid(8)
+    cb = RoACallback(
+        eval_freq=200,
+        grid=grid,
+        source="model",
+        model_pairs=40,
+        figure_every=0,
+        strict=True,
+        model_map_kwargs=None if override is None else {"outside": override},
+    )
+    tiny_model("SAC", env, tmp_path).learn(200, callback=cb)
+    assert cb.last_result.metadata["model"]["outside"] == (override or "clip")
+    assert cb.total_propagations == 0
