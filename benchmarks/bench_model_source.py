@@ -83,15 +83,14 @@ def run_env(spec, subdiv, n_transitions, max_pairs, n_features, corners, quick):
     if policy == "sac":  # SAC's own policy
         ctrl = policy_controller(POLICIES / "pendulum_v1_sac.zip", env_id)
         a_lo, a_hi = -system.max_torque, system.max_torque
-        outside = "clip"
     elif env_id == "Pendulum-v1":
         ctrl = StockPendulumLQR(system)
         a_lo, a_hi = -system.max_torque, system.max_torque
-        outside = "clip"  # the stock env clips the speed to exactly X's bound
     else:
         ctrl = get_controller(env_id, "lqr")
         a_lo, a_hi = -1.0, 1.0
-        outside = "escape"
+    # "clip" where the stock step clamps onto X's bounds (stock Pendulum-v1's speed).
+    outside = getattr(system, "model_outside", "escape")
     tau = 1.0
     rows = {}
     t = time.perf_counter()
