@@ -58,6 +58,7 @@ SOURCES = ("probe", "recorded", "both", "model")
 #: Per-evaluation scalars logged as ``roa/<key>`` (when known).
 LOGGED_KEYS = (
     "coverage",
+    "recurrent_in_roa",
     "goal_attractor_size",
     "morse_nodes",
     "attractors",
@@ -171,6 +172,10 @@ class RoACallback(BaseCallback):
     ``roa/goal_attractor_size``
         vol(goal attractor's Morse set) / vol(X): a coverage whose attractor is a large
         blob of uncertainty certifies little (early in training the GP often makes one).
+    ``roa/recurrent_in_roa``
+        Share of X in the goal's RoA that lies in *other*, non-attracting Morse sets
+        (:meth:`rl_roa.AnalysisResult.recurrent_share`; only under ``rule="downset"``): a
+        large value means the certificate assumes those recurrent sets have measure zero.
     ``roa/morse_nodes``, ``roa/attractors``
         Sizes of the Morse graph.
     ``roa/confidence``
@@ -768,6 +773,7 @@ class RoACallback(BaseCallback):
         entry["goal_attractor_size"] = (
             0.0 if node is None else result.morse_graph.nodes[node]["size"] / grid.n_cells
         )
+        entry["recurrent_in_roa"] = 0.0 if node is None else result.recurrent_share(node)
         entry["morse_nodes"] = int(result.n_morse)
         entry["attractors"] = len(result.attractors)
         entry["confidence"] = self.confidence

@@ -91,6 +91,25 @@ class AnalysisResult:
             raise ValueError(f"no Morse node {node}; nodes are {list(self.morse_graph)}")
         return float(np.count_nonzero(self.labels == node) / self.grid.n_cells)
 
+    def recurrent_share(self, node: int) -> float:
+        """Share of X in Morse sets other than ``node`` that its RoA holds.
+
+        Non-zero only under ``rule="downset"``, which labels a recurrent but non-attracting
+        Morse set into the RoA below it (DESIGN §1.6, assuming such sets have measure zero
+        in the true dynamics). A large share means the certificate rests on that
+        assumption: stock Pendulum-v1 under a saturated LQR oscillates for ever on a tenth
+        of X, and its down-set RoA holds a third of X in such sets. ``relabel("strict")``
+        drops them and every cell that can reach them.
+        """
+        if node not in self.morse_graph:
+            raise ValueError(f"no Morse node {node}; nodes are {list(self.morse_graph)}")
+        held = sum(
+            np.count_nonzero(self.labels[cells] == node)
+            for n, cells in self.morse_graph.nodes(data="cells")
+            if n != node
+        )
+        return float(held / self.grid.n_cells)
+
     def undecided(self) -> float:
         """Share of X in no region of attraction."""
         return float(np.count_nonzero(self.labels < 0) / self.grid.n_cells)

@@ -283,6 +283,7 @@ def _report(
         "attractors": len(result.attractors),
         "goal_node": node,
         "coverage": None if node is None else result.coverage(node),
+        "recurrent_in_roa": None if node is None else result.recurrent_share(node),
         **middle,
         "seconds": round(seconds, 3),
         "seconds_ground_truth": round(t_truth, 3),
@@ -304,12 +305,22 @@ def _report(
     return 0
 
 
+#: ``recurrent_in_roa`` above this share of X gets a note under the summary table.
+RECURRENT_NOTE = 0.01
+
+
 def _print_summary(summary: dict, out: Path) -> None:
     width = max(len(k) for k in summary)
     for k, v in summary.items():
         if isinstance(v, float):
             v = f"{v:.4f}"
         print(f"{k:<{width}}  {v}")
+    held = summary.get("recurrent_in_roa") or 0.0
+    if held > RECURRENT_NOTE:
+        print(
+            f"note: {held:.1%} of X in this RoA lies in recurrent, non-attracting Morse sets "
+            "(rule downset assumes they have measure zero); --rule strict certifies without them"
+        )
     print(f"wrote {out}/result.json and figures")
 
 

@@ -103,8 +103,10 @@ def test_training_logs_roa_metrics_figure_and_report(env_id, tmp_path):
         "seconds",
         "failures",
         "goal_attractor_size",
+        "recurrent_in_roa",
     ):
         assert f"roa/{key}" in scalars, key
+    assert all(0.0 <= e.value <= 1.0 for e in ea.Scalars("roa/recurrent_in_roa"))
     steps = [e.step for e in ea.Scalars("roa/coverage")]
     assert steps == [200, 400, 600]  # one point per evaluation, at its timestep
     assert all(0.0 <= e.value <= 1.0 for e in ea.Scalars("roa/coverage"))

@@ -67,6 +67,14 @@ def test_strict_rule_never_larger_than_downset(bistable_result):
         assert np.all(bistable_result.labels[strict.labels == a] == a)
 
 
+def test_bistable_roas_hold_no_other_morse_set(bistable_result):
+    # The saddle reaches both attractors: it is in neither RoA, under either rule.
+    for a in bistable_result.attractors:
+        assert bistable_result.recurrent_share(a) == 0.0
+    with pytest.raises(ValueError, match="no Morse node"):
+        bistable_result.recurrent_share(99)
+
+
 def test_escape_to_sink_is_conservative():
     # An unstable linear map pushes everything out of X: no attractor reaches into X.
     grid = Grid([-1, -1], [1, 1], (16, 16))

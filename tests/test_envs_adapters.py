@@ -1,5 +1,6 @@
 """Adapters for Gymnasium's own Pendulum-v1 and MountainCarContinuous-v0."""
 
+import json
 import warnings
 
 import gymnasium as gym
@@ -107,3 +108,25 @@ def test_stock_lqr_leaves_saturated_centres_that_never_reach_the_goal(offset):
         nearest = min(nearest, np.abs(np.mod(x[:, 0] + np.pi, 2 * np.pi) - np.pi).min())
         assert not ad.goal.contains(x).any()
     assert nearest > 2.0  # every orbit stays more than 2 rad from upright
+
+
+def test_downset_roa_holding_the_oscillating_set_is_reported(tmp_path, capsys):
+    # The centres above make a recurrent, non-attracting Morse set of positive volume; the
+    # down-set rule labels it into the upright RoA, and the analysis says how much. With its
+    # default audit the CLI finds trajectories that never arrive and falls back to strict.
+    from rl_roa.cli import main
+
+    argv = ["analyze", "--env", "Pendulum-v1", "--controller"]
+    argv += ["rl_roa.envs.adapters:StockPendulumLQR", "--method", "topmg", "--grid", "2^10"]
+    argv += ["--padding", "0"]
+    assert main(argv + ["--audit", "0", "--out", str(tmp_path / "downset")]) == 0
+    out = capsys.readouterr().out
+    held = json.loads((tmp_path / "downset" / "result.json").read_text())
+    assert held["summary"]["recurrent_in_roa"] > 0.2 and "non-attracting Morse sets" in out
+    assert held["summary"]["false_positive"] > 0.2  # what the note warns of
+    assert main(argv + ["--out", str(tmp_path / "audited")]) == 0
+    out = capsys.readouterr().out
+    audited = json.loads((tmp_path / "audited" / "result.json").read_text())
+    assert audited["summary"]["rule_fallback"] == "strict"
+    assert audited["summary"]["recurrent_in_roa"] == 0.0 and "non-attracting" not in out
+    assert audited["summary"]["false_positive"] <= 0.01
