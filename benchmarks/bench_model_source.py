@@ -41,7 +41,7 @@ from rl_roa.envs.ground_truth import ground_truth_roa
 
 from rl_roa import analyze
 from rl_roa.cli import load_transitions
-from rl_roa.dynamics_model import DynamicsModel
+from rl_roa.dynamics_model import DynamicsModel, system_outside
 from rl_roa.refine import goal_attractor, gpmg
 
 OUT = Path(__file__).resolve().parent / "results_model_source.md"
@@ -90,7 +90,7 @@ def run_env(spec, subdiv, n_transitions, max_pairs, n_features, corners, quick):
         ctrl = get_controller(env_id, "lqr")
         a_lo, a_hi = -1.0, 1.0
     # "clip" where the stock step clamps onto X's bounds (stock Pendulum-v1's speed).
-    outside = getattr(system, "model_outside", "escape")
+    outside = system_outside(system, grid)
     tau = 1.0
     rows = {}
     t = time.perf_counter()

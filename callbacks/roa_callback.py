@@ -43,6 +43,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from rl_roa.analysis import AnalysisResult
 from rl_roa.data import Pairs, rollout_pairs, sample_states, segment_trajectories
+from rl_roa.dynamics_model import system_outside
 from rl_roa.grid import Grid
 from rl_roa.rng import global_rng_kept
 
@@ -55,6 +56,11 @@ __all__ = [
 ]
 
 SOURCES = ("probe", "recorded", "both", "model")
+#: ``model_map_kwargs`` the callback passes on (it sets controller, tau, confidence, seed).
+MODEL_MAP_KEYS = frozenset(
+    ("n_samples", "n_features", "prior", "corners", "padding", "extrapolation_distance")
+    + ("sink_extrapolating", "outside")
+)
 #: Per-evaluation scalars logged as ``roa/<key>`` (when known).
 LOGGED_KEYS = (
     "coverage",
@@ -271,7 +277,9 @@ class RoACallback(BaseCallback):
     model_map_kwargs : dict, optional
         ``source="model"``: passed to :meth:`rl_roa.dynamics_model.DynamicsModel.closed_loop_map`
         (e.g. ``corners``, ``n_features``, ``outside``; the default ``outside`` is the
-        system's ``model_outside``, ``"clip"`` for stock Pendulum-v1 and mountain car).
+        system's ``model_outside`` — ``"clip"`` for stock Pendulum-v1 and
+        MountainCarContinuous-v0 — when ``grid`` spans X, else ``"escape"``; see
+        :func:`rl_roa.dynamics_model.system_outside`).
     seed : int, default 0
         Seed of the probe and hold-out states, the GP fit and the refinement.
     log_path : str or Path, optional
@@ -451,6 +459,11 @@ class RoACallback(BaseCallback):
             )
         if source not in SOURCES:
             raise ValueError(f"source must be one of {SOURCES}, got {source!r}")
+        unknown = set(model_map_kwargs or {}) - MODEL_MAP_KEYS
+        if unknown:
+            raise ValueError(
+                f"model_map_kwargs: unknown {sorted(unknown)}; known: {sorted(MODEL_MAP_KEYS)}"
+            )
         if not 0.0 < float(confidence) < 1.0:
             raise ValueError(f"confidence must lie in (0, 1), got {confidence!r}")
         if tau is not None and not (np.isfinite(tau) and tau > 0):
@@ -883,8 +896,7 @@ class RoACallback(BaseCallback):
             seed=self.seed,
             fit_kwargs=self.gp_kwargs or None,
         )
-        map_kwargs = {"outside": getattr(self.system, "model_outside", "escape")}
-        map_kwargs.update(self.model_map_kwargs)
+        map_kwargs = {"outside": system_outside(self.system, self.grid), **self.model_map_kwargs}
         mmap = model.closed_loop_map(
             controller,
             self.tau,
@@ -1253,7 +1265,9 @@ class RoACallback(BaseCallback):
                 "refine_points": self.refine_points,
                 "gp_kwargs": self.gp_kwargs,
                 "model_map_kwargs": self.model_map_kwargs,
-                "model_outside": getattr(self.system, "model_outside", "escape"),
+                "model_outside": self.model_map_kwargs.get(
+                    "outside", system_outside(self.system, self.grid)
+                ),
                 "eval_freq": self.eval_freq,
                 "eval_every_timesteps": self.eval_every_timesteps,
             },

@@ -219,7 +219,9 @@ class MountainCarContinuousAdapter(StateAdapter):
     """
 
     env_id = "MountainCarContinuous-v0"
-    model_outside = "clip"  # the stock step clips position and speed to X's bounds
+    # The stock step clips speed, then position, to X's bounds (its reset of the speed at
+    # the left wall is not a clamp: the model learns it from data).
+    model_outside = "clip"
     dt = sim_dt = 0.1
 
     def __init__(self, env: gym.Env | None = None) -> None:

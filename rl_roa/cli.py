@@ -201,7 +201,7 @@ def load_transitions(path) -> dict:
 def _analyze_model(args, system, grid, controller, truth, t_truth, out: Path) -> int:
     """``--source model``: the RoA through a GP of the recorded open-loop dynamics."""
     from rl_roa import analyze
-    from rl_roa.dynamics_model import DynamicsModel
+    from rl_roa.dynamics_model import DynamicsModel, system_outside
     from rl_roa.refine import goal_attractor
 
     if args.data is None:
@@ -228,7 +228,7 @@ def _analyze_model(args, system, grid, controller, truth, t_truth, out: Path) ->
         tau,
         confidence=args.confidence,
         corners=args.corners,
-        outside=args.outside or getattr(system, "model_outside", "escape"),
+        outside=args.outside or system_outside(system, grid),
         seed=args.seed,
     )
     result = analyze(mmap, grid, rule=args.rule, escape=args.escape, show_progress=True)
@@ -436,7 +436,7 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("escape", "clip"),
         default=None,
         help="model states beyond X: escape (sink) or clip (systems saturating at X); "
-        "default: the system's (clip for stock Pendulum-v1 and mountain car)",
+        "default: the system's (clip for stock Pendulum-v1 and MountainCarContinuous-v0)",
     )
     a.add_argument("--out", default="out/analyze")
     a.set_defaults(func=_analyze)

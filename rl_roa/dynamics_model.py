@@ -41,6 +41,7 @@ import math
 import time
 import warnings
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -58,6 +59,7 @@ __all__ = [
     "extrapolation_mask",
     "farthest_point_subsample",
     "required_samples",
+    "system_outside",
 ]
 
 _DTYPE = torch.float64
@@ -577,6 +579,24 @@ class DynamicsModel:
             f"DynamicsModel(ndim={self.ndim}, action_dim={self.action_dim}, dt={self.dt}, "
             f"n_fit={self.info.get('n_fit', '?')})"
         )
+
+
+def system_outside(system: Any, grid: Grid) -> str:
+    """The ``outside`` rule of a model map of ``system`` analysed on ``grid``.
+
+    The system's ``model_outside`` (``"clip"`` where its own step clamps the state onto X's
+    bounds, e.g. stock Pendulum-v1's speed) when ``grid`` spans X along every non-periodic
+    dimension; otherwise ``"escape"``: clamping onto a grid smaller than X would keep
+    states that truly leave it, and certify cells outside the RoA.
+    """
+    rule = getattr(system, "model_outside", "escape")
+    space = getattr(system, "state_space", None)
+    if rule == "escape" or space is None:
+        return "escape"
+    free = ~np.asarray(grid.periodic, dtype=bool)
+    low, high = np.asarray(space.low, dtype=np.float64), np.asarray(space.high, dtype=np.float64)
+    spans = np.allclose(grid.lower[free], low[free]) and np.allclose(grid.upper[free], high[free])
+    return rule if spans else "escape"
 
 
 def _clip_to_box(grid: Grid, x: np.ndarray) -> np.ndarray:

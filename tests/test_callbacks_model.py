@@ -10,6 +10,8 @@ import torch
 from _sb3 import events, tiny_model
 from rl_roa.callbacks import RoACallback, TransitionRecorder, resolve_system
 
+from rl_roa import Grid
+
 torch.set_num_threads(1)
 ENV_ID = "rl_roa/Pendulum-v0"
 
@@ -63,3 +65,31 @@ def test_model_source_follows_the_systems_bounds_rule(tmp_path, override):
     tiny_model("SAC", env, tmp_path).learn(200, callback=cb)
     assert cb.last_result.metadata["model"]["outside"] == (override or "clip")
     assert cb.total_propagations == 0
+
+
+def test_model_map_kwargs_are_checked_up_front():
+    with pytest.raises(ValueError, match="unknown \\['seed'\\]"):
+        RoACallback(source="model", model_map_kwargs={"seed": 3})
+    # The accepted keys are closed_loop_map's own, less what the callback sets itself.
+    import inspect
+
+    from rl_roa.callbacks.roa_callback import MODEL_MAP_KEYS
+
+    from rl_roa.dynamics_model import DynamicsModel
+
+    params = set(inspect.signature(DynamicsModel.closed_loop_map).parameters)
+    assert params - {"self", "controller", "tau", "confidence", "seed"} == MODEL_MAP_KEYS
+
+
+def test_model_source_never_clamps_onto_a_grid_smaller_than_x():
+    # Clamping onto X is the stock step's own rule; onto a smaller grid it would keep states
+    # that truly leave it.
+    from rl_roa.dynamics_model import system_outside
+
+    system = resolve_system("Pendulum-v1")
+    assert system_outside(system, system.default_grid(8)) == "clip"
+    half = Grid([-np.pi, -4.0], [np.pi, 4.0], (8, 8), periodic=[True, False])
+    assert system_outside(system, half) == "escape"
+    assert (
+        system_outside(resolve_system(ENV_ID), resolve_system(ENV_ID).default_grid(8)) == "escape"
+    )

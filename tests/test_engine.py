@@ -68,7 +68,7 @@ def test_strict_rule_never_larger_than_downset(bistable_result):
 
 
 def test_bistable_roas_hold_no_other_morse_set(bistable_result):
-    # The saddle reaches both attractors: it is in neither RoA, under either rule.
+    # The saddle reaches both attractors: it is in neither RoA (strict gives 0 by rule).
     for a in bistable_result.attractors:
         assert bistable_result.recurrent_share(a) == 0.0
     with pytest.raises(ValueError, match="no Morse node"):
