@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import inspect
 import time
 import warnings
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -43,7 +44,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from rl_roa.analysis import AnalysisResult
 from rl_roa.data import Pairs, rollout_pairs, sample_states, segment_trajectories
-from rl_roa.dynamics_model import system_outside
+from rl_roa.dynamics_model import DynamicsModel, system_outside
 from rl_roa.grid import Grid
 from rl_roa.rng import global_rng_kept
 
@@ -56,11 +57,15 @@ __all__ = [
 ]
 
 SOURCES = ("probe", "recorded", "both", "model")
-#: ``model_map_kwargs`` the callback passes on (it sets controller, tau, confidence, seed).
-MODEL_MAP_KEYS = frozenset(
-    ("n_samples", "n_features", "prior", "corners", "padding", "extrapolation_distance")
-    + ("sink_extrapolating", "outside")
-)
+#: ``model_map_kwargs`` the callback passes on: ``closed_loop_map``'s own arguments, less
+#: those the callback sets (controller, tau, confidence, seed).
+MODEL_MAP_KEYS = frozenset(inspect.signature(DynamicsModel.closed_loop_map).parameters) - {
+    "self",
+    "controller",
+    "tau",
+    "confidence",
+    "seed",
+}
 #: Per-evaluation scalars logged as ``roa/<key>`` (when known).
 LOGGED_KEYS = (
     "coverage",
@@ -874,7 +879,6 @@ class RoACallback(BaseCallback):
         the assumption behind the confidence).
         """
         from rl_roa.analysis import analyze
-        from rl_roa.dynamics_model import DynamicsModel
 
         tr = snap.transitions
         entry["recorded_pairs"] = 0 if tr is None else len(tr["states"])

@@ -99,8 +99,8 @@ class AnalysisResult:
         in the true dynamics). A large share means the certificate rests on that
         assumption: stock Pendulum-v1 under a saturated LQR oscillates for ever on a tenth
         of X, and its down-set RoA on the true map (no padding) holds 0.55 / 0.46 of X in
-        such sets at 2^10 / 2^12 cells. ``relabel("strict")``
-        drops them and every cell that can reach them.
+        such sets at 2^10 / 2^12 cells. ``relabel("strict")`` drops them and every cell
+        that can reach them.
         """
         if node not in self.morse_graph:
             raise ValueError(f"no Morse node {node}; nodes are {list(self.morse_graph)}")
