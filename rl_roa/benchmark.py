@@ -55,6 +55,14 @@ class Row:
     # cells would need ~10^10 simulated steps for all of them. Scores are then the subset
     # estimates of GroundTruth.scores.
     truth_cells: int | None = None
+    # The paper's reading of the acrobot: trajectories followed outside X (the map's
+    # stop_outside=False and the truth's exits_fail=False) instead of failing at its edge.
+    follow_outside: bool = False
+    # Simulated seconds of the ground truth (None: the system's DEFAULT_HORIZON).
+    truth_horizon: float | None = None
+    # GPMG's GP targets: "displacement" (y - x) or "image" (y - goal: GPSurrogate.fit's
+    # anchor at the goal, for a long tau whose images gather there).
+    targets: str = "displacement"
 
     @property
     def learned(self) -> bool:
@@ -209,6 +217,30 @@ ROWS: tuple[Row, ...] = (
         padding=0.0,
         truth_cells=8192,
     ),
+    # The paper's reading (its §V): trajectories followed outside X, where the swing-up's
+    # velocities pass 6 rad/s on their way up (the truth is then 0.99 of X, not 0.10), one
+    # long step (τ = 40 s: at the paper's 25 s, 2.4 % of states are still swinging) and
+    # the GP modelling the images next to the goal. 312 samples × 4,000 steps = 1.25 M
+    # propagations, half the paper's 2.5 M.
+    Row(
+        "acro-hybrid-outside",
+        "Acro (Hybrid), followed outside X",
+        "rl_roa/Acrobot-v0",
+        "hybrid",
+        16,
+        ("gpmg", "topmg"),
+        {"lnn": (0.14, 533e6), "topmg": (0.99, 2.1e9), "gpmg": (1.0, 2.5e6)},
+        gpmg=(312, 0, 10),
+        quick_subdiv=12,
+        quick_gpmg=(312, 0, 10),
+        tau=40.0,
+        padding=0.0,
+        escape="ignore",
+        truth_cells=8192,
+        follow_outside=True,
+        truth_horizon=80.0,
+        targets="image",
+    ),
 )
 
 
@@ -224,8 +256,10 @@ def _truth(row: Row, controller, grid, *, quick: bool, show_progress: bool, ray_
         row.env_id,
         controller,
         grid,
+        horizon=row.truth_horizon,
         progress=show_progress,
         cells=cells,
+        exits_fail=not row.follow_outside,
         ray_address=ray_address,
     )
 
@@ -234,6 +268,16 @@ def _controller(row: Row, env_id: str):
     from rl_roa.cli import load_controller
 
     return load_controller(row.controller, env_id)
+
+
+def _with_targets(row: Row, goal) -> dict[str, Any]:
+    """The row's gpmg keywords, with the GP anchored at the goal for ``targets="image"``."""
+    if row.targets not in ("displacement", "image"):
+        raise ValueError(f"row {row.key}: targets must be 'displacement' or 'image'")
+    kwargs = dict(row.gpmg_kwargs)
+    if row.targets == "image":
+        kwargs["fit_kwargs"] = {**kwargs.get("fit_kwargs", {}), "anchor": goal}
+    return kwargs
 
 
 def run_method(
@@ -255,7 +299,7 @@ def run_method(
     controller = _controller(row, row.env_id)
     if truth is None:
         truth = _truth(row, controller, grid, quick=quick, show_progress=show_progress)
-    phi = closed_loop_map(row.env_id, controller, tau=row.tau)
+    phi = closed_loop_map(row.env_id, controller, tau=row.tau, stop_outside=not row.follow_outside)
     goal = phi.system.goal.center
     halfwidth = phi.system.goal.halfwidth
     t0 = time.perf_counter()
@@ -286,7 +330,7 @@ def run_method(
             seed=seed,
             escape=row.escape,
             show_progress=show_progress,
-            **row.gpmg_kwargs,
+            **_with_targets(row, goal),
         )
         node = run.goal
         if run.audit is not None:

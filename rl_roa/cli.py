@@ -82,9 +82,13 @@ def _analyze(args: argparse.Namespace) -> int:
     ndim = len(system.periodic)
     grid = default_grid(system, **parse_grid(args.grid, ndim))
     controller = load_controller(args.controller, args.env)
-    phi = closed_loop_map(system, controller, tau=args.tau)
+    phi = closed_loop_map(system, controller, tau=args.tau, stop_outside=not args.follow_outside)
     goal = getattr(getattr(system, "goal", None), "center", None)
     halfwidth = getattr(getattr(system, "goal", None), "halfwidth", None)
+    if args.targets == "image" and goal is None:
+        raise SystemExit(f"--targets image anchors the GP at the goal, and {args.env} has none")
+    if args.source == "model" and (args.follow_outside or args.targets != "displacement"):
+        raise SystemExit("--follow-outside and --targets apply to --source probe only")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -93,7 +97,14 @@ def _analyze(args: argparse.Namespace) -> int:
     if args.ground_truth:
         from rl_roa.envs.ground_truth import ground_truth_roa
 
-        truth = ground_truth_roa(args.env, controller, grid, progress=True)
+        truth = ground_truth_roa(
+            args.env,
+            controller,
+            grid,
+            horizon=args.truth_horizon,
+            exits_fail=not args.follow_outside,
+            progress=True,
+        )
     t_truth = time.perf_counter() - t0
 
     if args.source == "model":
@@ -146,6 +157,7 @@ def _analyze(args: argparse.Namespace) -> int:
             calibrate=args.calibrate,
             checks=args.checks,
             audit=args.audit,
+            fit_kwargs={"anchor": goal} if args.targets == "image" else None,
             show_progress=True,
         )
         result, node, history, sigma = run.analysis, run.goal, run.history, run.sigma
@@ -155,6 +167,10 @@ def _analyze(args: argparse.Namespace) -> int:
     seconds = time.perf_counter() - t0
 
     head = {"env": args.env, "controller": args.controller, "method": args.method, "tau": phi.tau}
+    if args.follow_outside:
+        head["follow_outside"] = True
+    if args.method == "gpmg" and args.targets != "displacement":
+        head["targets"] = args.targets
     return _report(
         result,
         node,
@@ -420,6 +436,21 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--rule", choices=("downset", "strict"), default="downset")
     a.add_argument("--escape", choices=("conservative", "ignore"), default="conservative")
     a.add_argument("--ground-truth", action=argparse.BooleanOptionalAction, default=True)
+    a.add_argument(
+        "--truth-horizon", type=float, default=None, help="simulated seconds (default: env's)"
+    )
+    a.add_argument(
+        "--follow-outside",
+        action="store_true",
+        help="follow trajectories outside X (the map and the truth) instead of failing them "
+        "at its edge: the paper's reading of the acrobot",
+    )
+    a.add_argument(
+        "--targets",
+        choices=("displacement", "image"),
+        default="displacement",
+        help="GPMG: the GP models y - x, or the images relative to the goal (long tau)",
+    )
     a.add_argument("--seed", type=int, default=0)
     a.add_argument(
         "--source",

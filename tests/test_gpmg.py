@@ -116,3 +116,51 @@ def test_cells_of_escaping_samples_are_never_certified():
     assert np.all(run.analysis.labels[cells] == -1)
     assert run.analysis.cells.escaping[cells].all()
     assert run.coverage() == 0.0
+
+
+@pytest.mark.usefixtures("one_thread")
+def test_acrobot_swing_up_certified_when_followed_outside_x(tmp_path, capsys):
+    """Acro (Hybrid) in the paper's reading, through ``rl-roa analyze``.
+
+    Trajectories run on outside X (the swing-up passes 6 rad/s on its way up), τ = 40 s, and
+    the GP models the images next to the goal (``--targets image``): 292 samples and a
+    20-trajectory audit within 1.25 M propagations, half the paper's 2.5 M. The certificate
+    must be a goal attractor of a few cells, and certified states must swing up when
+    simulated, exits allowed, for 80 s.
+    """
+    import json
+
+    from rl_roa.envs import closed_loop_map, make_env
+    from rl_roa.envs.controllers import get_controller
+    from rl_roa.envs.ground_truth import _simulate
+
+    from rl_roa.cli import main
+
+    argv = ["analyze", "--env", "rl_roa/Acrobot-v0", "--controller", "hybrid", "--tau", "40"]
+    argv += ["--follow-outside", "--targets", "image", "--samples", "292", "--budget", "1250000"]
+    argv += ["--grid", "2^12"]
+    argv += ["--escape", "ignore", "--no-ground-truth", "--audit", "20", "--out", str(tmp_path)]
+    assert main(argv) == 0
+    capsys.readouterr()
+    payload = json.loads((tmp_path / "result.json").read_text())
+    summary = payload["summary"]
+    assert summary["propagations"] <= 1_250_000 and summary["follow_outside"] is True
+    assert summary["coverage"] >= 0.95
+    assert summary["audit_checked"] == 20 and summary["counterexamples"] == 0  # all arrive
+    analysis = json.loads((tmp_path / "analysis.json").read_text())
+    node = summary["goal_node"]
+    env = make_env("rl_roa/Acrobot-v0")
+    grid = Grid(env.state_space.low, env.state_space.high, (8, 8, 8, 8), env.periodic)
+    attractor = grid.cell_centers(np.asarray(analysis["morse_cells"][str(node)]))
+    assert len(attractor) <= 16  # the cells at the goal vertex, not a blob over X
+    assert np.all(np.abs(grid.wrap_difference(attractor - env.goal.center)) < grid.width)
+    # Independent check: random states of certified cells, simulated with exits allowed.
+    labels = np.asarray(analysis["labels"])
+    x = sample_states(grid, 400, method="uniform", seed=3)
+    certified = labels[grid.point_to_cell(x)] == node
+    controller = get_controller(env, "hybrid")
+    ok, _ = _simulate(env, controller, x[certified], 1600, 5, 20, exits_fail=False)
+    assert certified.sum() > 350 and ok.mean() >= 0.97, (certified.sum(), ok.mean())
+    # Without --follow-outside the same map stops states at X's edge: far fewer arrive.
+    stopped = closed_loop_map(env, controller, tau=40.0)(x[:100])
+    assert np.mean(env.goal.contains(stopped)) < 0.5

@@ -237,6 +237,60 @@ def test_periodic_wrap_across_the_seam():
     np.testing.assert_allclose(tied.predict(P)[0], mean, atol=2e-3)
 
 
+def _gather_at_top(x):
+    """A circle map whose images gather at the top angle pi (a long-tau swing-up, in 2-D):
+    theta -> pi - 0.3 sin(theta), omega -> 0.5 omega. Continuous on the circle, but its
+    wrapped displacement jumps by a period at theta = 0, the antipode of the attractor."""
+    return np.stack([np.pi - 0.3 * np.sin(x[:, 0]), 0.5 * x[:, 1]], axis=1)
+
+
+@pytest.fixture(scope="module")
+def circle():
+    return Grid([0.0, -1.0], [2 * np.pi, 1.0], (16, 16), periodic=[True, False])
+
+
+def test_anchored_images_learn_a_map_gathering_at_an_attractor(circle):
+    X = sample_states(circle, 96, seed=0)
+    Y = _gather_at_top(X)
+    top = np.array([np.pi, 0.0])
+    anchored = GPSurrogate.fit(X, Y, circle, anchor=top)
+    plain = GPSurrogate.fit(X, Y, circle)
+    assert anchored.info["targets"] == "image" and anchored.info["anchor"] == [np.pi, 0.0]
+    assert plain.info["targets"] == "displacement" and plain.anchor is None
+    # held-out points near the seam theta = 0 (= 2 pi), where y - x jumps by 2 pi
+    rng = np.random.default_rng(5)
+    near = np.c_[rng.uniform(-0.3, 0.3, 400) % (2 * np.pi), rng.uniform(-1, 1, 400)]
+    err_anchored = anchored.rmse(near, _gather_at_top(near))
+    err_plain = plain.rmse(near, _gather_at_top(near))
+    assert err_anchored < 1e-3, err_anchored
+    assert err_plain > 20 * err_anchored, (err_plain, err_anchored)
+    # the contract of predict: images lifted to within half a period of the query point
+    mean, std = anchored.predict(near)
+    assert np.all(np.abs(mean[:, 0] - near[:, 0]) <= np.pi + 1e-12)
+    np.testing.assert_allclose(circle.wrap(mean)[:, 0], _gather_at_top(near)[:, 0], atol=1e-2)
+    assert np.all(std < 1e-2)
+    # conditioning on more pairs keeps the anchor
+    X2 = sample_states(circle, 20, method="uniform", seed=7)
+    more = anchored.condition(np.r_[X, X2], np.r_[Y, _gather_at_top(X2)])
+    assert more.anchor is not None and more.rmse(near, _gather_at_top(near)) < 1e-3
+
+
+def test_anchored_save_load_and_errors(circle, tmp_path):
+    X = sample_states(circle, 40, seed=1)
+    gp = GPSurrogate.fit(X, _gather_at_top(X), circle, anchor=[np.pi, 0.0])
+    gp.save(tmp_path / "gp.pt")
+    loaded = GPSurrogate.load(tmp_path / "gp.pt")
+    P = sample_states(circle, 200, method="uniform", seed=3)
+    np.testing.assert_array_equal(loaded.predict(P)[0], gp.predict(P)[0])
+    np.testing.assert_array_equal(loaded.anchor, gp.anchor)
+    with pytest.raises(ValueError, match="anchor must be a finite state"):
+        GPSurrogate.fit(X, _gather_at_top(X), circle, anchor=[np.pi])
+    with pytest.raises(ValueError, match="anchor must be a finite state"):
+        GPSurrogate.fit(X, _gather_at_top(X), circle, anchor=[np.nan, 0.0])
+    with pytest.raises(ValueError, match="needs the exact GP"):
+        GPSurrogate.fit(X, _gather_at_top(X), circle, anchor=[np.pi, 0.0], method="svgp")
+
+
 def test_subsample_above_threshold(square):
     X = sample_states(square, 150, seed=0)
     with pytest.warns(GPFitWarning, match="subsample"):
