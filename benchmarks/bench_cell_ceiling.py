@@ -67,6 +67,7 @@ def main(argv=None) -> int:
     )
     p.add_argument("--per-dim", default="16,32,64,128,256", help="cells per dimension")
     p.add_argument("--cells", type=int, default=4000, help="random cells per resolution")
+    p.add_argument("--truth-horizon", type=float, default=None, help="default: the env's")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="append the table to this Markdown file")
     args = p.parse_args(argv)
@@ -86,6 +87,7 @@ def main(argv=None) -> int:
             args.controller,
             grid,
             samples_per_cell=1,
+            horizon=args.truth_horizon,
             cells=cells,
             exits_fail=not args.follow_outside,
             progress=False,
@@ -101,7 +103,8 @@ def main(argv=None) -> int:
     names = ", ".join(grid.lower.size * ["{}"]).format(*getattr(env, "state_names", ()))
     lines = [
         f"### {args.env} / {args.controller}, τ = {args.tau:g} s, "
-        f"{'trajectories followed outside X' if args.follow_outside else 'exits fail'}",
+        f"{'trajectories followed outside X' if args.follow_outside else 'exits fail'}, "
+        f"truth over {args.truth_horizon or env.DEFAULT_HORIZON:g} s",
         "",
         f"{args.cells:,} random cells per row (seed {args.seed}); one process, "
         f"OMP_NUM_THREADS={torch_threads}; {platform.processor() or platform.machine()}, "

@@ -69,6 +69,7 @@ MODEL_MAP_KEYS = frozenset(inspect.signature(DynamicsModel.closed_loop_map).para
 #: Per-evaluation scalars logged as ``roa/<key>`` (when known).
 LOGGED_KEYS = (
     "coverage",
+    "coverage_strict",
     "recurrent_in_roa",
     "goal_attractor_size",
     "morse_nodes",
@@ -183,6 +184,10 @@ class RoACallback(BaseCallback):
     ``roa/goal_attractor_size``
         vol(goal attractor's Morse set) / vol(X): a coverage whose attractor is a large
         blob of uncertainty certifies little (early in training the GP often makes one).
+    ``roa/coverage_strict``
+        The same under ``rule="strict"`` (:meth:`rl_roa.AnalysisResult.under_strict`): cells
+        that can reach no Morse set but the goal attractor's. Equal to ``roa/coverage`` when
+        ``rule="strict"``; below it by what the down-set rule adds (DESIGN §1.6: both).
     ``roa/recurrent_in_roa``
         Share of X in the goal's RoA that lies in *other*, non-attracting Morse sets
         (:meth:`rl_roa.AnalysisResult.recurrent_share`; only under ``rule="downset"``): a
@@ -792,6 +797,9 @@ class RoACallback(BaseCallback):
             0.0 if node is None else result.morse_graph.nodes[node]["size"] / grid.n_cells
         )
         entry["recurrent_in_roa"] = 0.0 if node is None else result.recurrent_share(node)
+        strict = result.under_strict()
+        if strict is not None:
+            entry["coverage_strict"] = 0.0 if node is None else float(strict.coverage(node))
         entry["morse_nodes"] = int(result.n_morse)
         entry["attractors"] = len(result.attractors)
         entry["confidence"] = self.confidence

@@ -144,6 +144,20 @@ class AnalysisResult:
             "false_positive": false_positive(est, true_fraction),
         }
 
+    def under_strict(self) -> AnalysisResult | None:
+        """The result labelled by ``rule="strict"`` (itself when it already is).
+
+        DESIGN §1.6 asks for both rules to be reported: the down-set RoA also holds cells
+        that may stay in a recurrent, non-attracting Morse set (see :meth:`recurrent_share`),
+        the strict one does not. None when the result cannot be relabelled (an adaptive
+        result, or ``keep=False``).
+        """
+        if self.rule == "strict":
+            return self
+        if self.decomposition is None or "adaptive" in self.metadata:
+            return None
+        return self.relabel("strict")
+
     def relabel(self, rule: str) -> AnalysisResult:
         """The same Morse graph labelled by another RoA ``rule`` (needs ``keep=True``)."""
         if self.decomposition is None:

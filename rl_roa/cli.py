@@ -131,11 +131,13 @@ def _analyze(args: argparse.Namespace) -> int:
             before = phi.propagations
             found = search_counterexamples(phi, result, node, args.audit, rng=rng)
             if found.failed and args.rule == "downset":
+                held = result.recurrent_share(node)
                 result, found, _ = strict_fallback(
                     phi, result, node, found, args.audit, confidence=args.confidence, rng=rng
                 )
                 if result.rule == "strict":
-                    extra["rule_fallback"] = "strict"
+                    # What the down-set RoA held, and why the audit failed it.
+                    extra.update(rule_fallback="strict", recurrent_in_roa_downset=held)
             extra["audit_propagations"] = int(phi.propagations - before)
             extra.update(found.summary(args.confidence))
     else:
@@ -307,6 +309,12 @@ def _report(
     }
     if truth is not None and node is not None:
         summary.update(result.compare(node, truth.true_fraction))
+    strict = result.under_strict()
+    if node is not None and strict is not None and strict is not result:  # DESIGN §1.6: both
+        summary["coverage_strict"] = strict.coverage(node)
+        if truth is not None:
+            scores = strict.compare(node, truth.true_fraction)
+            summary.update({f"{k}_strict": v for k, v in scores.items()})
     plot_roa(result, out / "roa.png", names=names).clf()
     plot_morse_graph(result, out / "morse_graph.png").clf()
     if sigma is not None:

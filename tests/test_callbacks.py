@@ -104,9 +104,13 @@ def test_training_logs_roa_metrics_figure_and_report(env_id, tmp_path):
         "failures",
         "goal_attractor_size",
         "recurrent_in_roa",
+        "coverage_strict",
     ):
         assert f"roa/{key}" in scalars, key
     assert all(0.0 <= e.value <= 1.0 for e in ea.Scalars("roa/recurrent_in_roa"))
+    # The strict RoA is a subset of the down-set one (DESIGN §1.6 reports both).
+    pairs = zip(ea.Scalars("roa/coverage_strict"), ea.Scalars("roa/coverage"), strict=True)
+    assert all(s.step == d.step and s.value <= d.value + 1e-12 for s, d in pairs)
     steps = [e.step for e in ea.Scalars("roa/coverage")]
     assert steps == [200, 400, 600]  # one point per evaluation, at its timestep
     assert all(0.0 <= e.value <= 1.0 for e in ea.Scalars("roa/coverage"))
