@@ -89,8 +89,9 @@ def goal_attractor(
 ) -> int | None:
     """The attractor of interest: the attractor whose Morse set holds ``goal_point``.
 
-    Falls back to the attractor whose set comes nearest the goal (within 5 % of X's extent
-    per dimension), and None when there is none: an attractor elsewhere whose *region*
+    Falls back to the attractor whose set comes nearest the goal (the goal box when
+    ``halfwidth`` is given; within 5 % of X's extent per dimension), and None when there is
+    none: an attractor elsewhere whose *region*
     holds the goal is not the goal's (a hanging pendulum's basin may hold the upright
     state when the policy cannot balance).
 
@@ -114,8 +115,10 @@ def goal_attractor(
 
     def dist(a: int) -> float:
         lo, hi = box(a)
-        gap = grid.wrap_difference(np.clip(goal_point, lo, hi) - goal_point)
-        return float(np.max(np.abs(gap) / grid.period))
+        gap = np.abs(grid.wrap_difference(np.clip(goal_point, lo, hi) - goal_point))
+        if halfwidth is not None:  # to the goal box, not its centre (a goal x >= 0.45, any v)
+            gap = np.maximum(gap - np.asarray(halfwidth, dtype=float), 0.0)
+        return float(np.max(gap / grid.period))
 
     node = result.node_containing(goal_point)
     if node is None or node not in result.attractors:

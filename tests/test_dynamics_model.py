@@ -388,3 +388,40 @@ def test_bad_arguments_raise():
     mmap = model.closed_loop_map(ctrl, 0.1, confidence=0.8, **FAST)
     with pytest.raises(ValueError, match="does not cover"):
         mmap.cell_images(Grid([0, 0], [1, 1], 4))
+
+
+def test_mountain_car_continuous_model_source_clamps_like_the_stock_step():
+    """Stock MountainCarContinuous-v0 clamps speed and position onto X, so the model map's
+    default there is ``outside="clip"``: the car pumped to the right wall stays at the
+    corner (0.6, 0.07) of X, the goal's attractor. With ``"escape"`` the model's
+    overshoot past that wall sends the attractor to the sink and nothing is certified.
+    The goal (x >= 0.45, any speed) is a box whose centre is far from that corner, which
+    :func:`goal_attractor` must accept.
+    """
+    from rl_roa.envs.adapters import MountainCarContinuousAdapter
+
+    from rl_roa.dynamics_model import system_outside
+
+    ad = MountainCarContinuousAdapter()
+    grid = ad.default_grid((32, 32))
+    assert system_outside(ad, grid) == "clip"
+
+    def pump(states):  # full force along the velocity
+        return np.where(np.asarray(states)[:, 1] >= 0, 1.0, -1.0)[:, None]
+
+    true_res = analyze(closed_loop_map(ad, pump, tau=1.0), grid, escape="ignore")
+    true_node = goal_attractor(true_res, ad.goal.center, ad.goal.halfwidth)
+    assert true_node is not None
+    ref = true_res.labels == true_node
+    truth = ground_truth_roa(ad, pump, grid, progress=False, use_cache=False).true_fraction
+    assert truth.min() == 1.0 and ref.all()  # every car gets there: the RoA is all of X
+    x, u, y = random_transitions(ad, grid, 3000, -1.0, 1.0)
+    model = DynamicsModel.fit(x, u, y, grid, ad.dt, max_pairs=500, action_bounds=([-1], [1]))
+    cover = {}
+    for outside in ("clip", "escape"):
+        mmap = model.closed_loop_map(pump, 1.0, confidence=0.9, outside=outside, **FAST)
+        res = analyze(mmap, grid)
+        node = goal_attractor(res, ad.goal.center, ad.goal.halfwidth)
+        est = res.labels == node if node is not None else np.zeros(grid.n_cells, bool)
+        cover[outside] = np.count_nonzero(est) / grid.n_cells
+    assert cover["clip"] >= 0.9 and cover["escape"] == 0.0, cover
