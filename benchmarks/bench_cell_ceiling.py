@@ -15,9 +15,10 @@ goal. For random cells of a grid with ``n`` cells per dimension this prints
   still far from it covers cells that are not certified, so a chain of steps rarely saves such
   a cell),
 
-beside the simulated truth (the share of cell centres that reach and hold the goal, the
-ground truth's rule). If *clean cells* stays below the truth as ``n`` grows, no grid this
-method can afford closes the gap: the images are not continuous at the cells' scale.
+beside the simulated truth (the share of X that reaches and holds the goal, the ground
+truth's rule, from the centres of random cells of the coarsest grid). If *clean cells* stays
+below the truth as ``n`` grows, no grid this method can afford closes the gap: the images are
+not continuous at the cells' scale.
 """
 
 from __future__ import annotations
@@ -76,23 +77,27 @@ def main(argv=None) -> int:
     env = make_env(args.env)
     phi = closed_loop_map(env, args.controller, tau=args.tau, stop_outside=not args.follow_outside)
     rng = np.random.default_rng(args.seed)
+    per_dim = [int(s) for s in args.per_dim.split(",")]
+    # The truth is a share of X: simulated once, at random cells of the coarsest grid (a
+    # 2^32-cell grid's per-cell arrays would not fit in memory).
+    coarse = default_grid(env, shape=min(per_dim))
+    truth = ground_truth_roa(
+        env,
+        args.controller,
+        coarse,
+        samples_per_cell=1,
+        horizon=args.truth_horizon,
+        cells=rng.choice(coarse.n_cells, size=min(args.cells, coarse.n_cells), replace=False),
+        exits_fail=not args.follow_outside,
+        progress=False,
+        use_cache=False,
+    ).volume_fraction
     rows = []
-    for n in (int(s) for s in args.per_dim.split(",")):
+    for n in per_dim:
         grid = default_grid(env, shape=n)
         cells = grid.multi_to_flat(rng.integers(0, n, size=(args.cells, grid.ndim)))
         t0 = time.perf_counter()
         stats = clean_cells(phi, grid, cells, env.goal)
-        truth = ground_truth_roa(
-            env,
-            args.controller,
-            grid,
-            samples_per_cell=1,
-            horizon=args.truth_horizon,
-            cells=cells,
-            exits_fail=not args.follow_outside,
-            progress=False,
-            use_cache=False,
-        ).volume_fraction
         rows.append((n, grid.n_cells, stats, truth, time.perf_counter() - t0))
         print(
             f"n={n}: points {stats['points']:.4f}, clean {stats['clean']:.4f} ± {stats['se']:.4f}"
