@@ -105,7 +105,7 @@ def main(argv=None) -> int:
             flush=True,
         )
 
-    names = ", ".join(grid.lower.size * ["{}"]).format(*getattr(env, "state_names", ()))
+    names = ", ".join(getattr(env, "state_names", None) or [f"x{d}" for d in range(grid.ndim)])
     lines = [
         f"### {args.env} / {args.controller}, τ = {args.tau:g} s, "
         f"{'trajectories followed outside X' if args.follow_outside else 'exits fail'}, "

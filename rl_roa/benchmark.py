@@ -64,6 +64,10 @@ class Row:
     # anchor at the goal, for a long tau whose images gather there).
     targets: str = "displacement"
 
+    def __post_init__(self) -> None:
+        if self.targets not in ("displacement", "image"):
+            raise ValueError(f"row {self.key}: targets must be 'displacement' or 'image'")
+
     @property
     def learned(self) -> bool:
         """Whether the controller is a trained policy (a .zip under ``train/policies``)."""
@@ -272,8 +276,6 @@ def _controller(row: Row, env_id: str):
 
 def _with_targets(row: Row, goal) -> dict[str, Any]:
     """The row's gpmg keywords, with the GP anchored at the goal for ``targets="image"``."""
-    if row.targets not in ("displacement", "image"):
-        raise ValueError(f"row {row.key}: targets must be 'displacement' or 'image'")
     kwargs = dict(row.gpmg_kwargs)
     if row.targets == "image":
         kwargs["fit_kwargs"] = {**kwargs.get("fit_kwargs", {}), "anchor": goal}

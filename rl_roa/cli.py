@@ -89,6 +89,8 @@ def _analyze(args: argparse.Namespace) -> int:
         raise SystemExit(f"--targets image anchors the GP at the goal, and {args.env} has none")
     if args.source == "model" and (args.follow_outside or args.targets != "displacement"):
         raise SystemExit("--follow-outside and --targets apply to --source probe only")
+    if args.targets != "displacement" and args.method != "gpmg":
+        raise SystemExit(f"--targets shapes the GP of --method gpmg, not of {args.method}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -164,6 +166,12 @@ def _analyze(args: argparse.Namespace) -> int:
         )
         result, node, history, sigma = run.analysis, run.goal, run.history, run.sigma
         propagations = run.propagations
+        if history and history[-1].get("rule_fallback"):  # as --method topmg reports it
+            last = history[-1]
+            extra.update(
+                rule_fallback=last["rule_fallback"],
+                recurrent_in_roa_downset=last["recurrent_in_roa_downset"],
+            )
         if run.audit is not None:
             extra.update(run.audit.summary(args.confidence))
     seconds = time.perf_counter() - t0
@@ -171,6 +179,8 @@ def _analyze(args: argparse.Namespace) -> int:
     head = {"env": args.env, "controller": args.controller, "method": args.method, "tau": phi.tau}
     if args.follow_outside:
         head["follow_outside"] = True
+    if args.truth_horizon is not None:
+        head["truth_horizon"] = args.truth_horizon
     if args.method == "gpmg" and args.targets != "displacement":
         head["targets"] = args.targets
     return _report(

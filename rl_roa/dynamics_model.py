@@ -368,6 +368,9 @@ class DynamicsModel:
             (1,) * (m + u.shape[1]),
             np.r_[grid.periodic, np.zeros(u.shape[1], dtype=bool)],
         )
+        if (fit_kwargs or {}).get("anchor") is not None:
+            # The posterior samples step x + displacement: an image-target GP has none.
+            raise ValueError("the model source learns one-step displacements: no anchor")
         kwargs = {"seed": seed, "periodic_targets": "wrap", **(fit_kwargs or {})}
         gp = GPSurrogate.fit(
             np.c_[x[chosen], u[chosen]], y[chosen], grid, input_grid=input_grid, **kwargs

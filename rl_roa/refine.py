@@ -90,10 +90,10 @@ def goal_attractor(
     """The attractor of interest: the attractor whose Morse set holds ``goal_point``.
 
     Falls back to the attractor whose set comes nearest the goal (the goal box when
-    ``halfwidth`` is given; within 5 % of X's extent per dimension), and None when there is
-    none: an attractor elsewhere whose *region*
-    holds the goal is not the goal's (a hanging pendulum's basin may hold the upright
-    state when the policy cannot balance).
+    ``halfwidth`` is given; within 5 % of X's extent per dimension; ties broken by the
+    distance to ``goal_point``), and None when there is none: an attractor elsewhere whose
+    *region* holds the goal is not the goal's (a hanging pendulum's basin may hold the
+    upright state when the policy cannot balance).
 
     With ``halfwidth`` (the goal box ``goal_point ± halfwidth``, as in the ground truth),
     the attractor must also lie inside that box grown by ``margin_cells`` cells or
@@ -113,17 +113,19 @@ def goal_attractor(
         d = result.morse_graph.nodes[a]
         return np.asarray(d["lower"]), np.asarray(d["upper"])
 
-    def dist(a: int) -> float:
+    def dist(a: int) -> tuple[float, float]:
+        """Gap to the goal box (its centre without ``halfwidth``), then to the centre."""
         lo, hi = box(a)
         gap = np.abs(grid.wrap_difference(np.clip(goal_point, lo, hi) - goal_point))
-        if halfwidth is not None:  # to the goal box, not its centre (a goal x >= 0.45, any v)
-            gap = np.maximum(gap - np.asarray(halfwidth, dtype=float), 0.0)
-        return float(np.max(gap / grid.period))
+        to_box = gap
+        if halfwidth is not None:  # to the box, not its centre (a goal x >= 0.45, any v)
+            to_box = np.maximum(gap - np.asarray(halfwidth, dtype=float), 0.0)
+        return float(np.max(to_box / grid.period)), float(np.max(gap / grid.period))
 
     node = result.node_containing(goal_point)
     if node is None or node not in result.attractors:
-        node = min(result.attractors, key=dist)
-        if dist(node) >= 0.05:
+        node = min(result.attractors, key=dist)  # ties in the box: the nearer the centre
+        if dist(node)[0] >= 0.05:
             return None
     if halfwidth is not None:
         slack = np.maximum(margin_cells * grid.width, margin_fraction * grid.period)
@@ -637,6 +639,7 @@ def gpmg(
     fallback = tested is not None and tested.failed and not over_budget
     if fallback and rule == "downset" and goal is not None:
         downset_failed = tested.failed
+        held = result.recurrent_share(goal)
         result, tested, spent = strict_fallback(
             step,
             result,
@@ -655,6 +658,7 @@ def gpmg(
                 rule_fallback="strict",
                 coverage=result.coverage(goal),
                 downset_counterexamples=downset_failed,
+                recurrent_in_roa_downset=held,
                 checked=tested.checked,
                 counterexamples=tested.failed,
             )

@@ -68,6 +68,7 @@ __all__ = ["GPFitWarning", "GPSurrogate"]
 
 _DTYPE = torch.float64
 _FORMAT_VERSION = 1
+_FORMAT_ANCHORED = 2
 #: Box constraints on the hyperparameters (unit-box inputs, standardised targets).
 _LENGTHSCALE_BOUNDS = (1e-3, 1e2)
 _OUTPUTSCALE_BOUNDS = (1e-4, 1e4)
@@ -189,17 +190,35 @@ def _check_input_grid(grid: Grid, input_grid: Grid | None) -> Grid:
     return input_grid
 
 
-def _merge(X: np.ndarray, Y: np.ndarray, in_grid: Grid, lifted: bool):
-    """:func:`rl_roa.data.merge_duplicates` for inputs that may carry exogenous columns."""
+def _merge(
+    X: np.ndarray,
+    Y: np.ndarray,
+    in_grid: Grid,
+    lifted: bool,
+    anchor: np.ndarray | None = None,
+    grid: Grid | None = None,
+):
+    """:func:`rl_roa.data.merge_duplicates` for inputs that may carry exogenous columns.
+
+    With an ``anchor`` (and the state ``grid``) the images of a duplicate are averaged as
+    offsets from it, like the targets: averaged relative to the input, two images either
+    side of the anchor's antipode would average to the input, half a period off.
+    """
     m = Y.shape[1]
+    if anchor is not None:  # x + wrap(y - anchor) averages as the targets do; then back
+        Y = X[:, :m] + grid.wrap_difference(Y - anchor)
     if X.shape[1] == m:
-        return merge_duplicates(X, Y, None if lifted else in_grid)
-    # Pad the images with the exogenous inputs (zero displacement there), merge, cut back.
-    Xu, Yu, n_dup = merge_duplicates(X, np.c_[Y, X[:, m:]], None if lifted else in_grid)
-    return Xu, Yu[:, :m], n_dup
+        Xu, Yu, n_dup = merge_duplicates(X, Y, None if lifted else in_grid)
+    else:
+        # Pad the images with the exogenous inputs (zero displacement there), merge, cut back.
+        Xu, Yu, n_dup = merge_duplicates(X, np.c_[Y, X[:, m:]], None if lifted else in_grid)
+        Yu = Yu[:, :m]
+    if anchor is not None:
+        Yu = anchor + (Yu - Xu[:, :m])
+    return Xu, Yu, n_dup
 
 
-def _prepare_pairs(X, Y, grid: Grid, nu, periodic_targets, input_grid):
+def _prepare_pairs(X, Y, grid: Grid, nu, periodic_targets, input_grid, anchor=None):
     """Validated, merged training pairs: ``(X, Y, input_grid, lifted, n_given, n_merged)``.
 
     The checks and conventions every GP of this package fits under (exact and SVGP).
@@ -232,7 +251,7 @@ def _prepare_pairs(X, Y, grid: Grid, nu, periodic_targets, input_grid):
             f"periodic_targets must be 'auto', 'wrap' or 'lifted', got {periodic_targets!r}"
         )
     n_input = len(X)
-    X, Y, n_dup = _merge(X, Y, in_grid, lifted)
+    X, Y, n_dup = _merge(X, Y, in_grid, lifted, anchor, grid)
     if len(X) < m + 1:
         raise ValueError(
             f"need at least M + 1 = {m + 1} distinct pairs to fit a GP in {m} dimensions, "
@@ -543,8 +562,9 @@ class GPSurrogate(SurrogateBase):
             ``tau`` whose images gather at an attractor (give its state), the offsets are
             near zero all over X, while ``y - x`` runs across X and jumps by a period at
             the antipode of the attractor's angle: on the acrobot's swing-up at τ = 40 s
-            (625 pairs) μ ± zσ held 95 % of held-out images with an anchor and 89 % without.
-            Exact GP only.
+            (625 pairs) μ ± zσ held 95 % of held-out images with an anchor and 89 % without
+            (RESULTS §4, session 8). Exact GP only: ``method="auto"`` then stays exact (and
+            subsamples above ``inducing_threshold``).
 
         Returns
         -------
@@ -554,13 +574,16 @@ class GPSurrogate(SurrogateBase):
         ------
         ValueError
             Bad shapes, non-finite pairs, ``nu`` not in {1.5, 2.5}, fewer than ``M + 1``
-            distinct pairs.
+            distinct pairs, an ``anchor`` that is not a finite state of ``grid`` or comes
+            with ``method="svgp"``.
         """
         t0 = time.perf_counter()
         if method not in ("auto", "exact", "svgp"):
             raise ValueError(f"method must be 'auto', 'exact' or 'svgp', got {method!r}")
         n_given = len(np.asarray(X))
-        if method == "auto" and svgp_above is not None and n_given > svgp_above:
+        if method == "auto" and anchor is not None:
+            selected_by = "method='auto': an anchor (image targets) needs the exact GP"
+        elif method == "auto" and svgp_above is not None and n_given > svgp_above:
             selected_by = f"method='auto': {n_given} pairs > svgp_above={svgp_above}"
         elif method == "auto":
             selected_by = f"method='auto': {n_given} pairs <= svgp_above={svgp_above}"
@@ -571,8 +594,8 @@ class GPSurrogate(SurrogateBase):
 
             if anchor is not None:
                 raise ValueError(
-                    f"anchor (image targets) needs the exact GP, but {selected_by}: pass "
-                    "method='exact' (it subsamples above inducing_threshold) or fewer pairs"
+                    "anchor (image targets) needs the exact GP, not method='svgp' "
+                    "(method='exact' subsamples above inducing_threshold)"
                 )
             if tie_periodic:
                 raise ValueError("tie_periodic is not supported by the SVGP (method='svgp')")
@@ -595,10 +618,12 @@ class GPSurrogate(SurrogateBase):
             raise ValueError(f"min_noise must be in (0, {_NOISE_MAX}), got {min_noise!r}")
         if int(max_iter) != max_iter or max_iter < 1:
             raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
-        X, Y, in_grid, lifted, n_input, n_dup = _prepare_pairs(
-            X, Y, grid, nu, "wrap" if anchor is not None else periodic_targets, input_grid
-        )
+        if not isinstance(grid, Grid):
+            raise TypeError(f"grid must be a Grid, got {type(grid).__name__}")
         anchor = _check_anchor(grid, anchor)
+        X, Y, in_grid, lifted, n_input, n_dup = _prepare_pairs(
+            X, Y, grid, nu, "wrap" if anchor is not None else periodic_targets, input_grid, anchor
+        )
         m = grid.ndim
         rng = np.random.default_rng(seed)
         notes: list[str] = []
@@ -731,7 +756,7 @@ class GPSurrogate(SurrogateBase):
             raise ValueError(
                 f"X and Y must have shapes (N, {d_in}) and (N, {m}), got {X.shape}, {Y.shape}"
             )
-        X, Y, n_dup = _merge(X, Y, self.input_grid, self.lifted_targets)
+        X, Y, n_dup = _merge(X, Y, self.input_grid, self.lifted_targets, self.anchor, self.grid)
         if len(X) < m + 1:
             raise ValueError(f"need at least M + 1 = {m + 1} distinct pairs, got {len(X)}")
         jitter = self.jitter
@@ -908,7 +933,8 @@ class GPSurrogate(SurrogateBase):
         """
         torch.save(
             {
-                "format": _FORMAT_VERSION,
+                # Format 2 adds the anchor: a reader of format 1 must not predict without it.
+                "format": _FORMAT_VERSION if self.anchor is None else _FORMAT_ANCHORED,
                 "grid": self.grid.to_dict(),
                 "X": torch.as_tensor(self.X),
                 "Y": torch.as_tensor(self.Y),
@@ -935,7 +961,7 @@ class GPSurrogate(SurrogateBase):
             from rl_roa.svgp import SVGPSurrogate
 
             return SVGPSurrogate._from_state(state, path)
-        if state.get("format") != _FORMAT_VERSION:
+        if state.get("format") not in (_FORMAT_VERSION, _FORMAT_ANCHORED):
             raise ValueError(f"unknown GPSurrogate file format {state.get('format')!r} in {path}")
         g = state["grid"]
         grid = Grid(g["lower"], g["upper"], g["shape"], g["periodic"])

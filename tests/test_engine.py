@@ -67,6 +67,18 @@ def test_strict_rule_never_larger_than_downset(bistable_result):
         assert np.all(bistable_result.labels[strict.labels == a] == a)
 
 
+def test_under_strict_is_the_strict_analysis_of_the_same_graph(bistable_result):
+    relabelled = bistable_result.under_strict()
+    direct = analyze(bistable, bistable_result.grid, rule="strict")
+    assert relabelled.rule == "strict" and relabelled is not bistable_result
+    np.testing.assert_array_equal(relabelled.labels, direct.labels)
+    assert relabelled.under_strict() is relabelled
+    # Without the decomposition, or on an adaptive result, there is nothing to relabel.
+    grid = Grid([-2, -2], [2, 2], (16, 16))
+    assert analyze(bistable, grid, keep=False).under_strict() is None
+    assert analyze(bistable, grid, subdivide=(6, 8)).under_strict() is None
+
+
 def test_bistable_roas_hold_no_other_morse_set(bistable_result):
     # The saddle reaches both attractors: it is in neither RoA (strict gives 0 by rule).
     for a in bistable_result.attractors:

@@ -164,3 +164,54 @@ def test_acrobot_swing_up_certified_when_followed_outside_x(tmp_path, capsys):
     # Without --follow-outside the same map stops states at X's edge: far fewer arrive.
     stopped = closed_loop_map(env, controller, tau=40.0)(x[:100])
     assert np.mean(env.goal.contains(stopped)) < 0.5
+
+
+def test_goal_attractor_falls_back_to_the_goal_box_not_its_centre():
+    """The saturated pendulum's three attractors: upright, and tilted at θ ≈ ±2.09."""
+    from rl_roa.refine import goal_attractor
+    from tests._systems import pendulum_grid, pendulum_lqr_map
+
+    res = analyze(pendulum_lqr_map(1.0)[0], pendulum_grid(12), padding=1.0)
+    assert len(res.attractors) == 3
+    upright = res.node_containing([0.0, 0.0])
+    tilted = res.node_containing([2.09, 0.0])
+    assert {upright, tilted} <= set(res.attractors)
+    # The upright goal box: the upright attractor, never a tilted one.
+    assert goal_attractor(res, [0.0, 0.0], [0.1, 0.1]) == upright
+    # A goal whose centre lies 0.6 rad beyond the tilted attractor (9.5 % of X's period,
+    # past the 5 % fallback) but whose box reaches it: found through the box only.
+    point, half = [2.26 + 0.6, 0.0], [0.7, 0.5]
+    assert goal_attractor(res, point) is None
+    assert goal_attractor(res, point, half) == tilted
+    # Both tilted attractors inside the box (around the hanging state): the one nearer the
+    # centre wins, whichever node id is lower.
+    hanging, wide = [np.pi - 0.1, 0.0], [1.3, 0.5]
+    other = res.node_containing([-2.09, 0.0])
+    assert goal_attractor(res, hanging, wide) == tilted
+    assert goal_attractor(res, [-np.pi + 0.1, 0.0], wide) == other
+
+
+@pytest.mark.parametrize(
+    "extra",
+    [["--source", "model", "--targets", "image"], ["--method", "topmg", "--targets", "image"]],
+)
+def test_cli_rejects_targets_where_no_gp_uses_them(extra, tmp_path):
+    from rl_roa.cli import main
+
+    with pytest.raises(SystemExit, match="targets"):
+        main(["analyze", "--grid", "2^6", "--out", str(tmp_path), *extra])
+
+
+def test_benchmark_rows_check_their_targets_and_anchor_the_gp_at_the_goal():
+    from dataclasses import replace
+
+    from rl_roa.benchmark import ROWS, _with_targets
+
+    row = next(r for r in ROWS if r.key == "acro-hybrid-outside")
+    assert row.follow_outside and row.targets == "image"
+    kwargs = _with_targets(row, np.array([np.pi, 0.0, 0.0, 0.0]))
+    np.testing.assert_array_equal(kwargs["fit_kwargs"]["anchor"], [np.pi, 0, 0, 0])
+    plain = next(r for r in ROWS if r.key == "pend-lqr")
+    assert "fit_kwargs" not in _with_targets(plain, np.zeros(2))
+    with pytest.raises(ValueError, match="targets"):
+        replace(plain, targets="images")

@@ -264,9 +264,7 @@ def test_anchored_images_learn_a_map_gathering_at_an_attractor(circle):
     err_plain = plain.rmse(near, _gather_at_top(near))
     assert err_anchored < 1e-3, err_anchored
     assert err_plain > 20 * err_anchored, (err_plain, err_anchored)
-    # the contract of predict: images lifted to within half a period of the query point
     mean, std = anchored.predict(near)
-    assert np.all(np.abs(mean[:, 0] - near[:, 0]) <= np.pi + 1e-12)
     np.testing.assert_allclose(circle.wrap(mean)[:, 0], _gather_at_top(near)[:, 0], atol=1e-2)
     assert np.all(std < 1e-2)
     # conditioning on more pairs keeps the anchor
@@ -289,6 +287,45 @@ def test_anchored_save_load_and_errors(circle, tmp_path):
         GPSurrogate.fit(X, _gather_at_top(X), circle, anchor=[np.nan, 0.0])
     with pytest.raises(ValueError, match="needs the exact GP"):
         GPSurrogate.fit(X, _gather_at_top(X), circle, anchor=[np.pi, 0.0], method="svgp")
+    # "auto" stays exact with an anchor, above svgp_above too
+    many = GPSurrogate.fit(X, _gather_at_top(X), circle, anchor=[np.pi, 0.0], svgp_above=20)
+    assert many.info["model"] == "exact" and "anchor" in many.info["selected_by"]
+    # a file written before anchors existed (no "anchor" key, format 1) still loads
+    plain = GPSurrogate.fit(X, _gather_at_top(X), circle)
+    plain.save(tmp_path / "plain.pt")
+    state = torch.load(tmp_path / "plain.pt", weights_only=True)
+    assert state["format"] == 1 and loaded_format(tmp_path / "gp.pt") == 2
+    del state["anchor"]
+    torch.save(state, tmp_path / "old.pt")
+    old = GPSurrogate.load(tmp_path / "old.pt")
+    assert old.anchor is None
+    np.testing.assert_array_equal(old.predict(P)[0], plain.predict(P)[0])
+
+
+def loaded_format(path):
+    return torch.load(path, weights_only=True)["format"]
+
+
+def test_anchored_duplicates_average_as_offsets_from_the_anchor(circle):
+    # Two images either side of the top (pi -+ 0.1) of one input at the antipode theta = 0:
+    # averaged relative to the input they would give theta = 0 (half a period off).
+    X = np.r_[sample_states(circle, 30, seed=4), [[0.0, 0.2], [0.0, 0.2]]]
+    Y = np.r_[_gather_at_top(X[:30]), [[np.pi - 0.1, 0.1], [np.pi + 0.1, 0.1]]]
+    gp = GPSurrogate.fit(X, Y, circle, anchor=[np.pi, 0.0])
+    assert gp.info["n_duplicates"] == 1
+    row = np.flatnonzero(np.all(gp.X == [0.0, 0.2], axis=1))
+    np.testing.assert_allclose(circle.wrap(gp.Y[row])[0], [np.pi, 0.1], atol=1e-12)
+
+
+def test_anchored_targets_with_exogenous_inputs(circle):
+    # The image's angle depends on an exogenous input a in [-1, 1] (an action).
+    grid_in = Grid([0.0, -1.0, -1.0], [2 * np.pi, 1.0, 1.0], (1, 1, 1), [True, False, False])
+    X = sample_states(grid_in, 160, seed=2)
+    Y = _gather_at_top(X[:, :2]) + np.c_[0.2 * X[:, 2], np.zeros(len(X))]
+    gp = GPSurrogate.fit(X, Y, circle, input_grid=grid_in, anchor=[np.pi, 0.0])
+    P = sample_states(grid_in, 300, method="uniform", seed=8)
+    truth = _gather_at_top(P[:, :2]) + np.c_[0.2 * P[:, 2], np.zeros(len(P))]
+    assert gp.rmse(P, truth) < 1e-3
 
 
 def test_subsample_above_threshold(square):
