@@ -379,6 +379,8 @@ def test_bad_arguments_raise():
         DynamicsModel.fit(x, u, y[:, :1], grid, system.dt)
     with pytest.raises(ValueError, match="dt"):
         DynamicsModel.fit(x, u, y, grid, 0.0)
+    with pytest.raises(ValueError, match="no anchor"):  # its samples step x + displacement
+        DynamicsModel.fit(x, u, y, grid, system.dt, fit_kwargs={"anchor": [0.0, 0.0]})
     model = DynamicsModel.fit(x, u, y, grid, system.dt, max_pairs=30)
     ctrl = get_controller(V0, "lqr")
     with pytest.raises(ValueError, match="multiple of dt"):
