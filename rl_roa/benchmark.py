@@ -223,7 +223,7 @@ ROWS: tuple[Row, ...] = (
     ),
     # The paper's reading (its §V): trajectories followed outside X, where the swing-up's
     # velocities pass 6 rad/s on their way up (the truth is then 0.99 of X, not 0.10), one
-    # long step (τ = 40 s: at the paper's 25 s, 2.4 % of states are still swinging) and
+    # long step (τ = 40 s: at the paper's 25 s, about 2 % of states are still swinging) and
     # the GP modelling the images next to the goal. 312 samples × 4,000 steps = 1.25 M
     # propagations, half the paper's 2.5 M.
     Row(

@@ -214,6 +214,8 @@ class DynamicsModel:
         clip_actions: bool = True,
         info: dict | None = None,
     ) -> None:
+        if getattr(gp, "anchor", None) is not None:
+            raise ValueError("the model source learns one-step displacements: no anchor")
         self.gp = gp
         self.grid = grid
         self.dt = float(dt)
@@ -299,9 +301,13 @@ class DynamicsModel:
         Raises
         ------
         ValueError
-            Bad shapes, ``tau``/``dt`` not positive, too few finite transitions.
+            Bad shapes, ``tau``/``dt`` not positive, too few finite transitions, an
+            ``anchor`` in ``fit_kwargs``.
         """
         t0 = time.perf_counter()
+        if (fit_kwargs or {}).get("anchor") is not None:
+            # The posterior samples step x + displacement: an image-target GP has none.
+            raise ValueError("the model source learns one-step displacements: no anchor")
         if not isinstance(grid, Grid):
             raise TypeError(f"grid must be a Grid, got {type(grid).__name__}")
         if not (np.isfinite(dt) and dt > 0):
@@ -368,9 +374,6 @@ class DynamicsModel:
             (1,) * (m + u.shape[1]),
             np.r_[grid.periodic, np.zeros(u.shape[1], dtype=bool)],
         )
-        if (fit_kwargs or {}).get("anchor") is not None:
-            # The posterior samples step x + displacement: an image-target GP has none.
-            raise ValueError("the model source learns one-step displacements: no anchor")
         kwargs = {"seed": seed, "periodic_targets": "wrap", **(fit_kwargs or {})}
         gp = GPSurrogate.fit(
             np.c_[x[chosen], u[chosen]], y[chosen], grid, input_grid=input_grid, **kwargs

@@ -116,27 +116,38 @@ def goal_attractor(
     def dist(a: int) -> tuple[float, float]:
         """Gap to the goal box (its centre without ``halfwidth``), then to the centre."""
         lo, hi = box(a)
-        gap = np.abs(grid.wrap_difference(np.clip(goal_point, lo, hi) - goal_point))
+        gap = np.maximum(np.maximum(lo - goal_point, goal_point - hi), 0.0)
+        per = grid.periodic
+        if per.any():  # on a circle: 0 inside the arc [lo, hi], else the nearer end
+            p = grid.period[per]
+            arc = np.mod(goal_point[per] - lo[per], p) <= hi[per] - lo[per]
+            ends = np.minimum(
+                np.abs(grid.wrap_difference(lo - goal_point)[per]),
+                np.abs(grid.wrap_difference(hi - goal_point)[per]),
+            )
+            gap[per] = np.where(arc, 0.0, ends)
         to_box = gap
         if halfwidth is not None:  # to the box, not its centre (a goal x >= 0.45, any v)
             to_box = np.maximum(gap - np.asarray(halfwidth, dtype=float), 0.0)
         return float(np.max(to_box / grid.period)), float(np.max(gap / grid.period))
 
-    node = result.node_containing(goal_point)
-    if node is None or node not in result.attractors:
-        node = min(result.attractors, key=dist)  # ties in the box: the nearer the centre
-        if dist(node)[0] >= 0.05:
-            return None
-    if halfwidth is not None:
+    def near_enough(a: int) -> bool:
+        """Inside the goal box grown by the margins (always, without ``halfwidth``)."""
+        if halfwidth is None:
+            return True
         slack = np.maximum(margin_cells * grid.width, margin_fraction * grid.period)
         reach = np.asarray(halfwidth, dtype=float) + slack
-        lo, hi = box(node)
+        lo, hi = box(a)
         lo_d = grid.wrap_difference(lo - goal_point)
         extent = hi - lo
-        inside = (lo_d >= -reach - 1e-12) & (lo_d + extent <= reach + 1e-12)
-        if not np.all(inside):
-            return None
-    return node
+        return bool(np.all((lo_d >= -reach - 1e-12) & (lo_d + extent <= reach + 1e-12)))
+
+    node = result.node_containing(goal_point)
+    if node is not None and node in result.attractors:
+        return node if near_enough(node) else None
+    # Ties in the box: the nearer the centre.
+    near = [a for a in result.attractors if dist(a)[0] < 0.05 and near_enough(a)]
+    return min(near, key=dist) if near else None
 
 
 def _boundary_cells(grid: Grid, mask: np.ndarray) -> np.ndarray:

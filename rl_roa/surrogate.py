@@ -202,7 +202,8 @@ def _merge(
 
     With an ``anchor`` (and the state ``grid``) the images of a duplicate are averaged as
     offsets from it, like the targets: averaged relative to the input, two images either
-    side of the anchor's antipode would average to the input, half a period off.
+    side of the input's antipode would average to the input, half a period off. The merged
+    images are then ``anchor + mean(wrap(y - anchor))``, possibly outside X's box.
     """
     m = Y.shape[1]
     if anchor is not None:  # x + wrap(y - anchor) averages as the targets do; then back
@@ -563,8 +564,8 @@ class GPSurrogate(SurrogateBase):
             near zero all over X, while ``y - x`` runs across X and jumps by a period at
             the antipode of the attractor's angle: on the acrobot's swing-up at τ = 40 s
             (625 pairs) μ ± zσ held 95 % of held-out images with an anchor and 89 % without
-            (RESULTS §4, session 8). Exact GP only: ``method="auto"`` then stays exact (and
-            subsamples above ``inducing_threshold``).
+            (``benchmarks/paper_run/acro_outside/scratch_runs.md``). Exact GP only:
+            ``method="auto"`` then stays exact (and subsamples above ``inducing_threshold``).
 
         Returns
         -------
@@ -961,7 +962,9 @@ class GPSurrogate(SurrogateBase):
             from rl_roa.svgp import SVGPSurrogate
 
             return SVGPSurrogate._from_state(state, path)
-        if state.get("format") not in (_FORMAT_VERSION, _FORMAT_ANCHORED):
+        if state.get("format") not in (_FORMAT_VERSION, _FORMAT_ANCHORED) or (
+            state["format"] == _FORMAT_ANCHORED and state.get("anchor") is None
+        ):
             raise ValueError(f"unknown GPSurrogate file format {state.get('format')!r} in {path}")
         g = state["grid"]
         grid = Grid(g["lower"], g["upper"], g["shape"], g["periodic"])

@@ -138,6 +138,8 @@ def test_a_failing_audit_recomputes_the_map_within_audit_rounds():
     assert run.analysis.rule == "strict"
     assert run.analysis.metadata["rule_fallback"] == "strict"
     assert run.history[-1]["rule_fallback"] == "strict"
+    # What the rejected down-set RoA held of X in non-attracting Morse sets, for reports.
+    assert 0.0 <= run.history[-1]["recurrent_in_roa_downset"] <= 1.0
     assert run.audit is not None and run.audit.checked == 30 and run.audit.failed == 0
     assert run.pairs.propagations == step.propagations
 

@@ -266,6 +266,7 @@ def test_anchored_images_learn_a_map_gathering_at_an_attractor(circle):
     assert err_plain > 20 * err_anchored, (err_plain, err_anchored)
     mean, std = anchored.predict(near)
     np.testing.assert_allclose(circle.wrap(mean)[:, 0], _gather_at_top(near)[:, 0], atol=1e-2)
+    assert np.all(np.abs(mean[:, 0] - near[:, 0]) <= np.pi)  # predict's promise: next to x
     assert np.all(std < 1e-2)
     # conditioning on more pairs keeps the anchor
     X2 = sample_states(circle, 20, method="uniform", seed=7)
