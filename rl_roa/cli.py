@@ -179,8 +179,6 @@ def _analyze(args: argparse.Namespace) -> int:
     head = {"env": args.env, "controller": args.controller, "method": args.method, "tau": phi.tau}
     if args.follow_outside:
         head["follow_outside"] = True
-    if args.truth_horizon is not None:
-        head["truth_horizon"] = args.truth_horizon
     if args.method == "gpmg" and args.targets != "displacement":
         head["targets"] = args.targets
     return _report(
@@ -317,6 +315,8 @@ def _report(
         "seconds_ground_truth": round(t_truth, 3),
         "stages": {k: round(v, 4) for k, v in result.seconds.items()},
     }
+    if truth is not None:
+        summary.update(_truth_setting(truth))
     if truth is not None and node is not None:
         summary.update(result.compare(node, truth.true_fraction))
     strict = result.under_strict()
@@ -358,6 +358,14 @@ def _print_summary(summary: dict, out: Path) -> None:
     print(f"wrote {out}/result.json and figures")
 
 
+def _truth_setting(truth) -> dict:
+    """What the scores are measured against: the truth's horizon and its rule at X's edge."""
+    return {
+        "truth_horizon": truth.params["horizon"],
+        "truth_exits_fail": truth.params["exits_fail"],
+    }
+
+
 def _baseline(args: argparse.Namespace, phi, grid, truth, out: Path) -> int:
     """``--method llqr|lsos|lnn``: a Lyapunov baseline, scored like GPMG and TopMG."""
     from rl_roa.baselines import estimate_roa
@@ -375,7 +383,7 @@ def _baseline(args: argparse.Namespace, phi, grid, truth, out: Path) -> int:
         "seconds": round(estimate.seconds, 3),
     }
     if truth is not None:
-        summary.update(estimate.compare(truth.true_fraction))
+        summary.update(_truth_setting(truth), **estimate.compare(truth.true_fraction))
     estimate.plot(out / "roa.png", true_fraction=None if truth is None else truth.true_fraction)
     estimate.to_json(out / "analysis.json")
     (out / "result.json").write_text(json.dumps({"summary": summary}, default=str, indent=1))

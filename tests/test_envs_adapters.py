@@ -124,6 +124,7 @@ def test_downset_roa_holding_the_oscillating_set_is_reported(tmp_path, capsys):
     held = json.loads((tmp_path / "downset" / "result.json").read_text())
     assert held["summary"]["recurrent_in_roa"] > 0.2 and "non-attracting Morse sets" in out
     assert held["summary"]["false_positive"] > 0.2  # what the note warns of
+    assert held["summary"]["truth_exits_fail"] is True and held["summary"]["truth_horizon"] > 0
     # Reported beside it, the strict RoA of the same Morse graph leaves that set out.
     assert held["summary"]["coverage_strict"] < held["summary"]["coverage"] - 0.2
     assert held["summary"]["false_positive_strict"] <= 0.01

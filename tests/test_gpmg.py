@@ -145,6 +145,7 @@ def test_acrobot_swing_up_certified_when_followed_outside_x(tmp_path, capsys):
     payload = json.loads((tmp_path / "result.json").read_text())
     summary = payload["summary"]
     assert summary["propagations"] <= 1_250_000 and summary["follow_outside"] is True
+    assert "truth_horizon" not in summary  # --no-ground-truth: no truth, nothing scored
     assert summary["coverage"] >= 0.95
     assert summary["audit_checked"] == 20 and summary["counterexamples"] == 0  # all arrive
     analysis = json.loads((tmp_path / "analysis.json").read_text())

@@ -316,6 +316,10 @@ def test_anchored_duplicates_average_as_offsets_from_the_anchor(circle):
     assert gp.info["n_duplicates"] == 1
     row = np.flatnonzero(np.all(gp.X == [0.0, 0.2], axis=1))
     np.testing.assert_allclose(circle.wrap(gp.Y[row])[0], [np.pi, 0.1], atol=1e-12)
+    # condition() merges the same way (a third image of that input, again near the top)
+    more = gp.condition(np.r_[X, [[0.0, 0.2]]], np.r_[Y, [[-np.pi + 0.05, 0.1]]])
+    row = np.flatnonzero(np.all(more.X == [0.0, 0.2], axis=1))
+    np.testing.assert_allclose(circle.wrap(more.Y[row])[0], [np.pi + 0.05 / 3, 0.1], atol=1e-12)
 
 
 def test_anchored_targets_with_exogenous_inputs(circle):
