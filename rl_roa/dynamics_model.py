@@ -66,6 +66,9 @@ _DTYPE = torch.float64
 #: Elements of the largest (batch, points, features) temporary of a rollout step (2 MiB:
 #: larger blocks were slower, page faults on every allocation).
 _BLOCK_ELEMENTS = 2**18
+#: States (samples x start states) rolled out together, and per call of the controller.
+_POLICY_STATES = 2**19
+_POLICY_BATCH = 2**16
 
 
 class ModelMapWarning(UserWarning):
@@ -971,22 +974,34 @@ class ModelMap:
         self._rolled = 0
         low, up, per = grid.lower, grid.upper, grid.periodic
         in_grid = model.gp.input_grid
+        # The policy sees many blocks at once: an SB3 predict call costs ~0.7 ms beyond its
+        # arithmetic, which at one call per block and step was a third of the rollout.
+        big = max(chunk, _POLICY_STATES // s)
         with torch.no_grad():
             for start in progress(
-                range(0, p, chunk), desc="model rollouts", disable=not show_progress
+                range(0, p, big), desc="model rollouts", disable=not show_progress
             ):
-                xs = np.broadcast_to(
-                    x0[start : start + chunk], (s, len(x0[start : start + chunk]), m)
-                )
+                xs = np.broadcast_to(x0[start : start + big], (s, len(x0[start : start + big]), m))
                 x = np.array(xs, dtype=np.float64)  # (S, Pc, M)
                 pc = x.shape[1]
                 active = np.ones((s, pc), dtype=bool)
                 for _ in range(self.n_steps):
                     flat = x.reshape(-1, m)
                     wrapped = grid.wrap(np.where(np.isfinite(flat), flat, 0.0))
-                    u = model._actions(self.controller, wrapped)
-                    feats = GPSurrogate._features(in_grid, np.c_[wrapped, u])
-                    disp = smp.displacement(feats.reshape(s, pc, -1)).numpy()
+                    u = np.concatenate(
+                        [
+                            model._actions(self.controller, wrapped[i : i + _POLICY_BATCH])
+                            for i in range(0, len(wrapped), _POLICY_BATCH)
+                        ]
+                    )
+                    feats = GPSurrogate._features(in_grid, np.c_[wrapped, u]).reshape(s, pc, -1)
+                    disp = np.concatenate(
+                        [
+                            smp.displacement(feats[:, j : j + chunk]).numpy()
+                            for j in range(0, pc, chunk)
+                        ],
+                        axis=1,
+                    )
                     with np.errstate(invalid="ignore"):
                         new = x + np.where(np.isfinite(u).all(1).reshape(s, pc, 1), disp, np.nan)
                     if self.outside == "clip":
