@@ -66,8 +66,10 @@ _DTYPE = torch.float64
 #: Elements of the largest (batch, points, features) temporary of a rollout step (2 MiB:
 #: larger blocks were slower, page faults on every allocation).
 _BLOCK_ELEMENTS = 2**18
-#: States (samples x start states) rolled out together, and per call of the controller.
-_POLICY_STATES = 2**19
+#: States (samples x start states) rolled out together, and per call of the controller:
+#: at 2^14 Pendulum-v1 cells, 2^15 states took the analysis from 141 s to 108 s, at 548 MB
+#: peak RSS against 459 MB (2^19: 112 s, 1.7 GB).
+_POLICY_STATES = 2**15
 _POLICY_BATCH = 2**16
 
 
