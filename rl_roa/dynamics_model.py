@@ -66,10 +66,12 @@ _DTYPE = torch.float64
 #: Elements of the largest (batch, points, features) temporary of a rollout step (2 MiB:
 #: larger blocks were slower, page faults on every allocation).
 _BLOCK_ELEMENTS = 2**18
-#: States (samples x start states) rolled out together, and per call of the controller:
-#: at 2^14 Pendulum-v1 cells, 2^15 states took the analysis from 141 s to 108 s, at 548 MB
-#: peak RSS against 459 MB (2^19: 112 s, 1.7 GB).
+#: States (samples x start states) rolled out together, with one controller call a step:
+#: at 2^14 Pendulum-v1 cells, 2^15 states took the analysis from 141 s to 104 s, at 496 MB
+#: peak RSS against 459 MB (2^19: 112 s, 1.7 GB). SB3's actions differ in the last float32
+#: bit with the batch size, so results can differ by that much from the old layout.
 _POLICY_STATES = 2**15
+#: Most states the controller is given in one call (bounds its temporaries).
 _POLICY_BATCH = 2**16
 
 
@@ -562,7 +564,7 @@ class DynamicsModel:
             if idx.size == 0:
                 break
             xa = self.grid.wrap(x[idx])
-            u = self._actions(controller, xa)
+            u = self._batched_actions(controller, xa)
             ok = np.all(np.isfinite(u), axis=1)
             step = np.full_like(xa, np.nan)
             if ok.any():
@@ -572,6 +574,17 @@ class DynamicsModel:
             x[idx] = step
             active[idx] = self.grid.contains(x[idx])
         return x
+
+    def _batched_actions(self, controller: Callable, states: np.ndarray) -> np.ndarray:
+        """:meth:`_actions` in calls of at most ``_POLICY_BATCH`` states."""
+        if len(states) <= _POLICY_BATCH:
+            return self._actions(controller, states)
+        return np.concatenate(
+            [
+                self._actions(controller, states[i : i + _POLICY_BATCH])
+                for i in range(0, len(states), _POLICY_BATCH)
+            ]
+        )
 
     def _actions(self, controller: Callable, states: np.ndarray) -> np.ndarray:
         with np.errstate(invalid="ignore", over="ignore"):
@@ -978,7 +991,7 @@ class ModelMap:
         in_grid = model.gp.input_grid
         # The policy sees many blocks at once: an SB3 predict call costs ~0.7 ms beyond its
         # arithmetic, which at one call per block and step was a third of the rollout.
-        big = max(chunk, _POLICY_STATES // s)
+        big = chunk * max(1, _POLICY_STATES // (s * chunk))
         with torch.no_grad():
             for start in progress(
                 range(0, p, big), desc="model rollouts", disable=not show_progress
@@ -988,32 +1001,27 @@ class ModelMap:
                 pc = x.shape[1]
                 active = np.ones((s, pc), dtype=bool)
                 for _ in range(self.n_steps):
-                    flat = x.reshape(-1, m)
+                    live = np.flatnonzero(active.any(axis=0))  # a sample still moving
+                    if live.size == 0:
+                        break
+                    xl, nl = x[:, live], len(live)
+                    flat = xl.reshape(-1, m)
                     wrapped = grid.wrap(np.where(np.isfinite(flat), flat, 0.0))
-                    u = np.concatenate(
-                        [
-                            model._actions(self.controller, wrapped[i : i + _POLICY_BATCH])
-                            for i in range(0, len(wrapped), _POLICY_BATCH)
-                        ]
-                    )
-                    feats = GPSurrogate._features(in_grid, np.c_[wrapped, u]).reshape(s, pc, -1)
-                    disp = np.concatenate(
-                        [
-                            smp.displacement(feats[:, j : j + chunk]).numpy()
-                            for j in range(0, pc, chunk)
-                        ],
-                        axis=1,
-                    )
+                    u = model._batched_actions(self.controller, wrapped)
+                    feats = GPSurrogate._features(in_grid, np.c_[wrapped, u]).reshape(s, nl, -1)
+                    disp = np.empty((s, nl, m))
+                    for j in range(0, nl, chunk):
+                        disp[:, j : j + chunk] = smp.displacement(feats[:, j : j + chunk]).numpy()
                     with np.errstate(invalid="ignore"):
-                        new = x + np.where(np.isfinite(u).all(1).reshape(s, pc, 1), disp, np.nan)
+                        new = xl + np.where(np.isfinite(u).all(1).reshape(s, nl, 1), disp, np.nan)
                     if self.outside == "clip":
                         new = _clip_to_box(grid, new)
-                    x = np.where(active[..., None], new, x)
+                    moving = active[:, live]
+                    xl = np.where(moving[..., None], new, xl)
                     with np.errstate(invalid="ignore"):
-                        inside = np.all(((x >= low) & (x <= up)) | per, axis=-1)
-                    active &= inside & np.all(np.isfinite(x), axis=-1)
-                    if not active.any():
-                        break
+                        inside = np.all(((xl >= low) & (xl <= up)) | per, axis=-1)
+                    active[:, live] = moving & inside & np.all(np.isfinite(xl), axis=-1)
+                    x[:, live] = xl
                 self._escaped += int(np.count_nonzero(~active))
                 self._rolled += active.size
                 sl = slice(start, start + pc)
