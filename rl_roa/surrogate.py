@@ -228,6 +228,7 @@ def _prepare_pairs(X, Y, grid: Grid, nu, periodic_targets, input_grid, anchor=No
         raise TypeError(f"grid must be a Grid, got {type(grid).__name__}")
     if nu not in (1.5, 2.5):
         raise ValueError(f"nu must be 1.5 or 2.5 (Matérn with nu > 1), got {nu!r}")
+    anchor = _check_anchor(grid, anchor)
     m = grid.ndim
     in_grid = _check_input_grid(grid, input_grid)
     X = np.asarray(X, dtype=np.float64)
@@ -619,12 +620,10 @@ class GPSurrogate(SurrogateBase):
             raise ValueError(f"min_noise must be in (0, {_NOISE_MAX}), got {min_noise!r}")
         if int(max_iter) != max_iter or max_iter < 1:
             raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
-        if not isinstance(grid, Grid):
-            raise TypeError(f"grid must be a Grid, got {type(grid).__name__}")
-        anchor = _check_anchor(grid, anchor)
         X, Y, in_grid, lifted, n_input, n_dup = _prepare_pairs(
             X, Y, grid, nu, "wrap" if anchor is not None else periodic_targets, input_grid, anchor
         )
+        anchor = _check_anchor(grid, anchor)  # validated by _prepare_pairs already
         m = grid.ndim
         rng = np.random.default_rng(seed)
         notes: list[str] = []
