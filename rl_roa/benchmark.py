@@ -75,6 +75,8 @@ class Row:
 
 
 ANALYTIC = ("gpmg", "topmg", "llqr", "lsos", "lnn")
+# The paper's Acro (Hybrid) figures, shared by the strict row and the row in its reading.
+ACRO_HYBRID_PAPER = {"lnn": (0.14, 533e6), "topmg": (0.99, 2.1e9), "gpmg": (1.0, 2.5e6)}
 ROWS: tuple[Row, ...] = (
     Row(
         "quad-learned",
@@ -214,7 +216,7 @@ ROWS: tuple[Row, ...] = (
         "hybrid",
         20,
         ("gpmg", "topmg"),
-        {"lnn": (0.14, 533e6), "topmg": (0.99, 2.1e9), "gpmg": (1.0, 2.5e6)},
+        ACRO_HYBRID_PAPER,
         gpmg=(1500, 0, 10),
         quick_subdiv=12,
         quick_gpmg=(400, 0, 10),
@@ -233,7 +235,7 @@ ROWS: tuple[Row, ...] = (
         "hybrid",
         16,
         ("gpmg", "topmg"),
-        {"lnn": (0.14, 533e6), "topmg": (0.99, 2.1e9), "gpmg": (1.0, 2.5e6)},
+        ACRO_HYBRID_PAPER,
         gpmg=(312, 0, 10),
         quick_subdiv=12,
         quick_gpmg=(312, 0, 10),
