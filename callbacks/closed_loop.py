@@ -3,7 +3,7 @@
 Functions and classes
 ---------------------
 resolve_system
-    Find the batched dynamics (``step_batch``, ``obs_from_state``, state box, ...) of an env.
+    Find the system of an env: declared batched dynamics, else its own simulator.
 PolicyFunction
     An SB3 policy as a batched state -> normalised action function.
 ClosedLoopMap
@@ -27,6 +27,7 @@ import numpy as np
 
 from rl_roa.closed_loop import ClosedLoopMap
 from rl_roa.grid import Grid
+from rl_roa.system import SimulatorSystem, UnknownStateError, state_grid
 
 __all__ = ["ClosedLoopMap", "PolicyFunction", "resolve_system", "system_grid"]
 
@@ -37,34 +38,48 @@ def _is_system(obj: Any) -> bool:
     return all(hasattr(obj, name) for name in _REQUIRED)
 
 
-def resolve_system(env: gym.Env | str | Any) -> Any:
-    """The batched dynamics behind an environment.
+def _make(env_id: str | gym.envs.registration.EnvSpec) -> gym.Env:
+    if isinstance(env_id, str) and env_id.startswith("rl_roa/"):
+        importlib.import_module("rl_roa.envs")
+    try:
+        return gym.make(env_id)
+    except gym.error.Error as exc:
+        raise ValueError(f"cannot make env {env_id!r}: {exc}") from exc
+
+
+def resolve_system(
+    env: gym.Env | str | Any, *, simulator: bool = True, **simulator_kwargs: Any
+) -> Any:
+    """The :class:`rl_roa.system.System` behind an environment, by what the env offers.
+
+    Tried in this order (DESIGN §4.1):
+
+    1. *declared*: a system object (returned as is), an env whose ``unwrapped`` has the
+       system attributes (the ``rl_roa/...`` benchmark envs), or an adapter of
+       :mod:`rl_roa.envs` (Gymnasium's ``Pendulum-v1``, ``MountainCarContinuous-v0``);
+    2. *simulator-backed* (``simulator=True``): an env whose state can be read and written
+       (:class:`rl_roa.system.SimulatorSystem`, which then steps ``env`` itself: pass a
+       private instance).
 
     Parameters
     ----------
     env : gymnasium.Env, str or system
-        A system object (returned as is), an env id (made with ``gymnasium.make``) or an env.
-        An env whose ``unwrapped`` has the system attributes (the ``rl_roa/...`` benchmark
-        envs) is its own system; otherwise an adapter of :mod:`rl_roa.envs` is asked
-        (Gymnasium's ``Pendulum-v1``, ``MountainCarContinuous-v0``).
-
-    Returns
-    -------
-    object
-        With ``state_space``, ``periodic``, ``dt``, ``n_substeps``, ``step_batch``,
-        ``obs_from_state`` (see the module docstring).
+        An env id is made with ``gymnasium.make``.
+    simulator : bool, default True
+        Allow the simulator-backed path.
+    **simulator_kwargs
+        Passed to :class:`~rl_roa.system.SimulatorSystem` (``state_space``, ``periodic``,
+        ``terminal``, ``goal``).
 
     Raises
     ------
-    ValueError
-        When no batched dynamics can be found; the message says what to provide.
+    rl_roa.system.UnknownStateError
+        When no path applies; the message says what to provide.
     """
     if _is_system(env) and not isinstance(env, gym.Wrapper):
         return env
     if isinstance(env, str | gym.envs.registration.EnvSpec):
-        if isinstance(env, str) and env.startswith("rl_roa/"):
-            importlib.import_module("rl_roa.envs")
-        env = gym.make(env)
+        env = _make(env)
     if not isinstance(env, gym.Env):
         raise TypeError(f"env must be a gymnasium.Env, an env id or a system, got {env!r}")
     if _is_system(env.unwrapped):
@@ -75,25 +90,20 @@ def resolve_system(env: gym.Env | str | Any) -> Any:
         return adapter_for(env)
     except (ImportError, ValueError):
         pass
+    if simulator:
+        return SimulatorSystem(env, **simulator_kwargs)
     spec = getattr(env, "spec", None)
-    raise ValueError(
-        f"no batched dynamics for {spec.id if spec else env!r}: the RoA analysis needs an "
-        "object with state_space, periodic, dt, step_batch(states, actions) and "
-        "obs_from_state(states) (rl_roa/... envs have them; rl_roa.envs adapts Pendulum-v1). "
-        "Pass system=... to the callback."
+    raise UnknownStateError(
+        f"no batched dynamics for {spec.id if spec else type(env.unwrapped).__name__}: pass "
+        "system=... (an object with state_space, periodic, dt, step_batch and obs_from_state), "
+        "let the simulator be stepped (an env whose state can be read and written), or use "
+        "source='model' (recorded transitions only)"
     )
 
 
-def system_grid(system: Any, subdiv: int | None = None) -> Grid:
-    """Grid of the system's state box with ``2**subdiv`` cells (default ``min(6 M, 16)``)."""
-    low = np.asarray(system.state_space.low, dtype=np.float64)
-    high = np.asarray(system.state_space.high, dtype=np.float64)
-    if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
-        raise ValueError(f"the state box must be bounded to make a grid, got {low} .. {high}")
-    m = low.size
-    if subdiv is None:
-        subdiv = min(6 * m, 16)
-    return Grid.from_subdiv(low, high, int(subdiv), np.asarray(system.periodic, dtype=bool))
+def system_grid(system: Any, subdiv: int | None = None, memory_limit: int | None = None) -> Grid:
+    """Grid of the system's state box (:func:`rl_roa.system.state_grid`)."""
+    return state_grid(system, subdiv, memory_limit)
 
 
 class PolicyFunction:

@@ -3,8 +3,9 @@
 Wrappers
 --------
 TransitionRecorder
-    Records ``(state, action, next_state, terminated, truncated, dt)`` of every step into a
-    bounded ring buffer, leaving observations, rewards and infos untouched.
+    Records ``(state, observation, action, reward, next_state, terminated, truncated, dt)``
+    of every step into a bounded ring buffer, leaving observations, rewards and infos
+    untouched.
 
 The buffer is reachable through any SB3 ``VecEnv``::
 
@@ -20,10 +21,17 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from rl_roa.system import UnknownStateError, read_state, state_access
+
 __all__ = ["TransitionRecorder", "STATE_SOURCES", "join_transitions"]
 
-#: Where the recorder may read the true state from, in the order ``"auto"`` tries them.
-STATE_SOURCES = ("info", "unwrapped", "fn", "observation")
+#: Where the recorder may read the true state from, in the order ``"auto"`` tries them:
+#: ``info["state"]``, ``unwrapped.state``, MuJoCo's ``qpos``/``qvel``, a user's
+#: ``unwrapped.get_state()``, ``state_fn``, the observation.
+STATE_SOURCES = ("info", "unwrapped", "mujoco", "methods", "fn", "observation")
+#: Flat observations up to this many entries are recorded beside the states (to learn
+#: ``obs_from_state`` when an env offers none).
+MAX_RECORDED_OBS = 1024
 
 
 class _Ring:
@@ -76,11 +84,12 @@ class TransitionRecorder(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstr
         ``state_fn(env, observation, info) -> array_like`` giving the true state. Used when
         ``state_source="fn"``, or by ``"auto"`` when neither ``info["state"]`` nor
         ``env.unwrapped.state`` exists.
-    state_source : {"auto", "info", "unwrapped", "fn", "observation"}, default "auto"
-        Where the state comes from. ``"auto"`` takes the first that works of
-        ``info["state"]``, ``env.unwrapped.state``, ``state_fn``, and the observation itself
-        (a flat numeric ``Box`` observation only). The choice is made at ``reset`` and kept
-        until the next one.
+    state_source : {"auto", "info", "unwrapped", "mujoco", "methods", "fn", "observation"}
+        Where the state comes from (default ``"auto"``). ``"auto"`` takes the first that
+        works of ``info["state"]``, ``env.unwrapped.state``, a MuJoCo env's
+        ``concat(data.qpos, data.qvel)``, ``env.unwrapped.get_state()`` (with a
+        ``set_state``), ``state_fn``, and the observation itself (a flat numeric ``Box``
+        observation only). The choice is made at ``reset`` and kept until the next one.
     dt : float, optional
         Time between two steps in seconds. Default: ``env.unwrapped.dt`` if it exists, else
         NaN (then a consumer of the transitions must be given ``dt``).
@@ -148,8 +157,24 @@ class TransitionRecorder(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstr
         self._state: np.ndarray | None = None
         self._rings = {
             name: _Ring(self.capacity)
-            for name in ("states", "actions", "next_states", "terminated", "truncated", "episode")
+            for name in (
+                "states",
+                "observations",
+                "actions",
+                "rewards",
+                "next_states",
+                "terminated",
+                "truncated",
+                "episode",
+            )
         }
+        space = env.observation_space
+        self._record_obs = (
+            isinstance(space, gym.spaces.Box)
+            and np.issubdtype(space.dtype, np.number)
+            and 0 < int(np.prod(space.shape)) <= MAX_RECORDED_OBS
+        )
+        self._obs = None
 
     # ------------------------------------------------------------------ state extraction
     def _try_source(self, source: str, obs, info: dict) -> np.ndarray | None:
@@ -157,6 +182,13 @@ class TransitionRecorder(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstr
             value = info.get("state") if isinstance(info, dict) else None
         elif source == "unwrapped":
             value = getattr(self.env.unwrapped, "state", None)
+        elif source in ("mujoco", "methods"):
+            try:
+                if state_access(self.env) != source:
+                    return None
+            except UnknownStateError:
+                return None
+            value = read_state(self.env.unwrapped, source)
         elif source == "fn":
             value = None if self.state_fn is None else self.state_fn(self.env, obs, info)
         else:  # observation
@@ -200,6 +232,7 @@ class TransitionRecorder(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstr
         """Reset the wrapped env and read the initial state; returns its ``(obs, info)``."""
         obs, info = self.env.reset(seed=seed, options=options)
         self._state = self._read_state(obs, info, at_reset=True)
+        self._obs = obs
         self._episode += 1
         return obs, info
 
@@ -212,13 +245,17 @@ class TransitionRecorder(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstr
         next_state = self._read_state(obs, info, at_reset=False)
         rings = self._rings
         rings["states"].append(self._state)
+        if self._record_obs:
+            rings["observations"].append(np.array(self._obs, dtype=np.float32).reshape(-1))
         rings["actions"].append(np.array(action, dtype=np.float64).reshape(-1))
+        rings["rewards"].append(np.asarray(float(reward)))
         rings["next_states"].append(next_state)
         rings["terminated"].append(np.asarray(bool(terminated)))
         rings["truncated"].append(np.asarray(bool(truncated)))
         rings["episode"].append(np.asarray(self._episode, dtype=np.int64))
         self.n_recorded += 1
         self._state = next_state
+        self._obs = obs
         return obs, reward, terminated, truncated, info
 
     # ------------------------------------------------------------------ buffer access
@@ -228,7 +265,10 @@ class TransitionRecorder(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstr
         Returns
         -------
         dict
-            ``states`` and ``next_states`` (N, M) float64; ``actions`` (N, A) float64;
+            ``states`` and ``next_states`` (N, M) float64; ``observations`` (N, D) float32,
+            the flat observation at ``states`` (D = 0 when not recorded: not a flat numeric
+            Box of at most :data:`MAX_RECORDED_OBS` entries); ``actions`` (N, A) float64;
+            ``rewards`` (N,) float64;
             ``terminated``, ``truncated`` (N,) bool; ``episode`` (N,) int64, a counter of
             resets (transitions of one episode are consecutive); ``dt`` (N,) float64;
             ``n_recorded`` () int64, the total recorded including overwritten ones.
@@ -236,9 +276,12 @@ class TransitionRecorder(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstr
         r = self._rings
         m = 0 if self._state is None else self._state.size
         states = r["states"].ordered((m,), np.float64)
+        n_obs = int(np.prod(self.observation_space.shape or (0,))) if self._record_obs else 0
         out = {
             "states": states,
+            "observations": r["observations"].ordered((n_obs,), np.float32),
             "actions": r["actions"].ordered(self.action_space.shape or (1,), np.float64),
+            "rewards": r["rewards"].ordered((), np.float64),
             "next_states": r["next_states"].ordered((states.shape[1],), np.float64),
             "terminated": r["terminated"].ordered((), bool),
             "truncated": r["truncated"].ordered((), bool),
@@ -260,7 +303,16 @@ class TransitionRecorder(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstr
 
 
 #: The per-step columns :func:`join_transitions` joins across sub-envs.
-TRANSITION_KEYS = ("states", "actions", "next_states", "terminated", "truncated", "dt")
+TRANSITION_KEYS = (
+    "states",
+    "observations",
+    "actions",
+    "rewards",
+    "next_states",
+    "terminated",
+    "truncated",
+    "dt",
+)
 
 
 def join_transitions(
@@ -285,10 +337,11 @@ def join_transitions(
     else:
         shares = [int(last) // n + (i < int(last) % n) for i in range(n)]
     parts = [
-        {k: b[k][max(0, len(b[k]) - q) :] for k in TRANSITION_KEYS}
+        {k: b[k][max(0, len(b[k]) - q) :] for k in TRANSITION_KEYS if k in b}
         for b, q in zip(buffers, shares, strict=True)
     ]
-    return {k: np.concatenate([p[k] for p in parts]) for k in TRANSITION_KEYS}
+    keys = [k for k in TRANSITION_KEYS if all(k in p for p in parts)]
+    return {k: np.concatenate([p[k] for p in parts]) for k in keys}
 
 
 def transitions_to_trajectories(

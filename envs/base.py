@@ -25,12 +25,13 @@ from __future__ import annotations
 
 import contextlib
 import sys
-from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+
+from rl_roa.system import BoxGoal, in_box, wrap_states
 
 __all__ = [
     "BoxGoal",
@@ -112,81 +113,6 @@ def fast_sin(a: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
 def fast_cos(a: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """``np.cos(a, out=out)`` in float64, from torch's kernels where faster (see above)."""
     return _trig("cos", a, out)
-
-
-def wrap_states(states: np.ndarray, low: np.ndarray, high: np.ndarray, periodic: np.ndarray):
-    """Wrap the periodic coordinates of ``states`` (N, M) into ``[low, high)`` (a new array)."""
-    out = np.array(states, dtype=np.float64, copy=True)
-    if np.any(periodic):
-        p = periodic
-        out[:, p] = low[p] + np.mod(out[:, p] - low[p], (high - low)[p])
-    return out
-
-
-def in_box(states, low: np.ndarray, high: np.ndarray, periodic: np.ndarray) -> np.ndarray:
-    """Whether each state (N, M) is finite and inside ``[low, high]`` off the periodic dims."""
-    x = np.atleast_2d(np.asarray(states, dtype=np.float64))
-    with np.errstate(invalid="ignore"):
-        ok = (x >= low) & (x <= high)
-    ok[:, periodic] = True
-    return np.all(ok & np.isfinite(x), axis=1)
-
-
-@dataclass(frozen=True)
-class BoxGoal:
-    """A box-shaped goal region ``|x - center| <= halfwidth`` (wrapped on periodic dims).
-
-    Parameters
-    ----------
-    center : ndarray, shape (M,)
-        Goal state (the centre of the box).
-    halfwidth : ndarray, shape (M,)
-        Tolerance per dimension (``np.inf`` for "any value").
-    periodic : ndarray of bool, shape (M,)
-        Periodic dimensions; differences along them are taken modulo ``period``.
-    period : ndarray, shape (M,)
-        Period of each periodic dimension (ignored elsewhere).
-    """
-
-    center: np.ndarray
-    halfwidth: np.ndarray
-    periodic: np.ndarray
-    period: np.ndarray
-
-    def difference(self, states) -> np.ndarray:
-        """``states - center``, wrapped into ``[-period/2, period/2)`` on periodic dims."""
-        d = np.asarray(states, dtype=np.float64) - self.center
-        if np.any(self.periodic):
-            p = self.periodic
-            half = self.period[p] / 2
-            d[..., p] = np.mod(d[..., p] + half, self.period[p]) - half
-        return d
-
-    @property
-    def free(self) -> np.ndarray:
-        """Dims the goal leaves free, bool of shape (M,).
-
-        An infinite halfwidth, or a periodic dim the box covers whole (``rl_roa/Ackermann-v1``'s
-        heading). Distances to the goal (shaped rewards) skip them: they have no target value.
-        """
-        hw = np.asarray(self.halfwidth, dtype=np.float64)
-        return np.isinf(hw) | (np.asarray(self.periodic) & (2.0 * hw >= self.period))
-
-    def contains(self, states) -> np.ndarray:
-        """Whether each state lies in the goal region.
-
-        Parameters
-        ----------
-        states : array_like, shape (N, M)
-
-        Returns
-        -------
-        ndarray of bool, shape (N,)
-            False for non-finite states.
-        """
-        d = self.difference(np.atleast_2d(states))
-        with np.errstate(invalid="ignore"):
-            return np.all(np.abs(d) <= self.halfwidth, axis=-1)
 
 
 class BenchmarkEnv(gym.Env[np.ndarray, np.ndarray]):

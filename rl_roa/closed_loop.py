@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from rl_roa.system import in_box
+
 __all__ = ["ClosedLoopMap"]
 
 
@@ -93,10 +95,7 @@ class ClosedLoopMap:
         return self._low.copy(), self._high.copy(), self._periodic.copy()
 
     def _inside(self, x: np.ndarray) -> np.ndarray:
-        with np.errstate(invalid="ignore"):
-            ok = (x >= self._low) & (x <= self._high)
-        ok[:, self._periodic] = True
-        return np.all(ok & np.isfinite(x), axis=1)
+        return in_box(x, self._low, self._high, self._periodic)
 
     def __call__(self, states) -> np.ndarray:
         """Images of states (N, M) after ``tau`` seconds."""
