@@ -40,13 +40,24 @@ from rl_roa.callbacks.recorder import (
 from rl_roa.callbacks.selection import package_versions, policy_sha256
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Figure, HParam, Logger
-from stable_baselines3.common.vec_env import DummyVecEnv
 
 from rl_roa.analysis import AnalysisResult
-from rl_roa.data import Pairs, rollout_pairs, sample_states, segment_trajectories
+from rl_roa.data import Pairs, pairs_from_images, sample_states, segment_trajectories
 from rl_roa.dynamics_model import DynamicsModel, system_outside
 from rl_roa.grid import Grid
 from rl_roa.rng import global_rng_kept
+from rl_roa.system import (
+    BoxGoal,
+    DataSystem,
+    ObservationModel,
+    SimulatorSystem,
+    UnknownStateError,
+    auto_tau,
+    auto_tau_from_transitions,
+    detect_periodic,
+    infer_box,
+    termination_rule,
+)
 
 __all__ = [
     "HISTORY_KEYS",
@@ -85,6 +96,8 @@ LOGGED_KEYS = (
     "counterexamples",
     "model_rmse",
     "extrapolating_share",
+    "tau",
+    "dropped_states",
 )
 #: Scalars kept per evaluation (in ``evaluations.npz`` and the report), NaN when unknown.
 HISTORY_KEYS = (
@@ -100,6 +113,16 @@ _FIG_EXCLUDE = ("stdout", "log", "json", "csv")
 
 class RoAAnalysisWarning(UserWarning):
     """An RoA analysis failed during training; it was logged and counted in ``roa/failures``."""
+
+
+class _NotReady(RuntimeError):
+    """The analysis cannot be set up yet (e.g. no recorded data to find the state box)."""
+
+
+#: Share of X's extent per dimension within which the goal attractor must lie around a
+#: point goal (or at least two cells): an attractor that merely contains the goal point
+#: certifies nothing about reaching it.
+POINT_GOAL_FRACTION = 0.05
 
 
 def simulated_ground_truth(
@@ -142,6 +165,29 @@ def simulated_ground_truth(
     return truth
 
 
+def _parse_goal(goal):
+    """``(point, halfwidth, predicate)`` of a goal given as a point, a box or a predicate."""
+    if goal is None:
+        return None, None, None
+    if isinstance(goal, BoxGoal):
+        return (
+            np.asarray(goal.center, dtype=np.float64),
+            np.asarray(goal.halfwidth, dtype=np.float64),
+            None,
+        )
+    if callable(goal):
+        return None, None, goal
+    if isinstance(goal, tuple) and len(goal) == 2:  # a box (low, high)
+        low, high = (np.asarray(g, dtype=np.float64).reshape(-1) for g in goal)
+        if low.shape != high.shape or not np.all(high >= low):
+            raise ValueError(f"a goal box (low, high) needs low <= high, got {goal!r}")
+        return (low + high) / 2, (high - low) / 2, None
+    point = np.asarray(goal, dtype=np.float64).reshape(-1)
+    if not np.all(np.isfinite(point)):
+        raise ValueError(f"goal must be finite, got {goal!r}")
+    return point, None, None
+
+
 @dataclass
 class _Snapshot:
     """The policy of one evaluation, as the analysis sees it (see ``RoACallback._snapshot``)."""
@@ -162,6 +208,36 @@ def _frozen_normalizer(vec_normalize):
         return None
     obs_rms = copy.deepcopy(vec_normalize.obs_rms)
     return lambda obs: vec_normalize._normalize_obs(obs, obs_rms)
+
+
+def _attractor_of_highest_reward(result: AnalysisResult, tr: dict[str, np.ndarray]) -> int:
+    """The attractor near which the recorded steps earned most (ties: the largest basin).
+
+    A step scores for an attractor when its next state lies within one cell of the
+    attractor's box; an attractor no step came near scores by its 16 nearest steps.
+    """
+    grid = result.grid
+    y = np.asarray(tr["next_states"], dtype=np.float64)
+    r = np.asarray(tr["rewards"], dtype=np.float64)
+    ok = np.all(np.isfinite(y), axis=1) & np.isfinite(r)
+    y, r = grid.wrap(y[ok]) if grid.periodic.any() else y[ok], r[ok]
+    if len(r) == 0:
+        return max(result.attractors, key=result.coverage)
+    scores = {}
+    for a in result.attractors:
+        d = result.morse_graph.nodes[a]
+        lo, hi = np.asarray(d["lower"]), np.asarray(d["upper"])
+        centre, half = (lo + hi) / 2, (hi - lo) / 2
+        gap = np.maximum(np.abs(grid.wrap_difference(y - centre)) - half, 0.0) / grid.width
+        dist = np.max(gap, axis=1)
+        near = dist <= 1.0
+        if not near.any():
+            near = np.argsort(dist)[: min(16, len(dist))]
+        scores[a] = float(np.mean(r[near]))
+    best = max(scores.values())
+    tol = 1e-9 * max(1.0, abs(best))
+    tied = [a for a, v in scores.items() if v >= best - tol]
+    return max(tied, key=result.coverage)
 
 
 def _as_true_fraction(value) -> np.ndarray:
@@ -393,7 +469,8 @@ class RoACallback(BaseCallback):
         *,
         system: Any = None,
         grid: Grid | None = None,
-        tau: float | None = None,
+        tau: float | str | None = None,
+        horizons: int = 8,
         confidence: float = 0.95,
         source: str = "probe",
         probe_budget: int = 40_000,
@@ -476,8 +553,13 @@ class RoACallback(BaseCallback):
             )
         if not 0.0 < float(confidence) < 1.0:
             raise ValueError(f"confidence must lie in (0, 1), got {confidence!r}")
-        if tau is not None and not (np.isfinite(tau) and tau > 0):
+        if isinstance(tau, str):
+            if tau != "auto":
+                raise ValueError(f"tau must be seconds, 'auto' or None, got {tau!r}")
+        elif tau is not None and not (np.isfinite(tau) and tau > 0):
             raise ValueError(f"tau must be a positive number of seconds, got {tau!r}")
+        if isinstance(horizons, bool) or not isinstance(horizons, int | np.integer) or horizons < 1:
+            raise ValueError(f"horizons must be an int >= 1, got {horizons!r}")
         if isinstance(grid, int | np.integer) and not isinstance(grid, bool):
             if grid < 1:
                 raise ValueError(f"grid as an int is log2 of the cell count, >= 1; got {grid}")
@@ -491,6 +573,7 @@ class RoACallback(BaseCallback):
         self.env = env
         self.grid = grid
         self.tau = tau
+        self.horizons = int(horizons)
         self.confidence = float(confidence)
         self.source = source
         self.probe_budget = int(probe_budget)
@@ -501,7 +584,7 @@ class RoACallback(BaseCallback):
         self.max_model_transitions = int(max_model_transitions)
         self.refine_rounds = int(refine_rounds)
         self.refine_points = int(refine_points)
-        self.goal = None if goal is None else np.asarray(goal, dtype=np.float64).reshape(-1)
+        self.goal, self._goal_halfwidth, self._goal_predicate = _parse_goal(goal)
         self.ground_truth = ground_truth
         self.figure_every = int(figure_every)
         self.rule = rule
@@ -547,6 +630,13 @@ class RoACallback(BaseCallback):
         self._probe_x: np.ndarray | None = None
         self._holdout_x: np.ndarray | None = None
         self._has_recorder = False
+        self._ready = False
+        self._tau_found = False
+        self._user_periodic = False
+        self._point_goal = False
+        self._goal_inferred = False
+        self.found: dict[str, Any] = {}
+        self.skipped = 0
         self.best_coverage = -np.inf
         self.best_eval_index: int | None = None
         self.best_timesteps: int | None = None
@@ -554,69 +644,44 @@ class RoACallback(BaseCallback):
         self.best_model_path: Path | None = None
 
     # ------------------------------------------------------------------ setup
-    def _find_system(self) -> Any:
-        if self.system is not None:
-            return resolve_system(self.system)
-        if self.env is not None:
-            return resolve_system(self.env)
+    def _private_env(self) -> gym.Env:
+        """A fresh instance of the training env, for the analysis alone to reset and step."""
         spec = self.training_env.get_attr("spec", indices=[0])[0]
         if spec is not None:
             if spec.id.startswith("rl_roa/"):
                 import rl_roa.envs  # noqa: F401  (registers the ids)
             # Only the bare env: SB3's Monitor (in the wrapper stack) cannot be recreated.
-            return resolve_system(gym.make(spec.id, **(spec.kwargs or {})))
-        venv = self.training_env.unwrapped
-        if isinstance(venv, DummyVecEnv):
-            return resolve_system(venv.envs[0])
-        raise ValueError(
-            "RoACallback cannot rebuild the training env (it has no spec); pass env=... or "
-            "system=..."
-        )
+            return gym.make(spec.id, **(spec.kwargs or {}))
+        # No spec (a user's class): a copy of the first sub-env, never the training one.
+        try:
+            return copy.deepcopy(self.training_env.get_attr("unwrapped", indices=[0])[0])
+        except Exception as exc:  # noqa: BLE001 - whatever stops the copy, say what to do
+            raise ValueError(
+                "RoACallback cannot rebuild the training env (it has no spec and does not copy: "
+                f"{exc}); pass env=... or system=..."
+            ) from exc
+
+    def _find_system(self) -> Any:
+        """Declared dynamics, else the env's own simulator, else None (data only)."""
+        if self.system is not None:
+            return resolve_system(self.system)
+        env = self.env if self.env is not None else self._private_env()
+        if isinstance(env, str):
+            env = gym.make(env) if not env.startswith("rl_roa/") else resolve_system(env)
+        try:
+            return resolve_system(env)
+        except UnknownStateError:
+            if self.source == "model":
+                return None  # a DataSystem is made from the first recorded transitions
+            raise
 
     def _init_callback(self) -> None:
-        self.system = self._find_system()
-        if not isinstance(self.grid, Grid):  # None or log2 of the cell count
-            self.grid = system_grid(self.system, self.grid)
-        if self.tau is None:
-            self.tau = float(getattr(self.system, "DEFAULT_TAU", 1.0))
-        self._goal_halfwidth = None
-        if self.goal is None:
-            goal = getattr(self.system, "goal", None)
-            centre = getattr(goal, "center", None)
-            if centre is not None:
-                self.goal = np.asarray(centre, dtype=np.float64).reshape(-1)
-                # The env's goal box: the goal attractor must lie in it (goal_attractor).
-                self._goal_halfwidth = getattr(goal, "halfwidth", None)
-            else:
-                warnings.warn(
-                    "RoACallback found no goal (env.goal.center); roa/coverage will be the "
-                    "largest attractor's coverage. Pass goal=... to choose one.",
-                    UserWarning,
-                    stacklevel=2,
-                )
-        if self.goal is not None and self.goal.shape != (self.grid.ndim,):
-            raise ValueError(f"goal must have {self.grid.ndim} entries, got {self.goal.tolist()}")
-        # Validates tau against the env's control period.
-        probe_map = ClosedLoopMap(self.system, lambda x: x, self.tau)
-        per_pair = probe_map.steps_per_call
-        n_probe = min(self.probe_budget // per_pair, self.max_probe)
-        if self.source in ("probe", "both") and n_probe < self.grid.ndim + 1:
-            raise ValueError(
-                f"probe_budget={self.probe_budget} buys {n_probe} probe rollouts of "
-                f"{per_pair} propagations; need at least {self.grid.ndim + 1}"
-            )
-        self._n_probe = n_probe
-        self._probe_x = sample_states(self.grid, max(n_probe, 1), "sobol", seed=self.seed)
-        self._holdout_x = (
-            sample_states(self.grid, self.n_holdout, "sobol", seed=self.seed + 1)
-            if self.n_holdout
-            else None
-        )
         self._has_recorder = bool(all(self.training_env.env_is_wrapped(TransitionRecorder)))
         if self.source in ("recorded", "both", "model") and not self._has_recorder:
             raise ValueError(
                 f"source={self.source!r} needs the training envs wrapped in TransitionRecorder"
             )
+        self.system = self._find_system()
         n_envs = self.training_env.num_envs
         if n_envs > 1 and self.eval_every_timesteps is None and self.eval_freq > 0:
             warnings.warn(
@@ -635,8 +700,157 @@ class RoACallback(BaseCallback):
             self._next_eval_timestep = self.num_timesteps + int(self.eval_every_timesteps)
         if self.callback_on_new_best is not None:
             self.callback_on_new_best.init_callback(self.model)
+        # Declared systems are known now; the others are completed from the recorded
+        # transitions at the first evaluation (box, periodic dims, observation, tau).
+        if self.system is not None and not isinstance(self.system, SimulatorSystem):
+            self._setup(None)
 
-    def _on_training_start(self) -> None:
+    # ------------------------------------------------------------------ setup
+    def _complete_simulator(self, system: SimulatorSystem, tr: dict | None) -> None:
+        """Fill in what a simulator-backed system lacks from the recorded transitions."""
+        found = self.found
+        found.update(system="simulator", state_access=system.access)
+        if tr is not None and len(tr["states"]) >= 4:
+            states, nxt = tr["states"], tr["next_states"]
+            if not system.periodic.any() and getattr(system.raw, "periodic", None) is None:
+                periodic, plo, phi_ = detect_periodic(states, nxt)
+                if periodic.any():
+                    system.periodic = periodic
+                    found["periodic_detected"] = periodic.tolist()
+            else:
+                plo = system.state_space.low if system.state_space is not None else None
+                phi_ = system.state_space.high if system.state_space is not None else None
+            if system.state_space is None:
+                lo, hi = infer_box(np.concatenate([states, nxt]), system.periodic, plo, phi_)
+                system.with_box(lo, hi)
+                system.box_source = "recorded"
+            if "rewards" in tr and len(tr["rewards"]) == len(states):
+                system.terminal = termination_rule(tr["terminated"], tr["rewards"])
+            if system.needs_observation_model and tr.get("observations") is not None:
+                obs = tr["observations"]
+                if len(obs) == len(states) and obs.size:
+                    system.learn_observation(states, obs)
+        if system.state_space is None:
+            raise _NotReady(
+                f"{system.ENV_ID}: the observation space is unbounded and no transitions are "
+                "recorded yet, so the state box is unknown (wrap the env in "
+                "TransitionRecorder, or pass system=... with a state_space)"
+            )
+        if system.needs_observation_model:
+            raise _NotReady(
+                f"{system.ENV_ID}: the observation of a given state is unknown (no _get_obs) "
+                "and no (state, observation) pairs are recorded yet (TransitionRecorder)"
+            )
+        found.update(system.config())
+
+    def _data_system(self, tr: dict | None) -> DataSystem:
+        """A data-only system (``source="model"``) from the recorded transitions."""
+        if tr is None or len(tr["states"]) < 8:
+            n = 0 if tr is None else len(tr["states"])
+            raise _NotReady(f"source='model' needs recorded transitions, the recorders hold {n}")
+        states, nxt = tr["states"], tr["next_states"]
+        periodic, plo, phi_ = detect_periodic(states, nxt)
+        lo, hi = infer_box(np.concatenate([states, nxt]), periodic, plo, phi_)
+        obs_model = None
+        obs = tr.get("observations")
+        same = obs is not None and obs.shape == states.shape and np.allclose(obs, states, 1e-5)
+        if obs is not None and obs.size and len(obs) == len(states) and not same:
+            obs_model = ObservationModel.fit(states, obs, periodic)
+        dt = float(tr["dt"][0]) if np.isfinite(tr["dt"][0]) else 1.0
+        space = self.training_env.action_space
+        system = DataSystem(lo, hi, periodic, dt, obs_model, action_space=space)
+        self.found.update(system.config())
+        return system
+
+    def _setup(self, tr: dict | None) -> None:
+        """Grid, tau, goal and probe states; raises :class:`_NotReady` until they can be found."""
+        if self.system is None:
+            self.system = self._data_system(tr)
+        elif isinstance(self.system, SimulatorSystem):
+            self._complete_simulator(self.system, tr)
+        if not isinstance(self.grid, Grid):  # None or log2 of the cell count
+            self.grid = system_grid(self.system, self.grid, self.memory_limit)
+        if self.goal is None and self._goal_predicate is None:
+            goal = getattr(self.system, "goal", None)
+            centre = getattr(goal, "center", None)
+            if centre is not None:
+                self.goal = np.asarray(centre, dtype=np.float64).reshape(-1)
+                # The env's goal box: the goal attractor must lie in it (goal_attractor).
+                self._goal_halfwidth = getattr(goal, "halfwidth", None)
+            elif self._has_recorder:
+                self._goal_inferred = True  # the attractor of the highest recorded reward
+            else:
+                warnings.warn(
+                    "RoACallback found no goal (env.goal.center) and records no rewards "
+                    "(TransitionRecorder); roa/coverage will be the largest attractor's "
+                    "coverage. Pass goal=... to choose one.",
+                    UserWarning,
+                    stacklevel=2,
+                )
+        if self.goal is not None and self._goal_halfwidth is None:
+            self._point_goal = True
+        if self.goal is not None and self.goal.shape != (self.grid.ndim,):
+            raise ValueError(f"goal must have {self.grid.ndim} entries, got {self.goal.tolist()}")
+        if self.tau is None and hasattr(self.system, "DEFAULT_TAU"):
+            self.tau = float(self.system.DEFAULT_TAU)
+        elif self.tau is None and isinstance(self.system, SimulatorSystem | DataSystem):
+            self.tau = "auto"
+        elif self.tau is None:
+            self.tau = 1.0
+        self._tau_found = self.tau == "auto"
+        if self._tau_found:
+            self.tau = self._auto_tau(tr)
+        # Validates tau against the env's control period.
+        probe_map = ClosedLoopMap(self.system, lambda x: x, self.tau)
+        per_pair = probe_map.steps_per_call
+        n_probe = min(self.probe_budget // per_pair, self.max_probe)
+        if self.source in ("probe", "both") and n_probe < self.grid.ndim + 1:
+            raise ValueError(
+                f"probe_budget={self.probe_budget} buys {n_probe} probe rollouts of "
+                f"{per_pair} propagations; need at least {self.grid.ndim + 1}"
+            )
+        self._n_probe = n_probe
+        self._probe_x = sample_states(self.grid, max(n_probe, 1), "sobol", seed=self.seed)
+        self._holdout_x = (
+            sample_states(self.grid, self.n_holdout, "sobol", seed=self.seed + 1)
+            if self.n_holdout
+            else None
+        )
+        self.found.update(
+            tau=float(self.tau),
+            grid_shape=list(self.grid.shape),
+            goal=(
+                "inferred from recorded rewards"
+                if self._goal_inferred
+                else "predicate"
+                if self._goal_predicate is not None
+                else None
+                if self.goal is None
+                else self.goal.tolist()
+            ),
+        )
+        self._ready = True
+
+    def _auto_tau(self, tr: dict | None) -> float:
+        """``tau="auto"`` (:func:`rl_roa.system.auto_tau`) for the current policy."""
+        dt = float(self.system.dt)
+        if self.source == "model":
+            if tr is None:
+                raise _NotReady("tau='auto' with source='model' needs recorded transitions")
+            tau, moved = auto_tau_from_transitions(tr["states"], tr["next_states"], self.grid, dt)
+        else:
+            controller = PolicyFunction(self.model.policy, self.system, self._obs_transform())
+            phi = ClosedLoopMap(self.system, controller, dt)
+            x = sample_states(self.grid, 64, "sobol", seed=self.seed + 2)
+            tau, moved = auto_tau(phi, self.grid, x, dt)
+        self.found["tau_rule"] = f"median cell moves {moved:.2f} cells in {tau:g} s"
+        return float(tau)
+
+    def _obs_transform(self):
+        vec_normalize = self.model.get_vec_normalize_env()
+        return None if vec_normalize is None else vec_normalize.normalize_obs
+
+    def _log_hparams(self) -> None:
         hparams = {
             "algorithm": type(self.model).__name__,
             "roa/tau": float(self.tau),
@@ -649,6 +863,9 @@ class RoACallback(BaseCallback):
             "roa/background": float(self.background),
             "roa/seed": float(self.seed),
         }
+        for key, value in self.found.items():
+            if isinstance(value, bool | int | float | str) and key not in ("tau",):
+                hparams[f"roa/found/{key}"] = value if isinstance(value, str) else float(value)
         for key in ("learning_rate", "gamma", "batch_size", "buffer_size", "tau"):
             value = getattr(self.model, key, None)
             if isinstance(value, int | float) and not isinstance(value, bool):
@@ -657,6 +874,10 @@ class RoACallback(BaseCallback):
             "hparams", HParam(hparams, {"roa/coverage": 0.0}), exclude=_FIG_EXCLUDE
         )
         self._roa_logger.dump(self.num_timesteps)
+
+    def _on_training_start(self) -> None:
+        if self._ready:
+            self._log_hparams()
         if self.callback_on_new_best is not None:
             self.callback_on_new_best.on_training_start(self.locals, self.globals)
 
@@ -715,16 +936,58 @@ class RoACallback(BaseCallback):
         return frac
 
     # ------------------------------------------------------------------ analysis
-    def _goal_node(self, result: AnalysisResult) -> int | None:
-        """The attractor holding the goal centre (:func:`rl_roa.refine.goal_attractor`).
+    def _goal_node(self, result: AnalysisResult, snap: _Snapshot) -> tuple[int | None, str]:
+        """The goal attractor and, when there is none, why.
 
-        Without a goal: the attractor of largest coverage.
+        A goal box: the attractor inside it grown by a margin
+        (:func:`rl_roa.refine.goal_attractor`); a point goal: the same rule with a
+        neighbourhood of ``max(2 cells, POINT_GOAL_FRACTION of X)``; a predicate: the
+        attractor of largest coverage whose cell centres all satisfy it; no goal: the
+        attractor of the highest recorded reward (ties: the largest basin), which must be as
+        tight as a point goal's. Without any of these: the attractor of largest coverage.
         """
         from rl_roa.refine import goal_attractor
 
-        if self.goal is None:
-            return max(result.attractors, key=result.coverage) if result.attractors else None
-        return goal_attractor(result, self.goal, self._goal_halfwidth)
+        if not result.attractors:
+            return None, "no attractor"
+        grid = result.grid
+        if self._goal_predicate is not None:
+            ok = [
+                a
+                for a in result.attractors
+                if np.all(
+                    self._goal_predicate(grid.cell_centers(result.morse_graph.nodes[a]["cells"]))
+                )
+            ]
+            if not ok:
+                return None, "no attractor lies inside the goal predicate"
+            return max(ok, key=result.coverage), ""
+        if self.goal is not None:
+            if self._point_goal:
+                node = goal_attractor(
+                    result,
+                    self.goal,
+                    np.zeros(grid.ndim),
+                    margin_fraction=POINT_GOAL_FRACTION,
+                )
+                where = "within the point goal's neighbourhood"
+            else:
+                node = goal_attractor(result, self.goal, self._goal_halfwidth)
+                where = "inside the goal box grown by its margin"
+            return node, "" if node is not None else f"no attractor lies {where}"
+        tr = snap.transitions
+        if self._goal_inferred and tr is not None and len(tr.get("rewards", ())):
+            node = _attractor_of_highest_reward(result, tr)
+            d = result.morse_graph.nodes[node]
+            extent = np.asarray(d["upper"]) - np.asarray(d["lower"])
+            reach = np.maximum(2 * grid.width, POINT_GOAL_FRACTION * grid.period)
+            if np.any(extent > 2 * reach + 1e-12):
+                return None, (
+                    f"the attractor of the highest recorded reward (node {node}) spans "
+                    f"{np.round(extent / grid.period, 3).tolist()} of X: too large to certify"
+                )
+            return node, ""
+        return max(result.attractors, key=result.coverage), ""
 
     def _snapshot(self, detach: bool) -> _Snapshot:
         """What one analysis needs from the training loop, taken at ``num_timesteps``.
@@ -745,8 +1008,9 @@ class RoACallback(BaseCallback):
         recorded, envs_seen, transitions = None, 0, None
         if self._has_recorder and self.source in ("recorded", "both"):
             recorded, envs_seen = self._recorded_pairs()
-        if self.source == "model":
-            transitions, envs_seen = self._recorded_transitions()
+        if self.source == "model" or (self._goal_inferred and self._has_recorder):
+            transitions, seen = self._recorded_transitions()
+            envs_seen = seen if self.source == "model" else envs_seen
         self._last_policy_sha256 = policy_sha256(policy)
         return _Snapshot(
             timesteps=int(self.num_timesteps),
@@ -765,6 +1029,10 @@ class RoACallback(BaseCallback):
         Also sets :attr:`last_result`. Raises whatever the analysis raises; the periodic
         evaluations catch it unless ``strict``.
         """
+        if not self._ready:
+            tr = self._recorded_transitions()[0] if self._has_recorder else None
+            with global_rng_kept():
+                self._setup(tr)
         with global_rng_kept():
             entry, result, sigma = self._analyze(self._snapshot(detach=False))
         self.last_result, self.last_sigma = result, sigma
@@ -790,7 +1058,9 @@ class RoACallback(BaseCallback):
             result, sigma, info = self._model_analysis(snap, controller, entry)
         else:
             result, sigma, info = self._gpmg_analysis(snap, phi, entry, rng)
-        node = self._goal_node(result)
+        node, reason = self._goal_node(result, snap)
+        if reason:
+            entry["goal_reason"] = reason
         entry["coverage"] = 0.0 if node is None else float(result.coverage(node))
         entry["goal_node"] = node
         entry["goal_attractor_size"] = (
@@ -803,7 +1073,7 @@ class RoACallback(BaseCallback):
         entry["morse_nodes"] = int(result.n_morse)
         entry["attractors"] = len(result.attractors)
         entry["confidence"] = self.confidence
-        propagations = phi.propagations
+        propagations = phi.propagations + entry.pop("_extra_propagations", 0)
         truth = self._truth(phi)
         if truth is not None:
             if node is None:
@@ -826,34 +1096,125 @@ class RoACallback(BaseCallback):
             timesteps=snap.timesteps,
             goal_node=node,
             policy_sha256=entry["policy_sha256"],
-            **info,
         )
+        result.metadata.update(info)  # may hold the horizon actually analysed ("tau")
         entry["seconds"] = time.perf_counter() - t0
         return entry, result, sigma
 
     def _gpmg_analysis(self, snap: _Snapshot, phi, entry: dict[str, Any], rng):
-        """GPMG on rollouts of the true closed loop (probes) and/or recorded segments."""
+        """GPMG on rollouts of the true closed loop (probes) and/or recorded segments.
+
+        The goal's basin is the same at every horizon, while its attractor tightens as the
+        images gather. So when the map at ``tau`` shows no goal attractor (or ``tau`` was
+        found by the two-cell rule, which only rules out the shortest horizons), the probes'
+        images are run on, doubling the horizon up to ``horizons - 1`` times, until most of
+        them gather in a point goal's neighbourhood; the GP then models the images as
+        offsets from where they gather (``anchor``), and one more doubling is tried if the
+        goal attractor is still missing. A declared or given ``tau`` is analysed as it is.
+        ``entry["tau"]`` is the horizon of the reported map.
+        """
+        grid = self.grid
+        probe = self.source in ("probe", "both")
+        x0 = self._probe_x if probe else np.empty((0, grid.ndim))
+        ys = [phi(x0) if probe else x0]
+        hold_x = self._holdout_x
+        holds = [phi(hold_x) if hold_x is not None else None]
+        entry["recorded_pairs"] = 0 if snap.recorded is None else snap.recorded.n_pairs
+        entry["recorded_envs"] = snap.recorded_envs
+        spent = 0  # propagations of the longer horizons
+
+        def extend() -> None:
+            nonlocal spent
+            more = ClosedLoopMap(self.system, phi.controller, self.tau * 2 ** (len(ys) - 1))
+            ys.append(more(ys[-1]))
+            holds.append(None if holds[-1] is None else more(holds[-1]))
+            spent += more.propagations
+
+        level = 0
+        if probe and self._tau_found:
+            while level + 1 < self.horizons and not self._gathered(ys[level]):
+                extend()
+                level += 1
+        # A declared or given tau is the user's horizon: it is analysed as it is.
+        tries = 2 if probe and self._tau_found and self.horizons > 1 else 1
+        for attempt in range(tries):
+            if attempt:
+                if level + 1 >= self.horizons:
+                    break
+                if level + 1 >= len(ys):
+                    extend()
+                level += 1
+            run, step = self._fit_level(snap, phi, ys[level], level, entry, rng)
+            if step is not phi:
+                spent += step.propagations
+            if self._goal_node(run.analysis, snap)[0] is not None:
+                break
+        horizon = self.tau * 2**level
+        entry["tau"] = float(horizon)
+        entry["_extra_propagations"] = spent
+        entry["pairs"] = int(run.pairs.n_pairs)
+        if run.audit is not None:
+            entry["precision_bound"] = run.audit.precision_bound(self.confidence)
+            entry["counterexamples"] = int(run.audit.failed)
+        if holds[level] is not None:
+            holdout = pairs_from_images(hold_x, holds[level], grid)
+            if holdout.n_pairs > 0:
+                entry["gp_rmse"] = float(run.surrogate.rmse(holdout.X, holdout.Y))
+        info = {"gp": run.surrogate.info, "tau_requested": float(self.tau), "tau": horizon}
+        return run.analysis, run.sigma, info
+
+    def _gathered(self, images: np.ndarray) -> bool:
+        """Whether most images lie within a point goal's neighbourhood of where they gather."""
+        return bool(self._gather_point(images)[1] >= 0.5)
+
+    def _gather_point(self, images: np.ndarray) -> tuple[np.ndarray | None, float]:
+        """The goal point (else the densest cell's centre) and the share of images near it."""
+        grid = self.grid
+        y = images[np.all(np.isfinite(images), axis=1)]
+        if len(y) == 0:
+            return None, 0.0
+        y = grid.wrap(y)
+        inside = np.all((y >= grid.lower) & (y <= grid.upper), axis=1)
+        y = y[inside]
+        if len(y) == 0:
+            return None, 0.0
+        if self.goal is not None:
+            centre = self.goal
+        else:
+            cells = grid.point_to_cell(y)
+            centre = grid.cell_centers(np.array([np.bincount(cells).argmax()]))[0]
+        reach = np.maximum(2 * grid.width, POINT_GOAL_FRACTION * grid.period)
+        near = np.all(np.abs(grid.wrap_difference(y - centre)) <= reach, axis=1)
+        return centre, float(near.sum() / len(images))
+
+    def _fit_level(self, snap: _Snapshot, phi, images, level: int, entry, rng):
+        """GPMG (the paper's steps 2-4) at horizon ``tau * 2**level`` on the probes' images."""
         from rl_roa.refine import gpmg
 
         grid = self.grid
-        pairs = Pairs(np.empty((0, grid.ndim)), np.empty((0, grid.ndim)))
-        if self.source in ("probe", "both"):
-            pairs = pairs + rollout_pairs(phi, self._probe_x, grid)
-        n_rec = 0
-        if snap.recorded is not None:
-            n_rec = snap.recorded.n_pairs
+        probe = self.source in ("probe", "both")
+        x0 = self._probe_x if probe else np.empty((0, grid.ndim))
+        step, anchor = phi, None
+        if level > 0:
+            step = ClosedLoopMap(self.system, phi.controller, self.tau * 2**level)
+            anchor = self._gather_point(images)[0]
+        pairs = (
+            pairs_from_images(x0, images, grid, phi.propagations if level == 0 else 0)
+            if probe
+            else Pairs(x0, x0.copy())
+        )
+        if level == 0 and snap.recorded is not None:
             pairs = pairs + snap.recorded
-        entry["recorded_pairs"] = n_rec
-        entry["recorded_envs"] = snap.recorded_envs
         if pairs.n_pairs < grid.ndim + 1:
             raise ValueError(
                 f"only {pairs.n_pairs} usable pairs for the GP fit (source={self.source!r}); "
                 f"need at least {grid.ndim + 1}"
             )
-        holdout = rollout_pairs(phi, self._holdout_x, grid) if self._holdout_x is not None else None
-        # The paper's steps 2-4 on the pairs at hand; refinement rounds re-fit every round.
+        fit_kwargs = {"seed": self.seed, **self.gp_kwargs}
+        if anchor is not None:
+            fit_kwargs.setdefault("anchor", anchor)
         run = gpmg(
-            phi,
+            step,
             grid,
             samples=0,
             initial_pairs=pairs,
@@ -865,18 +1226,12 @@ class RoACallback(BaseCallback):
             goal_halfwidth=self._goal_halfwidth,
             seed=int(rng.integers(2**31)),
             rule=self.rule,
-            fit_kwargs={"seed": self.seed, **self.gp_kwargs},
+            fit_kwargs=fit_kwargs,
             refit_every=1,
             audit=self.audit,
             memory_limit=self.memory_limit,
         )
-        entry["pairs"] = int(run.pairs.n_pairs)
-        if run.audit is not None:
-            entry["precision_bound"] = run.audit.precision_bound(self.confidence)
-            entry["counterexamples"] = int(run.audit.failed)
-        if holdout is not None and holdout.n_pairs > 0:
-            entry["gp_rmse"] = float(run.surrogate.rmse(holdout.X, holdout.Y))
-        return run.analysis, run.sigma, {"gp": run.surrogate.info}
+        return run, step
 
     def _model_analysis(self, snap: _Snapshot, controller, entry: dict[str, Any]):
         """The current policy closed through a GP of the recorded one-step dynamics.
@@ -894,6 +1249,18 @@ class RoACallback(BaseCallback):
         if tr is None or len(tr["states"]) < self.grid.ndim + 2:
             n = 0 if tr is None else len(tr["states"])
             raise ValueError(f"source='model' needs recorded transitions, the recorders hold {n}")
+        finite = (
+            np.all(np.isfinite(tr["states"]), axis=1)
+            & np.all(np.isfinite(tr["actions"]), axis=1)
+            & np.all(np.isfinite(tr["next_states"]), axis=1)
+        )
+        entry["dropped_states"] = int((~finite).sum())
+        if not finite.all():  # NaN states (a simulator blowing up): dropped and counted
+            tr = {k: (v[finite] if len(v) == len(finite) else v) for k, v in tr.items()}
+        if len(tr["states"]) < self.grid.ndim + 2:
+            raise ValueError(
+                f"source='model': {len(tr['states'])} finite recorded transitions are too few"
+            )
         space = getattr(self.system, "action_space", None)
         bounds = None if space is None else (space.low, space.high)
         model = DynamicsModel.fit(
@@ -990,6 +1357,8 @@ class RoACallback(BaseCallback):
         bool
             ``False`` when ``callback_on_new_best`` asks to stop training.
         """
+        if not self._ready and not self._try_setup():
+            return True
         snap = self._snapshot(detach=self.background)
         if not self.background:
             return self._finish(snap, self._run(snap))
@@ -999,6 +1368,40 @@ class RoACallback(BaseCallback):
             if self._queued is not None:
                 self.superseded += 1
             self._queued = snap
+        return True
+
+    def _try_setup(self) -> bool:
+        """Set the analysis up from the recorded transitions; False (logged) when not yet."""
+        tr = self._recorded_transitions()[0] if self._has_recorder else None
+        try:
+            with global_rng_kept():
+                self._setup(tr)
+        except _NotReady as exc:
+            self.skipped += 1
+            if self.skipped == 1 or self.verbose >= 1:
+                warnings.warn(
+                    f"RoACallback: evaluation at timestep {self.num_timesteps} skipped: {exc}; "
+                    "training goes on",
+                    RoAAnalysisWarning,
+                    stacklevel=2,
+                )
+            self._roa_logger.record("roa/skipped", float(self.skipped))
+            self._roa_logger.dump(self.num_timesteps)
+            return False
+        except Exception as exc:  # noqa: BLE001 - training must go on (unless strict)
+            if self.strict:
+                raise
+            self.failures += 1
+            warnings.warn(
+                f"RoACallback: setting up the analysis failed ({type(exc).__name__}: {exc}); "
+                f"training goes on (failure {self.failures}).",
+                RoAAnalysisWarning,
+                stacklevel=2,
+            )
+            self._roa_logger.record("roa/failures", float(self.failures))
+            self._roa_logger.dump(self.num_timesteps)
+            return False
+        self._log_hparams()
         return True
 
     def _run(self, snap: _Snapshot, keep_rng: bool = True):
@@ -1195,7 +1598,9 @@ class RoACallback(BaseCallback):
                 self._executor = None
         # By weights, not timesteps: SB3 updates the model once more after the last call.
         stale = self._last_policy_sha256 != policy_sha256(self.model.policy)
-        if self._deferred or (self.final_analysis and stale):
+        if (self._deferred or (self.final_analysis and stale)) and (
+            self._ready or self._try_setup()
+        ):
             self._deferred = False
             snap = self._snapshot(detach=False)
             self._finish(snap, self._run(snap))
@@ -1247,6 +1652,9 @@ class RoACallback(BaseCallback):
             "background": self.background,
             "superseded_snapshots": self.superseded,
             "failures": self.failures,
+            "skipped_evaluations": self.skipped,
+            # Defaults found from the env and the recorded transitions (DESIGN §4.1).
+            "found": self.found,
             "final_coverage": ok[-1]["coverage"] if ok else None,
             "total_propagations": int(self.total_propagations),
             "seed": self.seed,

@@ -17,7 +17,8 @@ state_grid
 
 Defaults found from recorded transitions
 ----------------------------------------
-detect_periodic, infer_box, ObservationModel, termination_rule
+detect_periodic, infer_box, ObservationModel, termination_rule, auto_tau,
+auto_tau_from_transitions
 """
 
 from __future__ import annotations
@@ -40,6 +41,8 @@ __all__ = [
     "SimulatorSystem",
     "System",
     "UnknownStateError",
+    "auto_tau",
+    "auto_tau_from_transitions",
     "detect_periodic",
     "finite_box",
     "in_box",
@@ -696,3 +699,55 @@ class DataSystem:
         if isinstance(self._obs, ObservationModel):
             out["observation_relative_error"] = self._obs.relative_error
         return out
+
+
+def auto_tau(
+    phi_period: Callable[[np.ndarray], np.ndarray],
+    grid: Grid,
+    states: np.ndarray,
+    period: float,
+    *,
+    min_cells: float = 2.0,
+    max_periods: int = 200,
+) -> tuple[float, float]:
+    """``tau="auto"``: the shortest whole number of periods that moves the median cell enough.
+
+    Steps ``states`` with ``phi_period`` (the closed loop over one control period) until the
+    median displacement from the start, in cell widths (max norm, wrapped), reaches
+    ``min_cells`` (DESIGN §1.9); a state that left X or became non-finite counts as moved.
+
+    Returns
+    -------
+    tau : float
+        Seconds (``max_periods`` periods when the rule is never met).
+    displacement : float
+        The median displacement in cells at ``tau``.
+    """
+    x0 = np.asarray(states, dtype=np.float64)
+    x = x0.copy()
+    lo, hi = grid.lower, grid.upper
+    med = 0.0
+    for k in range(1, int(max_periods) + 1):
+        x = phi_period(x)
+        d = np.max(np.abs(grid.wrap_difference(x - x0) / grid.width), axis=1)
+        d = np.where(in_box(x, lo, hi, grid.periodic), d, np.inf)
+        med = float(np.median(d))
+        if med >= min_cells:
+            return k * float(period), med
+    return int(max_periods) * float(period), med
+
+
+def auto_tau_from_transitions(
+    states, next_states, grid: Grid, dt: float, *, min_cells: float = 2.0, max_periods: int = 200
+) -> tuple[float, float]:
+    """``tau="auto"`` from recorded one-step transitions: their median move, extrapolated.
+
+    Returns ``(tau, one-step median displacement in cells)``.
+    """
+    x, y = _consecutive(states, next_states)
+    if len(x) == 0:
+        raise ValueError("no finite recorded transitions to choose tau from")
+    d = np.max(np.abs(grid.wrap_difference(y - x) / grid.width), axis=1)
+    med = float(np.median(d))
+    k = max_periods if med <= 0 else int(np.clip(np.ceil(min_cells / med), 1, max_periods))
+    return k * float(dt), med

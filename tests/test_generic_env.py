@@ -1,0 +1,117 @@
+"""The callback on envs nobody modelled: a user's pendulum class, found from the env alone."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium import spaces
+from stable_baselines3 import SAC
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from rl_roa.callbacks import RoACallback, TransitionRecorder
+from rl_roa.callbacks.closed_loop import PolicyFunction, resolve_system
+from rl_roa.closed_loop import ClosedLoopMap
+from rl_roa.system import SimulatorSystem, detect_periodic
+
+POLICIES = Path(__file__).resolve().parents[1] / "train" / "policies"
+
+
+class UserPendulum(gym.Env):
+    """A pendulum written by a user: state (theta, theta_dot) in ``state``, theta in [-pi, pi).
+
+    The physics of Gymnasium's Pendulum-v1 (so its SAC policy applies), but unknown to
+    rl-roa: no adapter, no declared dynamics, no ``_get_obs``.
+    """
+
+    def __init__(self):
+        self.dt = 0.05
+        hi = np.array([1.0, 1.0, 8.0], dtype=np.float32)
+        self.observation_space = spaces.Box(-hi, hi, dtype=np.float32)
+        self.action_space = spaces.Box(-2.0, 2.0, (1,), np.float32)
+        self.state = None
+
+    def observe(self):
+        th, thd = self.state
+        return np.array([np.cos(th), np.sin(th), thd], dtype=np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.state = self.np_random.uniform([-np.pi, -1.0], [np.pi, 1.0])
+        return self.observe(), {}
+
+    def step(self, action):
+        th, thd = self.state
+        u = float(np.clip(action, -2.0, 2.0)[0])
+        thd = np.clip(thd + (15.0 * np.sin(th) + 3.0 * u) * self.dt, -8.0, 8.0)
+        th = (th + thd * self.dt + np.pi) % (2 * np.pi) - np.pi
+        self.state = np.array([th, thd])
+        cost = th**2 + 0.1 * thd**2 + 0.001 * u**2
+        return self.observe(), -cost, False, False, {}
+
+
+def _watch(env_fn, n_envs=1, steps=600, **callback_kwargs):
+    """The stock-trained SAC policy watched on ``env_fn`` without a gradient step."""
+    model = SAC.load(POLICIES / "pendulum_v1_sac.zip", device="cpu")
+    model.set_env(DummyVecEnv([lambda: TransitionRecorder(env_fn()) for _ in range(n_envs)]))
+    model.learning_starts = 10**9  # collect (random actions), never train: the policy is fixed
+    model.set_random_seed(0)
+    cb = RoACallback(eval_every_timesteps=steps, final_analysis=False, **callback_kwargs)
+    model.learn(steps, callback=cb)
+    return model, cb
+
+
+def test_periodic_angle_detected_from_wraparound_jumps():
+    env = TransitionRecorder(UserPendulum())
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(400):
+        _, _, term, trunc, _ = env.step(rng.uniform(-2, 2, 1).astype(np.float32))
+    tr = env.get_transitions()
+    periodic, low, high = detect_periodic(tr["states"], tr["next_states"])
+    assert periodic.tolist() == [True, False]
+    assert low[0] == pytest.approx(-np.pi) and high[0] == pytest.approx(np.pi)
+
+
+def test_user_pendulum_is_simulator_backed_and_steps_like_the_env():
+    env = UserPendulum()
+    system = resolve_system(env)
+    assert isinstance(system, SimulatorSystem) and system.access == "attribute"
+    assert system.needs_observation_model  # no _get_obs: learned from recorded pairs
+    x = np.array([[0.3, -1.0], [3.1, 2.0], [-2.0, 7.9]])
+    u = np.array([[1.0], [-2.0], [0.5]])
+    system.with_box([-np.pi, -8.0], [np.pi, 8.0])
+    y = system.step_batch(x, u, n_substeps=3)
+    ref = UserPendulum()
+    for i in range(3):
+        ref.state = x[i].copy()
+        for _ in range(3):
+            ref.step(u[i].astype(np.float32))
+        # The system wraps into [-pi, pi) like the env: same state to rounding.
+        np.testing.assert_allclose(y[i], ref.state, rtol=0, atol=1e-12)
+
+
+def test_callback_certifies_a_user_pendulum_from_the_env_alone(tmp_path):
+    model, cb = _watch(UserPendulum, log_path=tmp_path / "roa")
+    found = cb.found
+    assert found["periodic_detected"] == [True, False]
+    assert found["observation"] == "learned" and found["observation_relative_error"] < 1e-3
+    entry = [h for h in cb.history if "error" not in h][-1]
+    result = cb.last_result
+    assert entry["coverage"] > 0.5, entry
+    # A tight goal attractor: its Morse set is at most 2 % of X.
+    assert entry["goal_attractor_size"] <= 0.02, entry
+    # The certificate in the real env: certified cells' states that do not reach the upright.
+    node = entry["goal_node"]
+    cells = np.flatnonzero(result.labels == node)
+    rng = np.random.default_rng(1)
+    pick = rng.choice(cells, size=min(200, cells.size), replace=False)
+    grid = result.grid
+    x = grid.cell_centers(pick) + (rng.random((pick.size, 2)) - 0.5) * grid.width
+    system = cb.system
+    ctrl = PolicyFunction(model.policy, system)
+    y = ClosedLoopMap(system, ctrl, 10.0)(grid.wrap(x))
+    up = (np.abs(y[:, 0]) < 0.1) & (np.abs(y[:, 1]) < 0.5)
+    assert np.mean(~up) <= 0.05, np.mean(~up)
