@@ -8,11 +8,11 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium import spaces
+from rl_roa.callbacks import RoACallback, TransitionRecorder
+from rl_roa.callbacks.closed_loop import PolicyFunction, resolve_system
 from stable_baselines3 import SAC
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from rl_roa.callbacks import RoACallback, TransitionRecorder
-from rl_roa.callbacks.closed_loop import PolicyFunction, resolve_system
 from rl_roa.closed_loop import ClosedLoopMap
 from rl_roa.system import SimulatorSystem, detect_periodic
 
