@@ -210,6 +210,20 @@ def _frozen_normalizer(vec_normalize):
     return lambda obs: vec_normalize._normalize_obs(obs, obs_rms)
 
 
+class _AllEscaped:
+    """GPMG's result when almost every probe left X: every cell goes to the sink."""
+
+    def __init__(self, grid: Grid, pairs: Pairs) -> None:
+        from rl_roa.analysis import analyze
+
+        self.analysis = analyze(lambda x: np.full_like(x, np.inf), grid, padding=0.0)
+        self.analysis.metadata["all_escaped"] = int(pairs.n_dropped)
+        self.pairs = pairs
+        self.audit = None
+        self.sigma = None
+        self.surrogate = None
+
+
 def _attractor_of_highest_reward(result: AnalysisResult, tr: dict[str, np.ndarray]) -> int:
     """The attractor near which the recorded steps earned most (ties: the largest basin).
 
@@ -1156,11 +1170,12 @@ class RoACallback(BaseCallback):
         if run.audit is not None:
             entry["precision_bound"] = run.audit.precision_bound(self.confidence)
             entry["counterexamples"] = int(run.audit.failed)
-        if holds[level] is not None:
+        if holds[level] is not None and run.surrogate is not None:
             holdout = pairs_from_images(hold_x, holds[level], grid)
             if holdout.n_pairs > 0:
                 entry["gp_rmse"] = float(run.surrogate.rmse(holdout.X, holdout.Y))
-        info = {"gp": run.surrogate.info, "tau_requested": float(self.tau), "tau": horizon}
+        gp_info = None if run.surrogate is None else run.surrogate.info
+        info = {"gp": gp_info, "tau_requested": float(self.tau), "tau": horizon}
         return run.analysis, run.sigma, info
 
     def _gathered(self, images: np.ndarray) -> bool:
@@ -1205,6 +1220,8 @@ class RoACallback(BaseCallback):
         )
         if level == 0 and snap.recorded is not None:
             pairs = pairs + snap.recorded
+        if pairs.n_pairs < grid.ndim + 1 and pairs.n_dropped > pairs.n_pairs:
+            return _AllEscaped(grid, pairs), step  # e.g. a pole that falls from everywhere
         if pairs.n_pairs < grid.ndim + 1:
             raise ValueError(
                 f"only {pairs.n_pairs} usable pairs for the GP fit (source={self.source!r}); "

@@ -7,8 +7,9 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+from _sb3 import events, tiny_model
 from gymnasium import spaces
-from rl_roa.callbacks import RoACallback, TransitionRecorder
+from rl_roa.callbacks import RoAAnalysisWarning, RoACallback, TransitionRecorder
 from rl_roa.callbacks.closed_loop import PolicyFunction, resolve_system
 from stable_baselines3 import SAC
 from stable_baselines3.common.vec_env import DummyVecEnv
@@ -115,3 +116,97 @@ def test_callback_certifies_a_user_pendulum_from_the_env_alone(tmp_path):
     y = ClosedLoopMap(system, ctrl, 10.0)(grid.wrap(x))
     up = (np.abs(y[:, 0]) < 0.1) & (np.abs(y[:, 1]) < 0.5)
     assert np.mean(~up) <= 0.05, np.mean(~up)
+
+
+# ---------------------------------------------------------------------- stock MuJoCo
+@pytest.mark.parametrize("source", ["probe", "model"])
+def test_inverted_pendulum_v5_logs_coverage_at_every_evaluation(tmp_path, source, one_thread):
+    pytest.importorskip("mujoco")
+    env = TransitionRecorder(gym.make("InvertedPendulum-v5"))
+    model = tiny_model("SAC", env, tmp_path, learning_starts=200)
+    cb = RoACallback(eval_freq=300, source=source, grid=8, model_pairs=60)
+    model.learn(600, callback=cb)
+    assert cb.found["system"] == "simulator" if source == "probe" else "path" in cb.found
+    assert cb.found["box_source"] == "recorded"  # InvertedPendulum's observations are unbounded
+    assert cb.failures == 0, [h.get("error") for h in cb.history]
+    steps = [e.step for e in events(tmp_path).Scalars("roa/coverage")]
+    assert steps == [300, 600]
+
+
+# ---------------------------------------------------------------------- vec envs
+def test_generic_path_through_several_dummy_and_subproc_envs(tmp_path, one_thread):
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    for i, cls in enumerate((DummyVecEnv, SubprocVecEnv)):
+        venv = cls([lambda: TransitionRecorder(UserPendulum()) for _ in range(2)])
+        model = tiny_model("SAC", venv, tmp_path / str(i), learning_starts=100)
+        cb = RoACallback(eval_every_timesteps=200, grid=8, max_probe=32, n_holdout=8)
+        model.learn(400, callback=cb)
+        venv.close()
+        assert cb.failures == 0, [h.get("error") for h in cb.history]
+        assert cb.found["periodic_detected"] == [True, False]
+        assert len(events(tmp_path / str(i)).Scalars("roa/coverage")) == 2
+
+
+# ---------------------------------------------------------------------- bad input
+class UnboundedPendulum(UserPendulum):
+    """The user pendulum with an unbounded observation space and a state the env hides."""
+
+    def __init__(self):
+        super().__init__()
+        self.observation_space = spaces.Box(-np.inf, np.inf, (3,), np.float32)
+
+
+def test_unbounded_observations_and_no_recorded_data_skip_the_evaluation(tmp_path):
+    model = tiny_model("SAC", UnboundedPendulum(), tmp_path, learning_starts=50)
+    cb = RoACallback(eval_freq=60, grid=8)
+    with pytest.warns(RoAAnalysisWarning, match="state box is unknown"):
+        model.learn(120, callback=cb)  # training goes on
+    assert cb.skipped >= 2 and cb.failures == 0 and not cb.history
+    assert model.num_timesteps == 120
+
+
+class TenDimensional(gym.Env):
+    """A 10-D state, readable and writable."""
+
+    observation_space = spaces.Box(-1.0, 1.0, (10,), np.float32)
+    action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+    dt = 0.1
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.state = self.np_random.uniform(-1, 1, 10)
+        return self.state.astype(np.float32), {}
+
+    def step(self, action):
+        self.state = 0.9 * self.state
+        return self.state.astype(np.float32), 0.0, False, False, {}
+
+
+def test_a_ten_dimensional_state_names_the_options(tmp_path):
+    from rl_roa.system import state_grid
+
+    system = resolve_system(TenDimensional())
+    with pytest.raises(ValueError, match="state_fn=.*latent space"):
+        state_grid(system)
+    model = tiny_model("SAC", TransitionRecorder(TenDimensional()), tmp_path, learning_starts=50)
+    cb = RoACallback(eval_freq=60)
+    with pytest.warns(RoAAnalysisWarning, match="10 dimensions"):
+        model.learn(60, callback=cb)
+    assert cb.failures == 1 and model.num_timesteps == 60
+
+
+def test_nan_states_are_dropped_and_counted(tmp_path):
+    class Blows(UserPendulum):
+        def step(self, action):
+            obs, r, term, trunc, info = super().step(action)
+            if self.np_random.random() < 0.05:  # the simulator blows up now and then
+                self.state = np.array([np.nan, np.nan])
+                return obs, r, True, trunc, info
+            return obs, r, term, trunc, info
+
+    model = tiny_model("SAC", TransitionRecorder(Blows()), tmp_path, learning_starts=50)
+    cb = RoACallback(eval_freq=300, source="model", grid=8, model_pairs=60)
+    model.learn(300, callback=cb)
+    assert cb.failures == 0, [h.get("error") for h in cb.history]
+    assert cb.history[-1]["dropped_states"] > 0
