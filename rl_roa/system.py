@@ -651,7 +651,17 @@ class SimulatorSystem:
                 if terminated and sink:
                     break
             out[i] = np.nan if (terminated and sink) else self.read_state()
-        return self.wrap(out)
+        return self.wrap(self._snap_to_box(out))
+
+    def _snap_to_box(self, x: np.ndarray) -> np.ndarray:
+        """States a float32 simulator clipped onto X's bounds, put back exactly on them."""
+        box = self.state_space
+        if box is None:
+            return x
+        tol = 4 * np.finfo(np.float32).eps * np.maximum(np.abs(box.high), np.abs(box.low))
+        with np.errstate(invalid="ignore"):
+            x = np.where((x > box.high) & (x <= box.high + tol), box.high, x)
+            return np.where((x < box.low) & (x >= box.low - tol), box.low, x)
 
 
 class DataSystem:

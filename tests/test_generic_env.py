@@ -210,3 +210,43 @@ def test_nan_states_are_dropped_and_counted(tmp_path):
     model.learn(300, callback=cb)
     assert cb.failures == 0, [h.get("error") for h in cb.history]
     assert cb.history[-1]["dropped_states"] > 0
+
+
+# ---------------------------------------------------------------------- simulator vs adapter
+def test_mountain_car_through_its_simulator_matches_the_adapter():
+    """Stock MountainCarContinuous-v0 stepped through the env itself, adapter bypassed."""
+    from rl_roa.envs.adapters import MountainCarContinuousAdapter
+
+    from rl_roa import Grid, analyze
+    from rl_roa.refine import goal_attractor
+    from rl_roa.system import termination_rule
+
+    def pump(x):  # energy pumping: push along the velocity
+        return np.where(x[:, 1:2] >= 0, 1.0, -1.0)
+
+    adapter = MountainCarContinuousAdapter()
+    env = gym.make("MountainCarContinuous-v0")
+    # The flag pays +100 on termination: a success, so the physics is followed on.
+    rec = TransitionRecorder(gym.make("MountainCarContinuous-v0"))
+    rec.reset(seed=0)
+    for _ in range(400):
+        _, _, term, trunc, _ = rec.step(pump(rec.unwrapped.state[None])[0].astype(np.float32))
+        if term or trunc:
+            rec.reset()
+    tr = rec.get_transitions()
+    terminal = termination_rule(tr["terminated"], tr["rewards"])
+    assert terminal == "continue"
+    sim = SimulatorSystem(env, terminal=terminal, dt=adapter.dt)  # a stock step counts 0.1 s
+    assert sim.box_source == "observation_space" and sim.obs_source == "state"
+    low, high = adapter.state_space.low, adapter.state_space.high
+    np.testing.assert_allclose(sim.state_space.low, low, rtol=1e-6)
+    sim.with_box(low, high)  # the same grid; the stock float32 clips land on its bounds
+    grid = Grid(low, high, (32, 32))
+    goal = adapter.goal
+    coverage = []
+    for system in (adapter, sim):
+        result = analyze(ClosedLoopMap(system, pump, 1.0), grid, padding=1.0)
+        node = goal_attractor(result, goal.center, goal.halfwidth)
+        coverage.append(0.0 if node is None else result.coverage(node))
+    assert coverage[0] > 0.5
+    assert abs(coverage[0] - coverage[1]) <= 0.05, coverage
