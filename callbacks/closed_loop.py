@@ -19,91 +19,19 @@ and optionally ``goal`` (with ``center``) and ``DEFAULT_TAU``.
 
 from __future__ import annotations
 
-import importlib
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from rl_roa.envs.closed_loop import resolve_system
 
 from rl_roa.closed_loop import ClosedLoopMap
-from rl_roa.grid import Grid
-from rl_roa.system import SimulatorSystem, UnknownStateError, state_grid
+from rl_roa.system import state_grid
 
 __all__ = ["ClosedLoopMap", "PolicyFunction", "resolve_system", "system_grid"]
 
-_REQUIRED = ("state_space", "periodic", "dt", "step_batch", "obs_from_state")
-
-
-def _is_system(obj: Any) -> bool:
-    return all(hasattr(obj, name) for name in _REQUIRED)
-
-
-def _make(env_id: str | gym.envs.registration.EnvSpec) -> gym.Env:
-    if isinstance(env_id, str) and env_id.startswith("rl_roa/"):
-        importlib.import_module("rl_roa.envs")
-    try:
-        return gym.make(env_id)
-    except gym.error.Error as exc:
-        raise ValueError(f"cannot make env {env_id!r}: {exc}") from exc
-
-
-def resolve_system(
-    env: gym.Env | str | Any, *, simulator: bool = True, **simulator_kwargs: Any
-) -> Any:
-    """The :class:`rl_roa.system.System` behind an environment, by what the env offers.
-
-    Tried in this order (DESIGN §4.1):
-
-    1. *declared*: a system object (returned as is), an env whose ``unwrapped`` has the
-       system attributes (the ``rl_roa/...`` benchmark envs), or an adapter of
-       :mod:`rl_roa.envs` (Gymnasium's ``Pendulum-v1``, ``MountainCarContinuous-v0``);
-    2. *simulator-backed* (``simulator=True``): an env whose state can be read and written
-       (:class:`rl_roa.system.SimulatorSystem`, which then steps ``env`` itself: pass a
-       private instance).
-
-    Parameters
-    ----------
-    env : gymnasium.Env, str or system
-        An env id is made with ``gymnasium.make``.
-    simulator : bool, default True
-        Allow the simulator-backed path.
-    **simulator_kwargs
-        Passed to :class:`~rl_roa.system.SimulatorSystem` (``state_space``, ``periodic``,
-        ``terminal``, ``goal``).
-
-    Raises
-    ------
-    rl_roa.system.UnknownStateError
-        When no path applies; the message says what to provide.
-    """
-    if _is_system(env) and not isinstance(env, gym.Wrapper):
-        return env
-    if isinstance(env, str | gym.envs.registration.EnvSpec):
-        env = _make(env)
-    if not isinstance(env, gym.Env):
-        raise TypeError(f"env must be a gymnasium.Env, an env id or a system, got {env!r}")
-    if _is_system(env.unwrapped):
-        return env.unwrapped
-    try:
-        from rl_roa.envs.adapters import adapter_for
-
-        return adapter_for(env)
-    except (ImportError, ValueError):
-        pass
-    if simulator:
-        return SimulatorSystem(env, **simulator_kwargs)
-    spec = getattr(env, "spec", None)
-    raise UnknownStateError(
-        f"no batched dynamics for {spec.id if spec else type(env.unwrapped).__name__}: pass "
-        "system=... (an object with state_space, periodic, dt, step_batch and obs_from_state), "
-        "let the simulator be stepped (an env whose state can be read and written), or use "
-        "source='model' (recorded transitions only)"
-    )
-
-
-def system_grid(system: Any, subdiv: int | None = None, memory_limit: int | None = None) -> Grid:
-    """Grid of the system's state box (:func:`rl_roa.system.state_grid`)."""
-    return state_grid(system, subdiv, memory_limit)
+#: The grid of a system's box (:func:`rl_roa.system.state_grid`), under the callback's name.
+system_grid = state_grid
 
 
 class PolicyFunction:

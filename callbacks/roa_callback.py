@@ -680,8 +680,6 @@ class RoACallback(BaseCallback):
         if self.system is not None:
             return resolve_system(self.system)
         env = self.env if self.env is not None else self._private_env()
-        if isinstance(env, str):
-            env = gym.make(env) if not env.startswith("rl_roa/") else resolve_system(env)
         try:
             return resolve_system(env)
         except UnknownStateError:

@@ -11,35 +11,86 @@ no more propagations (``stop_outside=False`` integrates on).
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+from rl_roa.envs.adapters import ADAPTERS, StateAdapter, adapter_for
+from rl_roa.envs.base import BenchmarkEnv
 
 from rl_roa.closed_loop import ClosedLoopMap as _EngineClosedLoopMap
+from rl_roa.system import SimulatorSystem, UnknownStateError, state_grid
 
-__all__ = ["ClosedLoopMap", "closed_loop_map", "default_grid", "as_system"]
+__all__ = ["ClosedLoopMap", "closed_loop_map", "default_grid", "as_system", "resolve_system"]
 
 
-def as_system(system):
-    """An object with ``step_batch``, ``dt``, ``sim_dt``, ``state_space``, ``periodic``, ``goal``.
+_REQUIRED = ("state_space", "periodic", "dt", "step_batch", "obs_from_state")
 
-    Accepts an env id (``"rl_roa/Pendulum-v0"``, or a stock id with an adapter such as
-    ``"Pendulum-v1"``), a benchmark env (wrapped or not), a stock env with an adapter, or such
-    an object itself (returned unchanged).
+
+def _is_system(obj: Any) -> bool:
+    return all(hasattr(obj, name) for name in _REQUIRED)
+
+
+def resolve_system(system: Any, *, simulator: bool = True, **simulator_kwargs: Any) -> Any:
+    """The :class:`rl_roa.system.System` behind an env, by what the env offers (DESIGN §4.1).
+
+    Tried in this order:
+
+    1. *declared*: a system object (returned as is), an env id or env whose ``unwrapped``
+       has the system attributes (the ``rl_roa/...`` benchmark envs), or an adapter
+       (Gymnasium's ``Pendulum-v1``, ``MountainCarContinuous-v0``);
+    2. *simulator-backed* (``simulator=True``): an env whose state can be read and written
+       (:class:`rl_roa.system.SimulatorSystem`, which then resets and steps that env: pass a
+       private instance, or an id).
+
+    Parameters
+    ----------
+    system : str, gymnasium.Env or system
+        An env id is made with ``gymnasium.make``.
+    simulator : bool, default True
+        Allow the simulator-backed path.
+    **simulator_kwargs
+        Passed to :class:`~rl_roa.system.SimulatorSystem` (``state_space``, ``periodic``,
+        ``terminal``, ``goal``, ``dt``).
+
+    Raises
+    ------
+    ValueError
+        For an id Gymnasium cannot make.
+    rl_roa.system.UnknownStateError
+        When no path applies; the message says what to provide.
     """
-    from rl_roa.envs.adapters import ADAPTERS, StateAdapter, adapter_for
-    from rl_roa.envs.base import BenchmarkEnv
-    from rl_roa.envs.controllers import make_env
-
     if isinstance(system, StateAdapter | BenchmarkEnv):
         return system
-    if isinstance(system, str):
-        return adapter_for(system) if system in ADAPTERS else make_env(system)
-    raw = getattr(system, "unwrapped", None)
-    if isinstance(raw, BenchmarkEnv):
-        return raw
-    if raw is not None:
-        return adapter_for(system)
-    if all(hasattr(system, a) for a in ("step_batch", "dt", "sim_dt", "state_space", "periodic")):
+    if _is_system(system) and not isinstance(system, gym.Wrapper):
         return system
-    raise TypeError(f"cannot make a system out of {system!r}")
+    if isinstance(system, str) and system in ADAPTERS:
+        return adapter_for(system)
+    if isinstance(system, str | gym.envs.registration.EnvSpec):
+        if isinstance(system, str) and system.startswith("rl_roa/"):
+            import rl_roa.envs  # noqa: F401  (registers the ids)
+        try:
+            system = gym.make(system)
+        except gym.error.Error as exc:
+            raise ValueError(f"cannot make env {system!r}: {exc}") from exc
+    if not isinstance(system, gym.Env):
+        raise TypeError(f"cannot make a system out of {system!r}")
+    if _is_system(system.unwrapped):
+        return system.unwrapped
+    spec = getattr(system.unwrapped, "spec", None) or getattr(system, "spec", None)
+    if spec is not None and spec.id in ADAPTERS:
+        return adapter_for(system)
+    if simulator:
+        return SimulatorSystem(system, **simulator_kwargs)
+    raise UnknownStateError(
+        f"no batched dynamics for {spec.id if spec else type(system.unwrapped).__name__}: pass "
+        "an object with state_space, periodic, dt, step_batch and obs_from_state, let the "
+        "simulator be stepped (an env whose state can be read and written), or use "
+        "source='model' (recorded transitions only)"
+    )
+
+
+#: The name the engine-facing helpers below have always used.
+as_system = resolve_system
 
 
 class ClosedLoopMap(_EngineClosedLoopMap):
@@ -104,14 +155,14 @@ def default_grid(system, shape=None, subdiv: int | None = None):
     """An :class:`rl_roa.Grid` of the state box X of ``system``.
 
     Give either ``shape`` (cells per dimension, int or sequence of powers of two) or
-    ``subdiv`` (``2**subdiv`` cells, bisected round-robin like CMGDB).
+    ``subdiv`` (``2**subdiv`` cells, bisected round-robin like CMGDB; see
+    :func:`rl_roa.system.state_grid`).
     """
     from rl_roa.grid import Grid
 
-    s = as_system(system)
-    low, high, per = s.state_space.low, s.state_space.high, s.periodic
+    s = resolve_system(system)
     if (shape is None) == (subdiv is None):
         raise ValueError(f"give exactly one of shape and subdiv, got {shape!r} and {subdiv!r}")
     if subdiv is not None:
-        return Grid.from_subdiv(low, high, int(subdiv), per)
-    return Grid(low, high, shape, per)
+        return state_grid(s, int(subdiv))
+    return Grid(s.state_space.low, s.state_space.high, shape, s.periodic)

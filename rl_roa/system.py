@@ -524,10 +524,10 @@ class SimulatorSystem:
             self.with_box(*box)
         self._obs_model: Callable | None = None
         self.obs_source = "unknown"
-        if self.access == "mujoco":
+        if np.shape(obs0) == x0.shape and np.allclose(np.asarray(obs0, np.float64), x0):
+            self.obs_source = "state"  # e.g. InvertedPendulum: obs = (qpos, qvel)
+        elif self.access == "mujoco":
             self.obs_source = "simulator"
-        elif np.shape(obs0) == x0.shape and np.allclose(np.asarray(obs0, np.float64), x0):
-            self.obs_source = "state"
         else:
             get_obs = getattr(self.raw, "_get_obs", None)
             try:
