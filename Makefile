@@ -15,9 +15,15 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/python -m rl_roa.demo
 
+# Threads for torch and BLAS in the tests (tests/numerics.py); CI runs 1 and 2. Passive
+# OpenMP waits: spinning threads stall a 2-core machine shared with pytest's two workers.
+RL_ROA_THREADS ?= 1
+THREAD_ENV := RL_ROA_THREADS=$(RL_ROA_THREADS) OMP_NUM_THREADS=$(RL_ROA_THREADS) \
+	MKL_NUM_THREADS=$(RL_ROA_THREADS) OPENBLAS_NUM_THREADS=$(RL_ROA_THREADS) OMP_WAIT_POLICY=PASSIVE
+
 # Lint first: a lint error fails CI like a failing test.
 test: lint
-	$(BIN)/python -m pytest -n 2 -q
+	$(THREAD_ENV) $(BIN)/python -m pytest -n 2 -q
 
 lint: $(STAMP)
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .

@@ -35,8 +35,9 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from rl_roa import Grid, GridTooLargeError
+from tests.numerics import THREADS
 
-torch.set_num_threads(1)
+torch.set_num_threads(THREADS)
 ROOT = Path(__file__).resolve().parents[1]
 # Small but real: a tiny network, a few hundred steps, a small probe set.
 FAST = {"probe_budget": 2_000, "max_probe": 48, "n_holdout": 8, "max_recorded_pairs": 64}

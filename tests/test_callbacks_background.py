@@ -17,7 +17,9 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import VecNormalize
 
-torch.set_num_threads(1)
+from tests.numerics import THREADS
+
+torch.set_num_threads(THREADS)
 ENV_ID = "rl_roa/Pendulum-v0"
 
 

@@ -11,8 +11,9 @@ from _sb3 import events, tiny_model
 from rl_roa.callbacks import RoACallback, TransitionRecorder, resolve_system
 
 from rl_roa import Grid
+from tests.numerics import THREADS
 
-torch.set_num_threads(1)
+torch.set_num_threads(THREADS)
 ENV_ID = "rl_roa/Pendulum-v0"
 
 

@@ -21,7 +21,9 @@ from rl_roa.callbacks import (
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 
-torch.set_num_threads(1)
+from tests.numerics import THREADS
+
+torch.set_num_threads(THREADS)
 ENV_ID = "rl_roa/Pendulum-v0"
 
 

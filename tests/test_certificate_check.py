@@ -10,9 +10,10 @@ from rl_roa.callbacks.roa_callback import RoAAnalysisWarning
 from rl_roa.envs.closed_loop import default_grid
 
 from tests._sb3 import FAST, events, tiny_model
+from tests.numerics import THREADS
 
 ENV_ID = "rl_roa/Pendulum-v0"
-torch.set_num_threads(1)
+torch.set_num_threads(THREADS)
 
 
 class WrongGoal(RoACallback):

@@ -35,7 +35,7 @@ V1 = "Pendulum-v1"
 FAST = {"n_features": 64, "corners": "mean"}
 
 
-pytestmark = pytest.mark.usefixtures("one_thread")
+pytestmark = pytest.mark.usefixtures("pinned_threads")
 
 
 def random_transitions(system, grid, n, low, high, seed=0):

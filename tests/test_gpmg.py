@@ -118,7 +118,7 @@ def test_cells_of_escaping_samples_are_never_certified():
     assert run.coverage() == 0.0
 
 
-@pytest.mark.usefixtures("one_thread")
+@pytest.mark.usefixtures("pinned_threads")
 def test_acrobot_swing_up_certified_when_followed_outside_x(tmp_path, capsys):
     """Acro (Hybrid) in the paper's reading, through ``rl-roa analyze``.
 

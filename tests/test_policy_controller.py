@@ -14,8 +14,9 @@ from rl_roa.callbacks.policy import load_sb3_model, saved_algorithm
 from stable_baselines3 import SAC, TD3
 
 from rl_roa.cli import load_controller
+from tests.numerics import THREADS
 
-torch.set_num_threads(1)
+torch.set_num_threads(THREADS)
 ENV = "rl_roa/Pendulum-v0"
 
 

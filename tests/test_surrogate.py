@@ -8,9 +8,17 @@ import torch
 from rl_roa.data import rollout_pairs, sample_states
 from rl_roa.grid import Grid
 from rl_roa.surrogate import GPFitWarning, GPSurrogate, _Fitter
+from tests.numerics import (
+    THREADS,
+    assert_close,
+    cholesky_atol,
+    cholesky_logdet_atol,
+    dot_atol,
+    gp_mean_atol,
+)
 from tests.systems import smooth_map
 
-pytestmark = pytest.mark.usefixtures("one_thread")
+pytestmark = pytest.mark.usefixtures("pinned_threads")
 
 
 @pytest.fixture(scope="module")
@@ -20,7 +28,7 @@ def square():
 
 @pytest.fixture(scope="module")
 def fitted(square):
-    torch.set_num_threads(1)
+    torch.set_num_threads(THREADS)
     X = sample_states(square, 200, seed=0)
     return GPSurrogate.fit(X, smooth_map(X), square, seed=0)
 
@@ -59,12 +67,13 @@ def test_predict_chunks_mean_only_and_noise(fitted, square):
     P = sample_states(square, 300, method="uniform", seed=1)
     m1, s1 = fitted.predict(P)
     m2, s2 = fitted.predict(P, chunk_size=7)
-    np.testing.assert_allclose(m1, m2, rtol=0, atol=1e-12)
+    # Other blocks run other BLAS kernels: equal to the rounding of a dot product with α.
+    assert_close(m1, m2, gp_mean_atol(fitted, P))
     # var = k** - ||L^-1 k*||^2 cancels near the data: blocking changes the last digits
     np.testing.assert_allclose(s1, s2, rtol=1e-4, atol=1e-12)
     m3, s3 = fitted.predict(P, return_std=False)
     assert s3 is None
-    np.testing.assert_allclose(m1, m3, atol=1e-12)
+    np.testing.assert_array_equal(m1, m3)  # the same blocks and products: bit for bit
     _, s4 = fitted.predict(P, include_noise=True)
     assert np.all(s4 >= s1)
     # at the training inputs the latent sigma is tiny against the prior's (far from data)
@@ -114,7 +123,12 @@ def test_matches_gpytorch_exact_mll_and_posterior(fitted):
     mll = gpytorch.mlls.ExactMarginalLogLikelihood(lik, model)
     with torch.no_grad(), gpytorch.settings.max_cholesky_size(10_000):
         ref = mll(model(Fb), y).numpy()
-    np.testing.assert_allclose(gp.log_marginal_likelihood(), ref, rtol=1e-8, atol=1e-8)
+    # gpytorch factorises K itself: the two agree to the rounding of a Cholesky of K, which
+    # grows with K's conditioning (~1e11 here), on the per-point likelihood gpytorch returns.
+    L, alpha, n = gp._L.numpy(), gp._alpha.numpy()[..., None], gp._L.shape[-1]
+    tol = (cholesky_atol(L, alpha, alpha)[:, 0] + cholesky_logdet_atol(L)) / (2 * n)
+    assert np.all(tol < 1e-3 * np.abs(ref))  # still far below any term of the formula
+    assert_close(gp.log_marginal_likelihood(), ref, tol)
 
     # and the value inside the optimiser is the same likelihood (plus priors)
     fitter = _Fitter(F, y, gp._groups(gp.grid, gp.tie_periodic), m, gp.nu, 1e-6)
@@ -137,8 +151,16 @@ def test_matches_gpytorch_exact_mll_and_posterior(fitted):
     mean, std = gp.predict(P)
     ours_mean = ((mean - P - gp._y_mean) / gp._y_std).T
     ours_var = ((std / gp._y_std) ** 2).T
-    np.testing.assert_allclose(ours_mean, ref_mean, rtol=1e-6, atol=1e-8)
-    np.testing.assert_allclose(ours_var, ref_var, rtol=1e-4, atol=1e-9)
+    # Mean k*ᵀK⁻¹y and variance k** − k*ᵀK⁻¹k* from two factorisations of K.
+    with torch.no_grad():
+        ks = model.covar_module(Fb, Pf.expand(m, *Pf.shape)).to_dense().numpy()  # (m, N, 50)
+    kinv_ks = torch.cholesky_solve(torch.as_tensor(ks), gp._L).numpy()
+    dot = dot_atol(gp._alpha * gp._outputscale[:, None])[:, None]
+    mean_tol = cholesky_atol(L, kinv_ks, alpha) + dot
+    var_tol = cholesky_atol(L, kinv_ks, kinv_ks)
+    assert mean_tol.max() < 1e-3 * np.abs(ref_mean).max()  # not vacuous
+    assert_close(ours_mean, ref_mean, mean_tol)
+    assert_close(ours_var, ref_var, var_tol)
 
 
 @pytest.mark.parametrize("nu", [1.5, 2.5])

@@ -7,6 +7,7 @@ import torch
 
 from rl_roa import GPMap, GPSurrogate, Grid, analyze, rollout_pairs, sample_states
 from rl_roa.svgp import SVGPSurrogate, resolve_device
+from tests.numerics import THREADS, assert_close, gp_mean_atol
 from tests.systems import bistable, smooth_map
 from tests.test_gpmg import GRID as BISTABLE_GRID
 from tests.test_gpmg import _morse_signature
@@ -14,7 +15,7 @@ from tests.test_gpmg import _morse_signature
 FAST = {"max_epochs": 2, "patience": 1}  # Adam barely moves a good initialisation here
 
 
-pytestmark = pytest.mark.usefixtures("one_thread")
+pytestmark = pytest.mark.usefixtures("pinned_threads")
 
 
 SQUARE = Grid([-2.0, -2.0], [2.0, 2.0], (16, 16))
@@ -22,7 +23,7 @@ SQUARE = Grid([-2.0, -2.0], [2.0, 2.0], (16, 16))
 
 @pytest.fixture(scope="module")
 def big():
-    torch.set_num_threads(1)
+    torch.set_num_threads(THREADS)
     X = sample_states(SQUARE, 8000, method="uniform", seed=0)
     gp = GPSurrogate.fit(X, smooth_map(X), SQUARE, n_inducing=256, svgp_options=FAST)
     return X, gp
@@ -57,7 +58,7 @@ def test_svgp_is_calibrated_and_as_accurate_as_an_exact_subset(big):
     # mean-only prediction and chunking give the same means
     m2, s2 = gp.predict(Xt, chunk_size=97, return_std=False)
     assert s2 is None
-    np.testing.assert_allclose(m2, mean, rtol=0, atol=1e-12)
+    assert_close(m2, mean, gp_mean_atol(gp, Xt))
 
 
 def test_gpmg_with_svgp_finds_the_topmg_morse_graph():
