@@ -313,9 +313,9 @@ def ground_truth_roa(
     cells_per_chunk = max(1, chunk_size // spc)
     starts = range(0, len(todo), cells_per_chunk)
     if progress:
-        from tqdm.auto import tqdm
+        from rl_roa.progress import progress as track
 
-        starts = tqdm(starts, desc="ground truth", unit="chunk", leave=False)
+        starts = track(starts, desc="ground truth", unit="chunk", disable=False)
     total_steps = 0
     if ray_address is None:
         for c0 in starts:

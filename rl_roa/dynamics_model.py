@@ -994,7 +994,7 @@ class ModelMap:
         big = chunk * max(1, _POLICY_STATES // (s * chunk))
         with torch.no_grad():
             for start in progress(
-                range(0, p, big), desc="model rollouts", disable=not show_progress
+                range(0, p, big), desc="model rollouts", disable=not show_progress, unit="block"
             ):
                 xs = np.broadcast_to(x0[start : start + big], (s, len(x0[start : start + big]), m))
                 x = np.array(xs, dtype=np.float64)  # (S, Pc, M)

@@ -91,7 +91,7 @@ class BoxMap(Protocol):
 def _evaluate(fn, points: np.ndarray, chunk: int, desc: str, show: bool) -> np.ndarray:
     """``fn`` on ``points`` in chunks; checks the shape the function returns."""
     out = np.empty_like(points)
-    for start in progress(range(0, len(points), chunk), desc=desc, disable=not show):
+    for start in progress(range(0, len(points), chunk), desc=desc, disable=not show, unit="chunk"):
         block = points[start : start + chunk]
         res = np.asarray(fn(block), dtype=np.float64)
         if res.shape != block.shape:
@@ -415,7 +415,10 @@ class GPMap:
         mu = np.empty_like(centers)
         sd = np.empty_like(centers)
         for s in progress(
-            range(0, len(centers), self.chunk_size), desc="GP: centres", disable=not show_progress
+            range(0, len(centers), self.chunk_size),
+            desc="GP: centres",
+            disable=not show_progress,
+            unit="chunk",
         ):
             m, sdev = self.surrogate.predict(centers[s : s + self.chunk_size])
             mu[s : s + self.chunk_size] = m

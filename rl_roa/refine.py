@@ -538,7 +538,9 @@ def gpmg(
     audit_round = 0
     over_budget = False
     r = 0
-    bar = progress(None, total=rounds + 1, desc="GPMG rounds", disable=not show_progress)
+    bar = progress(
+        None, total=rounds + 1, desc="GPMG rounds", disable=not show_progress, unit="round"
+    )
     while True:
         entry: dict[str, Any] = {"round": r}
         if r > 0:

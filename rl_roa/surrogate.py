@@ -899,9 +899,9 @@ class GPSurrogate(SurrogateBase):
         if progress is None:
             progress = p > 100_000
         if progress:
-            from tqdm.auto import tqdm
+            from rl_roa.progress import progress as track
 
-            starts = tqdm(starts, desc="GP predict", unit="chunk", leave=False)
+            starts = track(starts, desc="GP predict", unit="chunk", disable=False)
         with torch.no_grad():
             alpha_s2, s2sq = alpha * s2[:, None], s2 * s2
             for i in starts:

@@ -725,9 +725,9 @@ class SVGPSurrogate(SurrogateBase):
         if progress is None:
             progress = p > 100_000
         if progress:
-            from tqdm.auto import tqdm
+            from rl_roa.progress import progress as track
 
-            starts = tqdm(starts, desc="SVGP predict", unit="chunk", leave=False)
+            starts = track(starts, desc="SVGP predict", unit="chunk", disable=False)
         s2 = c["s2"]
         with torch.no_grad():
             for i in starts:
