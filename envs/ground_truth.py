@@ -31,6 +31,8 @@ import numpy as np
 from rl_roa.envs.base import trig_backend, using_trig
 from rl_roa.envs.closed_loop import as_system
 
+import rl_roa.grid as grid_module
+
 __all__ = ["GroundTruth", "ground_truth_roa", "default_cache_dir"]
 
 _FORMAT = 2  # 2: controller fingerprint probes the goal box too
@@ -285,6 +287,18 @@ def ground_truth_roa(
     key = hashlib.sha256(json.dumps(params, sort_keys=True, default=str).encode()).hexdigest()
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     path = cache / f"{key}.npz"
+    n_todo = grid.n_cells if cells is None else len(cells)
+    # The per-cell and per-sample arrays below, checked before the first is allocated.
+    need, limit = (
+        16 * grid.n_cells + 8 * n_todo + 2 * n_todo * spc,
+        grid_module.DEFAULT_MEMORY_LIMIT,
+    )
+    if need > limit:
+        raise grid_module.GridTooLargeError(
+            f"ground truth on {n_todo:,} cells x {spc} samples needs about "
+            f"{need / 2**30:.2f} GiB, over the limit of {limit / 2**30:.2f} GiB "
+            "(RL_ROA_MEMORY_LIMIT)"
+        )
     todo = np.arange(grid.n_cells) if cells is None else cells
     n_samples = len(todo) * spc
 

@@ -15,6 +15,15 @@ from pathlib import Path
 
 import numpy as np
 
+from rl_roa.usage import (
+    USER_ERRORS,
+    UsageError,
+    check_analyze_args,
+    check_env,
+    check_grid_memory,
+    one_line,
+)
+
 __all__ = ["main", "parse_grid", "load_controller", "load_transitions"]
 
 
@@ -50,15 +59,27 @@ def load_controller(spec: str, env_id: str):
         return policy_controller(spec, env_id)
     if ":" in spec:
         module, _, name = spec.partition(":")
-        obj = getattr(importlib.import_module(module), name)
+        try:
+            obj = getattr(importlib.import_module(module), name)
+        except ImportError as e:
+            raise UsageError(f"--controller {spec}: cannot import {module!r} ({e})") from None
+        except AttributeError:
+            raise UsageError(f"--controller {spec}: module {module!r} has no {name!r}") from None
         if isinstance(obj, type) or (callable(obj) and _takes_no_arguments(obj)):
             obj = obj()
         if not callable(obj):
             raise TypeError(f"{spec} is not callable")
         return obj
-    from rl_roa.envs.controllers import get_controller
+    from rl_roa.envs.controllers import controller_names, get_controller
 
-    return get_controller(env_id, spec)
+    try:
+        return get_controller(env_id, spec)
+    except ValueError:
+        names = ", ".join(n for _, n in controller_names(env_id)) or "none"
+        raise UsageError(
+            f"--controller {spec!r}: not a built-in controller of {env_id} (built-ins: {names}), "
+            "a module:callable or a saved SB3 policy (.zip)"
+        ) from None
 
 
 def _takes_no_arguments(fn) -> bool:
@@ -75,22 +96,26 @@ def _takes_no_arguments(fn) -> bool:
 
 def _analyze(args: argparse.Namespace) -> int:
     from rl_roa import analyze
-    from rl_roa.envs.closed_loop import as_system, closed_loop_map, default_grid
+    from rl_roa.analysis import PRUNE_AUTO_CELLS
+    from rl_roa.envs.closed_loop import closed_loop_map, default_grid
     from rl_roa.refine import gpmg
 
-    system = as_system(args.env)
+    check_analyze_args(args)
+    system = check_env(args.env)
     ndim = len(system.periodic)
     grid = default_grid(system, **parse_grid(args.grid, ndim))
+    # Before the ground truth or any sample: both allocate per cell.
+    check_grid_memory(grid, pruned=grid.n_cells > PRUNE_AUTO_CELLS and args.escape != "ignore")
     controller = load_controller(args.controller, args.env)
     phi = closed_loop_map(system, controller, tau=args.tau, stop_outside=not args.follow_outside)
     goal = getattr(getattr(system, "goal", None), "center", None)
     halfwidth = getattr(getattr(system, "goal", None), "halfwidth", None)
     if args.targets == "image" and goal is None:
-        raise SystemExit(f"--targets image anchors the GP at the goal, and {args.env} has none")
+        raise UsageError(f"--targets image anchors the GP at the goal, and {args.env} has none")
     if args.source == "model" and (args.follow_outside or args.targets != "displacement"):
-        raise SystemExit("--follow-outside and --targets apply to --source probe only")
+        raise UsageError("--follow-outside and --targets apply to --source probe only")
     if args.targets != "displacement" and args.method != "gpmg":
-        raise SystemExit(f"--targets shapes the GP of --method gpmg, not of {args.method}")
+        raise UsageError(f"--targets shapes the GP of --method gpmg, not of {args.method}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -231,7 +256,7 @@ def _analyze_model(args, system, grid, controller, truth, t_truth, out: Path) ->
     from rl_roa.refine import goal_attractor
 
     if args.data is None:
-        raise SystemExit("--source model needs --data transitions.npz")
+        raise UsageError("--source model needs --data transitions.npz")
     data = load_transitions(args.data)
     dt = data.get("dt", float(system.dt))
     tau = args.tau if args.tau is not None else float(getattr(system, "DEFAULT_TAU", 1.0))
@@ -496,6 +521,7 @@ def build_parser() -> argparse.ArgumentParser:
         "default: the system's (clip for stock Pendulum-v1 and MountainCarContinuous-v0)",
     )
     a.add_argument("--out", default="out/analyze")
+    a.add_argument("--debug", action="store_true", help="show the traceback of an error")
     a.set_defaults(func=_analyze)
 
     b = sub.add_parser("benchmark", help="benchmark suites")
@@ -511,15 +537,27 @@ def build_parser() -> argparse.ArgumentParser:
         help="run ground truths and rows x seeds on Ray (pip install 'rl-roa[ray]'): "
         "'local', 'auto' or a cluster address; default: this process",
     )
+    b.add_argument("--debug", action="store_true", help="show the traceback of an error")
     b.set_defaults(func=_benchmark)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``rl-roa`` console script."""
+    """Entry point of the ``rl-roa`` console script.
+
+    A user's mistake (:data:`rl_roa.usage.USER_ERRORS`) prints one line to stderr, what was
+    wrong and what would be accepted, and returns 2 (argparse's status for usage errors);
+    ``--debug`` raises it with its traceback instead. Anything else is a bug and raises.
+    """
     args = build_parser().parse_args(argv)
     np.set_printoptions(precision=4, suppress=True)
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except USER_ERRORS as e:
+        if getattr(args, "debug", False):
+            raise
+        print(f"rl-roa {args.command}: error: {one_line(e)}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

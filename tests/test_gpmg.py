@@ -196,11 +196,13 @@ def test_goal_attractor_falls_back_to_the_goal_box_not_its_centre():
     "extra",
     [["--source", "model", "--targets", "image"], ["--method", "topmg", "--targets", "image"]],
 )
-def test_cli_rejects_targets_where_no_gp_uses_them(extra, tmp_path):
+def test_cli_rejects_targets_where_no_gp_uses_them(extra, tmp_path, capsys):
     from rl_roa.cli import main
 
-    with pytest.raises(SystemExit, match="targets"):
-        main(["analyze", "--grid", "2^6", "--out", str(tmp_path), *extra])
+    data = tmp_path / "transitions.npz"  # only its existence is checked before --targets
+    data.write_bytes(b"")
+    code = main(["analyze", "--grid", "2^6", "--out", str(tmp_path), "--data", str(data), *extra])
+    assert code == 2 and "targets" in capsys.readouterr().err
 
 
 def test_benchmark_rows_check_their_targets_and_anchor_the_gp_at_the_goal():
