@@ -20,7 +20,15 @@ import networkx as nx  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.colors import ListedColormap  # noqa: E402
 
-__all__ = ["plot_roa", "plot_morse_graph", "plot_sigma", "plot_history", "write_report"]
+__all__ = [
+    "plot_roa",
+    "plot_morse_graph",
+    "morse_graph_layout",
+    "edges_through_nodes",
+    "plot_sigma",
+    "plot_history",
+    "write_report",
+]
 
 _PALETTE = plt.get_cmap("tab10").colors
 _UNDECIDED = (0.85, 0.85, 0.85)
@@ -136,8 +144,17 @@ def plot_roa(
     return _finish(fig, path)
 
 
+#: Radius of a drawn Morse node, in layout units (neighbours in a layer lie >= 1 apart).
+NODE_RADIUS = 0.28
+
+
 def plot_morse_graph(result, path=None, *, ax=None):
-    """The Morse graph drawn top-down: attractors at the bottom, coloured like their RoA."""
+    """The Morse graph as a layered (Hasse) diagram: sources on top, arrows downwards.
+
+    Nodes are coloured like their RoA (attractors) or grey, labelled ``id`` and cell count.
+    An edge spanning several layers bends through a slot of its own in each layer between,
+    so no edge passes through a node it does not join (:func:`morse_graph_layout`).
+    """
     mg = result.morse_graph
     if ax is None:
         fig, ax = plt.subplots(figsize=(4.5, 4.5))
@@ -147,32 +164,147 @@ def plot_morse_graph(result, path=None, *, ax=None):
     if mg.number_of_nodes() == 0:
         ax.text(0.5, 0.5, "no Morse sets", ha="center", va="center")
         return _finish(fig, path)
-    # Layer = longest path from a source; draw sources on top.
-    layer = {}
-    for n in nx.topological_sort(mg):
-        layer[n] = max((layer[p] + 1 for p in mg.predecessors(n)), default=0)
-    for n, lvl in layer.items():
-        mg.nodes[n]["_layer"] = lvl
-    pos = nx.multipartite_layout(mg, subset_key="_layer", align="horizontal")
-    pos = {n: (x, -y) for n, (x, y) in pos.items()}
-    attractors = result.attractors
-    colours = [
-        _PALETTE[attractors.index(n) % 10] if n in attractors else (0.7, 0.7, 0.7) for n in mg
-    ]
-    nx.draw_networkx(
-        mg,
-        pos,
-        ax=ax,
-        node_color=colours,
-        node_size=520,
-        font_size=8,
-        labels={n: f"{n}\n{mg.nodes[n]['size']}" for n in mg},
-        arrows=True,
-    )
+    from matplotlib.patches import Circle, FancyArrowPatch
+
+    pos, routes = morse_graph_layout(mg)
+    attractors = list(result.attractors)
+    r = NODE_RADIUS
+    for edge, route in routes.items():
+        pts = np.asarray(route, dtype=float)
+        start = pts[0] + r * _unit(pts[1] - pts[0])  # from rim to rim
+        pts[-1] = pts[-1] - r * _unit(pts[-1] - pts[-2])
+        pts[0] = start
+        if len(pts) > 2:
+            ax.plot(pts[:-1, 0], pts[:-1, 1], color="0.35", lw=1.0, zorder=1)
+        ax.add_patch(
+            FancyArrowPatch(
+                tuple(pts[-2]),
+                tuple(pts[-1]),
+                arrowstyle="-|>",
+                mutation_scale=12,
+                shrinkA=0,
+                shrinkB=0,
+                color="0.35",
+                lw=1.0,
+                gid=f"edge {edge[0]}->{edge[1]}",
+            )
+        )
     for n in mg:
-        del mg.nodes[n]["_layer"]
+        colour = _PALETTE[attractors.index(n) % 10] if n in attractors else (0.7, 0.7, 0.7)
+        ax.add_patch(Circle(pos[n], r, facecolor=colour, edgecolor="0.2", lw=0.8, zorder=3))
+        size = mg.nodes[n].get("size", "")
+        ax.text(*pos[n], f"{n}\n{size}", ha="center", va="center", fontsize=7, zorder=4)
+    pts = np.asarray([p for route in routes.values() for p in route] + list(pos.values()))
+    ax.set_xlim(pts[:, 0].min() - 2 * r, pts[:, 0].max() + 2 * r)
+    ax.set_ylim(pts[:, 1].min() - 2 * r, pts[:, 1].max() + 2 * r)
+    ax.set_aspect("equal")
     ax.set_title("Morse graph (node id / cells)")
     return _finish(fig, path)
+
+
+def _unit(d: np.ndarray) -> np.ndarray:
+    return d / max(float(np.linalg.norm(d)), 1e-12)
+
+
+def morse_graph_layout(graph: nx.DiGraph, *, radius: float = NODE_RADIUS) -> tuple[dict, dict]:
+    """A layered drawing of a DAG in which no edge passes through a node it does not join.
+
+    Layers are the longest path from a source. An edge spanning several layers gets a
+    placeholder in every layer between (it bends there), and each layer is ordered by the
+    barycentre of its neighbours (a few sweeps down and up, as in Sugiyama's method), its
+    members one unit apart. Every segment then joins adjacent layers, and it clears all
+    other nodes by ``c = 1.5 * radius`` once the layer spacing ``h`` satisfies
+    ``h >= c · dx / sqrt(1 - c²)`` for its horizontal run ``dx``: the nearest other node is a
+    unit to the side of an endpoint. The spacing is chosen so, and the result is checked
+    (:func:`edges_through_nodes`).
+
+    Parameters
+    ----------
+    graph : networkx.DiGraph
+        Acyclic (a Morse graph).
+    radius : float
+        Drawn node radius in layout units.
+
+    Returns
+    -------
+    pos : dict
+        ``node -> (x, y)``, sources on top (``y = 0``) and layers ``h`` apart downwards.
+    routes : dict
+        ``(u, v) -> [(x, y), ...]``: the polyline of each edge, from ``pos[u]`` to ``pos[v]``.
+    """
+    if graph.number_of_nodes() == 0:
+        return {}, {}
+    clearance = 1.5 * radius
+    layer: dict = {}
+    for n in nx.topological_sort(graph):
+        layer[n] = max((layer[p] + 1 for p in graph.predecessors(n)), default=0)
+    # Placeholders ("bends") of long edges, one per layer crossed.
+    aug = nx.DiGraph()
+    aug.add_nodes_from(graph)
+    chains = {}
+    for u, v in graph.edges:
+        chain = [u, *(("bend", u, v, k) for k in range(layer[u] + 1, layer[v])), v]
+        for a, b in zip(chain[:-1], chain[1:], strict=True):
+            aug.add_edge(a, b)
+        for k, b in enumerate(chain[1:-1], start=layer[u] + 1):
+            layer[b] = k
+        chains[(u, v)] = chain
+    x = _barycentre_order(aug, layer)
+    run = max((abs(x[a] - x[b]) for a, b in aug.edges), default=0.0)
+    h = max(1.0, 1.05 * clearance * run / np.sqrt(1.0 - clearance**2))
+    at = {n: (x[n], -h * layer[n]) for n in aug}
+    pos = {n: at[n] for n in graph}
+    routes = {e: [at[n] for n in chain] for e, chain in chains.items()}
+    hits = edges_through_nodes(graph, pos, clearance, routes=routes)
+    if hits:  # the spacing rule above makes this unreachable; say so loudly if it is not
+        raise RuntimeError(f"Morse graph layout: edges through nodes {hits[:3]}")
+    return pos, routes
+
+
+def _barycentre_order(graph: nx.DiGraph, layer: dict) -> dict:
+    """``x`` of each node: its rank in its layer (centred), layers sorted by barycentres."""
+    depth = max(layer.values()) + 1
+    rows = [sorted((n for n in graph if layer[n] == k), key=str) for k in range(depth)]
+    rank = {n: float(i) for row in rows for i, n in enumerate(row)}
+
+    def sweep(ks, neighbours):
+        for k in ks:
+
+            def key(n):
+                near = [rank[m] for m in neighbours(n)]
+                return (sum(near) / len(near) if near else rank[n], rank[n])
+
+            rows[k].sort(key=key)
+            rank.update({n: float(i) for i, n in enumerate(rows[k])})
+
+    for _ in range(4):
+        sweep(range(1, depth), graph.predecessors)
+        sweep(range(depth - 2, -1, -1), graph.successors)
+    return {n: i - (len(row) - 1) / 2 for row in rows for i, n in enumerate(row)}
+
+
+def edges_through_nodes(
+    graph: nx.DiGraph, pos: dict, clearance: float, *, routes: dict | None = None
+) -> list[tuple]:
+    """``((u, v), w)`` for every edge ``u → v`` passing within ``clearance`` of a node ``w``.
+
+    Edges are straight segments between ``pos`` unless ``routes`` gives their polylines.
+    """
+    hits = []
+    pts = {n: np.asarray(p, dtype=float) for n, p in pos.items()}
+    for u, v in graph.edges:
+        line = np.asarray(routes[(u, v)] if routes else [pos[u], pos[v]], dtype=float)
+        for w in graph:
+            if w in (u, v):
+                continue
+            for a, b in zip(line[:-1], line[1:], strict=True):
+                d = b - a
+                length2 = float(d @ d)
+                t = 0.0 if length2 == 0 else float(np.clip((pts[w] - a) @ d / length2, 0, 1))
+                if np.linalg.norm(pts[w] - (a + t * d)) < clearance:
+                    hits.append(((u, v), w))
+                    break
+    return hits
 
 
 def _label_axes(ax, grid, dims: tuple[int, int], names: Sequence[str] | None) -> None:
