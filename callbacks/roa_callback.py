@@ -1291,6 +1291,15 @@ class RoACallback(BaseCallback):
                 "path": None if self.best_model_path is None else str(self.best_model_path),
             },
         }
+        from rl_roa.refine import goal_reason
+
+        node = self._goal_node(self.last_result)
+        if self.goal is None:
+            reason = "no goal given: the attractor of largest coverage is reported"
+        else:
+            reason = goal_reason(
+                self.last_result, self.goal, self._goal_halfwidth, names=self._names()
+            )
         index = write_report(
             folder,
             self.last_result,
@@ -1299,6 +1308,8 @@ class RoACallback(BaseCallback):
             extra=extra,
             title="rl-roa: regions of attraction of the policy",
             names=self._names(),
+            goal_node=node,
+            goal_reason=reason,
         )
         # Coverage over training against timesteps: replaces the engine's history.png, drawn
         # against propagations (about the same at every evaluation, so meaningless here).

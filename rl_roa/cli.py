@@ -218,6 +218,7 @@ def _analyze(args: argparse.Namespace) -> int:
         sigma=sigma,
         history=history,
         names=getattr(system, "state_names", None),
+        goal=(goal, halfwidth),
     )
 
 
@@ -303,7 +304,11 @@ def _analyze_model(args, system, grid, controller, truth, t_truth, out: Path) ->
         "samples": mmap.n_samples,
     }
     info = {"model": model.info, "map": mmap.diagnostics}
-    outputs = {"extra": {"model": info}, "names": getattr(system, "state_names", None)}
+    outputs = {
+        "extra": {"model": info},
+        "names": getattr(system, "state_names", None),
+        "goal": (goal, halfwidth),
+    }
     return _report(result, node, truth, out, head, middle, seconds, t_truth, **outputs)
 
 
@@ -321,9 +326,15 @@ def _report(
     history=(),
     extra: dict | None = None,
     names=None,
+    goal=(None, None),
 ) -> int:
-    """Summary table, figures, ``analysis.json`` and ``result.json`` of one analysis."""
-    from rl_roa.report import plot_history, plot_morse_graph, plot_roa, plot_sigma
+    """Summary table, report (figures, ``index.html``), ``analysis.json``, ``result.json``.
+
+    ``goal`` is the goal point and box half-widths the goal attractor ``node`` was chosen by
+    (:func:`rl_roa.refine.goal_reason` explains the choice in the summary).
+    """
+    from rl_roa.refine import goal_reason
+    from rl_roa.report import write_report
 
     grid = result.grid
     summary = {
@@ -333,6 +344,7 @@ def _report(
         "morse_nodes": result.n_morse,
         "attractors": len(result.attractors),
         "goal_node": node,
+        "goal_reason": goal_reason(result, goal[0], goal[1], names=names),
         "coverage": None if node is None else result.coverage(node),
         "recurrent_in_roa": None if node is None else result.recurrent_share(node),
         **middle,
@@ -350,13 +362,20 @@ def _report(
         if truth is not None:
             scores = strict.compare(node, truth.true_fraction)
             summary.update({f"{k}_strict": v for k, v in scores.items()})
-    plot_roa(result, out / "roa.png", names=names).clf()
-    plot_morse_graph(result, out / "morse_graph.png").clf()
-    if sigma is not None:
-        plot_sigma(grid, sigma, out / "sigma.png", names=names).clf()
     history = list(history)
-    if history:
-        plot_history(history, out / "coverage.png").clf()
+    write_report(
+        out,
+        result,
+        history=history,
+        sigma=sigma,
+        extra=summary,
+        title=f"rl-roa analyze: {head.get('env')} / {head.get('controller')}",
+        names=names,
+        goal_node=node,
+        goal_reason=summary["goal_reason"],
+        history_name="coverage.png",
+        labels=False,  # analysis.json holds them
+    )
     result.to_json(out / "analysis.json")
     payload = {"summary": summary, "history": history, **(extra or {})}
     (out / "result.json").write_text(json.dumps(payload, default=str, indent=1))
@@ -369,8 +388,13 @@ RECURRENT_NOTE = 0.01
 
 
 def _print_summary(summary: dict, out: Path) -> None:
+    reason = summary.get("goal_reason")
+    if reason:  # the sentence that says what the coverage below means
+        print(f"goal: {reason}")
     width = max(len(k) for k in summary)
     for k, v in summary.items():
+        if k == "goal_reason":
+            continue
         if isinstance(v, float):
             v = f"{v:.4f}"
         print(f"{k:<{width}}  {v}")
@@ -380,7 +404,7 @@ def _print_summary(summary: dict, out: Path) -> None:
             f"note: {held:.1%} of X in this RoA lies in recurrent, non-attracting Morse sets "
             "(rule downset assumes they have measure zero); --rule strict certifies without them"
         )
-    print(f"wrote {out}/result.json and figures")
+    print(f"wrote {out}/result.json, figures and the report {out}/index.html")
 
 
 def _truth_setting(truth) -> dict:

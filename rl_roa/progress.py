@@ -53,7 +53,8 @@ class StageLine:
             f"{self.n}" if self.total is None or self.n == self.total else f"{self.n}/{self.total}"
         )
         seconds = time.perf_counter() - self._t0
-        print(f"{self.desc}: {done} {self.unit}s, {seconds:.1f} s", file=sys.stderr, flush=True)
+        units = self.unit if self.n == 1 else f"{self.unit}s"
+        print(f"{self.desc}: {done} {units}, {seconds:.1f} s", file=sys.stderr, flush=True)
 
 
 def progress(

@@ -26,6 +26,7 @@ __all__ = [
     "Counterexamples",
     "GPMGResult",
     "goal_attractor",
+    "goal_reason",
     "gpmg",
     "propose_states",
     "search_counterexamples",
@@ -107,47 +108,157 @@ def goal_attractor(
     if goal_point is None or not result.attractors:
         return None
     goal_point = np.asarray(goal_point, dtype=float)
-    grid = result.grid
-
-    def box(a: int) -> tuple[np.ndarray, np.ndarray]:
-        d = result.morse_graph.nodes[a]
-        return np.asarray(d["lower"]), np.asarray(d["upper"])
-
-    def dist(a: int) -> tuple[float, float]:
-        """Gap to the goal box (its centre without ``halfwidth``), then to the centre."""
-        lo, hi = box(a)
-        gap = np.maximum(np.maximum(lo - goal_point, goal_point - hi), 0.0)
-        per = grid.periodic
-        if per.any():  # on a circle: 0 inside the arc [lo, hi], else the nearer end
-            p = grid.period[per]
-            arc = np.mod(goal_point[per] - lo[per], p) <= hi[per] - lo[per]
-            ends = np.minimum(
-                np.abs(grid.wrap_difference(lo - goal_point)[per]),
-                np.abs(grid.wrap_difference(hi - goal_point)[per]),
-            )
-            gap[per] = np.where(arc, 0.0, ends)
-        to_box = gap
-        if halfwidth is not None:  # to the box, not its centre (a goal x >= 0.45, any v)
-            to_box = np.maximum(gap - np.asarray(halfwidth, dtype=float), 0.0)
-        return float(np.max(to_box / grid.period)), float(np.max(gap / grid.period))
-
-    def near_enough(a: int) -> bool:
-        """Inside the goal box grown by the margins (always, without ``halfwidth``)."""
-        if halfwidth is None:
-            return True
-        slack = np.maximum(margin_cells * grid.width, margin_fraction * grid.period)
-        reach = np.asarray(halfwidth, dtype=float) + slack
-        lo, hi = box(a)
-        lo_d = grid.wrap_difference(lo - goal_point)
-        extent = hi - lo
-        return bool(np.all((lo_d >= -reach - 1e-12) & (lo_d + extent <= reach + 1e-12)))
-
+    margins = (margin_cells, margin_fraction)
     node = result.node_containing(goal_point)
     if node is not None and node in result.attractors:
-        return node if near_enough(node) else None
+        return node if _goal_fits(result, node, goal_point, halfwidth, *margins) else None
     # Ties in the box: the nearer the centre.
-    near = [a for a in result.attractors if dist(a)[0] < 0.05 and near_enough(a)]
-    return min(near, key=dist) if near else None
+    near = [
+        a
+        for a in result.attractors
+        if _goal_gaps(result, a, goal_point, halfwidth)[0] < NEAR_GOAL
+        and _goal_fits(result, a, goal_point, halfwidth, *margins)
+    ]
+    return min(near, key=lambda a: _goal_gaps(result, a, goal_point, halfwidth)) if near else None
+
+
+#: How near (a share of X's extent, per dimension) an attractor must come to the goal box
+#: to be the goal's when it does not hold the goal point (:func:`goal_attractor`).
+NEAR_GOAL = 0.05
+
+
+def _node_box(result: AnalysisResult, a: int) -> tuple[np.ndarray, np.ndarray]:
+    d = result.morse_graph.nodes[a]
+    return np.asarray(d["lower"]), np.asarray(d["upper"])
+
+
+def _goal_gaps(result: AnalysisResult, a: int, goal_point, halfwidth) -> tuple[float, float]:
+    """Gaps of attractor ``a``: to the goal box (its centre without ``halfwidth``), to the centre.
+
+    Each is the largest share of X's extent over the dimensions.
+    """
+    grid = result.grid
+    lo, hi = _node_box(result, a)
+    gap = np.maximum(np.maximum(lo - goal_point, goal_point - hi), 0.0)
+    per = grid.periodic
+    if per.any():  # on a circle: 0 inside the arc [lo, hi], else the nearer end
+        p = grid.period[per]
+        arc = np.mod(goal_point[per] - lo[per], p) <= hi[per] - lo[per]
+        ends = np.minimum(
+            np.abs(grid.wrap_difference(lo - goal_point)[per]),
+            np.abs(grid.wrap_difference(hi - goal_point)[per]),
+        )
+        gap[per] = np.where(arc, 0.0, ends)
+    to_box = gap
+    if halfwidth is not None:  # to the box, not its centre (a goal x >= 0.45, any v)
+        to_box = np.maximum(gap - np.asarray(halfwidth, dtype=float), 0.0)
+    return float(np.max(to_box / grid.period)), float(np.max(gap / grid.period))
+
+
+def _goal_reach(result: AnalysisResult, halfwidth, margin_cells: float, margin_fraction: float):
+    """Half-widths of the goal neighbourhood: the goal box grown by the margins."""
+    grid = result.grid
+    slack = np.maximum(margin_cells * grid.width, margin_fraction * grid.period)
+    return np.asarray(halfwidth, dtype=float) + slack
+
+
+def _goal_fits(
+    result: AnalysisResult, a: int, goal_point, halfwidth, margin_cells, margin_fraction
+) -> bool:
+    """Inside the goal box grown by the margins (always, without ``halfwidth``)."""
+    if halfwidth is None:
+        return True
+    reach = _goal_reach(result, halfwidth, margin_cells, margin_fraction)
+    lo, hi = _node_box(result, a)
+    lo_d = result.grid.wrap_difference(lo - goal_point)
+    extent = hi - lo
+    return bool(np.all((lo_d >= -reach - 1e-12) & (lo_d + extent <= reach + 1e-12)))
+
+
+def goal_reason(
+    result: AnalysisResult,
+    goal_point,
+    halfwidth=None,
+    *,
+    margin_cells: float = 2.0,
+    margin_fraction: float = 0.15,
+    names=None,
+) -> str:
+    """Why :func:`goal_attractor` picks the attractor it picks, or none, in one sentence.
+
+    Same arguments as :func:`goal_attractor` (whose decision this explains, not changes),
+    plus ``names`` for the state dimensions. When no attractor is the goal's — the certified
+    coverage is then 0 — the sentence says which rule rejected the candidates, with numbers:
+    no attractor at all, the nearest attractor too far from the goal box, or one holding
+    or touching the goal but reaching beyond its neighbourhood (too large).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from rl_roa import Grid, analyze
+    >>> res = analyze(lambda x: 0.1 * x, Grid([-1, -1], [1, 1], (8, 8)))
+    >>> goal_reason(res, [0.0, 0.0]).split(" ", 2)[2]
+    'holds the goal point; its RoA covers 100.0% of X'
+    """
+    margins = (margin_cells, margin_fraction)
+    if goal_point is None:
+        return "no goal given"
+    if not result.attractors:
+        return (
+            "no Morse sets (everything escapes or is undecided)"
+            if result.n_morse == 0
+            else f"no attractor: none of the {result.n_morse} Morse sets is attracting"
+        )
+    goal_point = np.asarray(goal_point, dtype=float)
+    node = goal_attractor(
+        result,
+        goal_point,
+        halfwidth,
+        **dict(zip(("margin_cells", "margin_fraction"), margins, strict=True)),
+    )
+    holder = result.node_containing(goal_point)
+    if node is not None:
+        how = "holds the goal point" if node == holder else "lies next to the goal"
+        return f"attractor {node} {how}; its RoA covers {result.coverage(node):.1%} of X"
+    box = "goal box" if halfwidth is not None else "goal"
+    candidates = [holder] if holder in result.attractors else []
+    if not candidates:
+        candidates = [
+            a
+            for a in result.attractors
+            if _goal_gaps(result, a, goal_point, halfwidth)[0] < NEAR_GOAL
+        ]
+    if candidates:  # near enough, but reaching beyond the goal's neighbourhood
+        a = min(candidates, key=lambda a: _goal_gaps(result, a, goal_point, halfwidth))
+        where = "holds the goal point" if a == holder else f"touches the {box}"
+        return f"attractor {a} {where} but is too large: " + _overshoot(
+            result, a, goal_point, halfwidth, margins, names
+        )
+    gaps = {a: _goal_gaps(result, a, goal_point, halfwidth) for a in result.attractors}
+    a = min(gaps, key=gaps.get)
+    inside = "" if holder is None else f"; the goal lies in Morse set {holder}, not attracting"
+    return (
+        f"no attractor near the {box}: the nearest, attractor {a}, lies {gaps[a][0]:.1%} of "
+        f"X's extent from it (at most {NEAR_GOAL:.0%} accepted){inside}"
+    )
+
+
+def _overshoot(result: AnalysisResult, a: int, goal_point, halfwidth, margins, names) -> str:
+    """Where attractor ``a``'s box leaves the goal neighbourhood, in state units."""
+    grid = result.grid
+    share = result.morse_graph.nodes[a]["size"] / grid.n_cells
+    reach = _goal_reach(result, halfwidth, *margins)
+    lo, hi = _node_box(result, a)
+    lo_d = grid.wrap_difference(lo - goal_point)
+    beyond = np.maximum(-reach - lo_d, lo_d + (hi - lo) - reach)
+    d = int(np.argmax(beyond))
+    name = (names or [f"x{i}" for i in range(grid.ndim)])[d]
+    g, w = goal_point[d], reach[d]
+    return (
+        f"{share:.1%} of X, {name} in [{lo[d]:.4g}, {hi[d]:.4g}] against the goal "
+        f"neighbourhood [{g - w:.4g}, {g + w:.4g}] (goal box grown by "
+        f"max({margins[0]:g} cells, {margins[1]:.0%} of X))"
+    )
 
 
 def _boundary_cells(grid: Grid, mask: np.ndarray) -> np.ndarray:

@@ -367,10 +367,45 @@ def write_report(
     extra: dict | None = None,
     title: str = "rl-roa verification report",
     names: Sequence[str] | None = None,
+    goal_node: int | None = None,
+    goal_reason: str | None = None,
+    history_name: str = "history.png",
+    history_x: str = "propagations",
+    labels: bool = True,
 ) -> Path:
     """A report directory: ``index.html``, PNG figures and ``report.json``.
 
-    ``names`` labels the state axes of the maps. Returns the path of ``index.html``.
+    The page opens with a summary line — the goal's attractor and its coverage, or why the
+    coverage is 0 (``goal_reason``, from :func:`rl_roa.refine.goal_reason`) — then lists
+    each Morse set with its box in state units and its share of X. Numbers on the page are
+    rounded to 4 significant digits; ``report.json`` keeps them at full precision.
+
+    Parameters
+    ----------
+    out_dir : str or Path
+    result : AnalysisResult
+    history : sequence of dict, optional
+        Rounds or evaluations, drawn against ``history_x`` into ``history_name``.
+    sigma : ndarray, shape (n_cells, M), optional
+        GP σ at the cell centres (``sigma.png``).
+    extra : dict, optional
+        Settings and scores shown in a table (scalars) and stored in ``report.json``.
+    title : str
+    names : sequence of str, optional
+        State names: axis labels and the Morse sets' boxes.
+    goal_node : int, optional
+        The goal's attractor (:func:`rl_roa.refine.goal_attractor`), None when there is none.
+    goal_reason : str, optional
+        Why that attractor or none; without it the page says no goal was given.
+    history_name, history_x : str
+        File name of the history figure and the key on its x axis.
+    labels : bool, default True
+        Store the per-cell labels in ``report.json`` (False when another file holds them).
+
+    Returns
+    -------
+    Path
+        The ``index.html``.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -381,35 +416,102 @@ def write_report(
     if sigma is not None:
         figures["sigma.png"] = plot_sigma(result.grid, sigma, out / "sigma.png", names=names)
     if history:
-        figures["history.png"] = plot_history(history, out / "history.png")
+        figures[history_name] = plot_history(history, out / history_name, x=history_x)
     for fig in figures.values():
         plt.close(fig)
-    data = {"result": json.loads(result.to_json()), "history": list(history), **(extra or {})}
+    coverage = None if goal_node is None else float(result.coverage(goal_node))
+    goal = {"node": goal_node, "coverage": coverage, "reason": goal_reason}
+    data = {
+        "goal": goal,
+        "result": json.loads(result.to_json(labels=labels)),
+        "history": list(history),
+        **(extra or {}),
+    }
     (out / "report.json").write_text(json.dumps(data, default=str, indent=1), encoding="utf-8")
-    summary = result.summary()
-    rows = "".join(
-        f"<tr><td>{n['id']}</td><td>{n['size']}</td><td>{'yes' if n['attractor'] else ''}</td>"
-        f"<td>{n['coverage']:.4f}</td><td>{'yes' if n['reaches_sink'] else ''}</td></tr>"
-        for n in summary["morse_nodes"]
-    )
-    extra_rows = "".join(
-        f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(str(v))}</td></tr>"
-        for k, v in (extra or {}).items()
-        if not isinstance(v, dict | list)
-    )
-    imgs = "".join(f'<figure><img src="{name}" alt="{name}"></figure>' for name in figures)
-    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>{html.escape(title)}</title>
-<style>body{{font-family:sans-serif;margin:2em}}td,th{{padding:2px 8px;text-align:left}}
-figure{{display:inline-block;margin:0 1em 1em 0}}img{{max-width:520px}}</style></head><body>
-<h1>{html.escape(title)}</h1>
-<p>Grid {summary["grid"]["shape"]} over {summary["grid"]["lower"]} – {summary["grid"]["upper"]};
-rule <b>{summary["rule"]}</b>, escape <b>{summary["escape"]}</b>; undecided
-{summary["undecided"]:.2%} of X.</p>
-<table>{extra_rows}</table>
-<h2>Morse sets</h2><table><tr><th>node</th><th>cells</th><th>attractor</th><th>coverage</th>
-<th>reaches sink</th></tr>{rows}</table>
-<h2>Figures</h2>{imgs}
-<p>Full data: <a href="report.json">report.json</a></p></body></html>"""
+    page = _page(result, title, names, goal, extra or {}, list(figures))
     index = out / "index.html"
     index.write_text(page, encoding="utf-8")
     return index
+
+
+def _num(value) -> str:
+    """A number for reading: 4 significant digits, integers with thousands separators."""
+    if isinstance(value, bool) or value is None:
+        return str(value)
+    if isinstance(value, int | np.integer):
+        return f"{int(value):,}"
+    if isinstance(value, float | np.floating):
+        return f"{float(value):.4g}"
+    if isinstance(value, list | tuple) and all(isinstance(v, int | float) for v in value):
+        return "[" + ", ".join(_num(v) for v in value) + "]"
+    return str(value)
+
+
+def _summary_line(goal: dict) -> str:
+    if goal["reason"] is None and goal["node"] is None:
+        return "No goal given: no attractor is singled out; every Morse set is listed below."
+    reason = goal["reason"] or ""
+    reason = reason[:1].upper() + reason[1:] + "."
+    if goal["node"] is not None:
+        if goal["reason"] is None:
+            reason = f"Goal attractor: node {goal['node']}, RoA {goal['coverage']:.1%} of X."
+        return f"<b>{html.escape(reason)}</b>"
+    return f"<b>Certified coverage of the goal: 0.</b> {html.escape(reason)}"
+
+
+def _page(result, title: str, names, goal: dict, extra: dict, figures: list[str]) -> str:
+    summary = result.summary()
+    grid = result.grid
+    names = list(names or [f"x{d}" for d in range(grid.ndim)])
+    n_cells = grid.n_cells
+
+    def box(lower, upper) -> str:
+        # Cell edges at 0 come out of float arithmetic as ±1e-16: show them as 0.
+        def at(v, d):
+            return _num(0.0 if abs(v) < 1e-9 * grid.period[d] else float(v))
+
+        return ", ".join(
+            f"{html.escape(names[d])} [{at(lower[d], d)}, {at(upper[d], d)}]"
+            for d in range(grid.ndim)
+        )
+
+    rows = []
+    for n in summary["morse_nodes"]:
+        is_goal = goal["node"] is not None and n["id"] == goal["node"]
+        css = ' class="goal"' if is_goal else ""
+        roa = f"{n['coverage']:.2%}" if n["attractor"] else ""
+        rows.append(
+            f"<tr{css}><td>{n['id']}</td>"
+            f"<td>{_num(n['size'])}</td><td>{n['size'] / n_cells:.2%}</td>"
+            f"<td>{box(n['lower'], n['upper'])}</td>"
+            f"<td>{'yes' if n['attractor'] else ''}</td><td>{roa}</td>"
+            f"<td>{'yes' if n['reaches_sink'] else ''}</td>"
+            f"<td>{'goal' if is_goal else ''}</td></tr>"
+        )
+    extra_rows = "".join(
+        f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(_num(v))}</td></tr>"
+        for k, v in extra.items()
+        if k != "goal_reason"
+        and not isinstance(v, dict)
+        and not (isinstance(v, list) and len(v) > 8)
+    )
+    periodic = [names[d] for d in range(grid.ndim) if grid.periodic[d]]
+    imgs = "".join(f'<figure><img src="{name}" alt="{name}"></figure>' for name in figures)
+    return f"""<!doctype html><html><head><meta charset="utf-8"><title>{html.escape(title)}</title>
+<style>body{{font-family:sans-serif;margin:2em}}td,th{{padding:2px 8px;text-align:left}}
+tr.goal{{background:#fff3c4}}p.summary{{font-size:1.1em}}
+figure{{display:inline-block;margin:0 1em 1em 0}}img{{max-width:520px}}</style></head><body>
+<h1>{html.escape(title)}</h1>
+<p class="summary" id="summary">{_summary_line(goal)}</p>
+<p>X = {box(grid.lower, grid.upper)}{"; periodic: " + ", ".join(periodic) if periodic else ""};
+grid {" × ".join(str(k) for k in grid.shape)} = {n_cells:,} cells; rule <b>{summary["rule"]}</b>,
+escape <b>{summary["escape"]}</b>; undecided {summary["undecided"]:.2%} of X.</p>
+<h2>Morse sets</h2>
+<p>Each recurrent set of the cell graph, with the box of its cells in state units. An
+attractor's RoA is the share of X certified to reach it; the goal's attractor must lie in
+the goal box grown by the margins, so a large attractor through the goal is not the goal's.</p>
+<table><tr><th>node</th><th>cells</th><th>share of X</th><th>box</th><th>attractor</th>
+<th>RoA (share of X)</th><th>reaches sink</th><th></th></tr>{"".join(rows)}</table>
+<h2>Settings and scores</h2><table>{extra_rows}</table>
+<h2>Figures</h2>{imgs}
+<p>Full precision: <a href="report.json">report.json</a></p></body></html>"""
