@@ -20,7 +20,15 @@ import networkx as nx  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.colors import ListedColormap  # noqa: E402
 
-__all__ = ["plot_roa", "plot_morse_graph", "plot_sigma", "plot_history", "write_report"]
+__all__ = [
+    "plot_roa",
+    "plot_morse_graph",
+    "morse_graph_layout",
+    "edges_through_nodes",
+    "plot_sigma",
+    "plot_history",
+    "write_report",
+]
 
 _PALETTE = plt.get_cmap("tab10").colors
 _UNDECIDED = (0.85, 0.85, 0.85)
@@ -136,8 +144,17 @@ def plot_roa(
     return _finish(fig, path)
 
 
+#: Radius of a drawn Morse node, in layout units (neighbours in a layer lie >= 1 apart).
+NODE_RADIUS = 0.28
+
+
 def plot_morse_graph(result, path=None, *, ax=None):
-    """The Morse graph drawn top-down: attractors at the bottom, coloured like their RoA."""
+    """The Morse graph as a layered (Hasse) diagram: sources on top, arrows downwards.
+
+    Nodes are coloured like their RoA (attractors) or grey, labelled ``id`` and cell count.
+    An edge spanning several layers bends through a slot of its own in each layer between,
+    so no edge passes through a node it does not join (:func:`morse_graph_layout`).
+    """
     mg = result.morse_graph
     if ax is None:
         fig, ax = plt.subplots(figsize=(4.5, 4.5))
@@ -147,32 +164,147 @@ def plot_morse_graph(result, path=None, *, ax=None):
     if mg.number_of_nodes() == 0:
         ax.text(0.5, 0.5, "no Morse sets", ha="center", va="center")
         return _finish(fig, path)
-    # Layer = longest path from a source; draw sources on top.
-    layer = {}
-    for n in nx.topological_sort(mg):
-        layer[n] = max((layer[p] + 1 for p in mg.predecessors(n)), default=0)
-    for n, lvl in layer.items():
-        mg.nodes[n]["_layer"] = lvl
-    pos = nx.multipartite_layout(mg, subset_key="_layer", align="horizontal")
-    pos = {n: (x, -y) for n, (x, y) in pos.items()}
-    attractors = result.attractors
-    colours = [
-        _PALETTE[attractors.index(n) % 10] if n in attractors else (0.7, 0.7, 0.7) for n in mg
-    ]
-    nx.draw_networkx(
-        mg,
-        pos,
-        ax=ax,
-        node_color=colours,
-        node_size=520,
-        font_size=8,
-        labels={n: f"{n}\n{mg.nodes[n]['size']}" for n in mg},
-        arrows=True,
-    )
+    from matplotlib.patches import Circle, FancyArrowPatch
+
+    pos, routes = morse_graph_layout(mg)
+    attractors = list(result.attractors)
+    r = NODE_RADIUS
+    for edge, route in routes.items():
+        pts = np.asarray(route, dtype=float)
+        start = pts[0] + r * _unit(pts[1] - pts[0])  # from rim to rim
+        pts[-1] = pts[-1] - r * _unit(pts[-1] - pts[-2])
+        pts[0] = start
+        if len(pts) > 2:
+            ax.plot(pts[:-1, 0], pts[:-1, 1], color="0.35", lw=1.0, zorder=1)
+        ax.add_patch(
+            FancyArrowPatch(
+                tuple(pts[-2]),
+                tuple(pts[-1]),
+                arrowstyle="-|>",
+                mutation_scale=12,
+                shrinkA=0,
+                shrinkB=0,
+                color="0.35",
+                lw=1.0,
+                gid=f"edge {edge[0]}->{edge[1]}",
+            )
+        )
     for n in mg:
-        del mg.nodes[n]["_layer"]
+        colour = _PALETTE[attractors.index(n) % 10] if n in attractors else (0.7, 0.7, 0.7)
+        ax.add_patch(Circle(pos[n], r, facecolor=colour, edgecolor="0.2", lw=0.8, zorder=3))
+        size = mg.nodes[n].get("size", "")
+        ax.text(*pos[n], f"{n}\n{size}", ha="center", va="center", fontsize=7, zorder=4)
+    pts = np.asarray([p for route in routes.values() for p in route] + list(pos.values()))
+    ax.set_xlim(pts[:, 0].min() - 2 * r, pts[:, 0].max() + 2 * r)
+    ax.set_ylim(pts[:, 1].min() - 2 * r, pts[:, 1].max() + 2 * r)
+    ax.set_aspect("equal")
     ax.set_title("Morse graph (node id / cells)")
     return _finish(fig, path)
+
+
+def _unit(d: np.ndarray) -> np.ndarray:
+    return d / max(float(np.linalg.norm(d)), 1e-12)
+
+
+def morse_graph_layout(graph: nx.DiGraph, *, radius: float = NODE_RADIUS) -> tuple[dict, dict]:
+    """A layered drawing of a DAG in which no edge passes through a node it does not join.
+
+    Layers are the longest path from a source. An edge spanning several layers gets a
+    placeholder in every layer between (it bends there), and each layer is ordered by the
+    barycentre of its neighbours (a few sweeps down and up, as in Sugiyama's method), its
+    members one unit apart. Every segment then joins adjacent layers, and it clears all
+    other nodes by ``c = 1.5 * radius`` once the layer spacing ``h`` satisfies
+    ``h >= c · dx / sqrt(1 - c²)`` for its horizontal run ``dx``: the nearest other node is a
+    unit to the side of an endpoint. The spacing is chosen so, and the result is checked
+    (:func:`edges_through_nodes`).
+
+    Parameters
+    ----------
+    graph : networkx.DiGraph
+        Acyclic (a Morse graph).
+    radius : float
+        Drawn node radius in layout units.
+
+    Returns
+    -------
+    pos : dict
+        ``node -> (x, y)``, sources on top (``y = 0``) and layers ``h`` apart downwards.
+    routes : dict
+        ``(u, v) -> [(x, y), ...]``: the polyline of each edge, from ``pos[u]`` to ``pos[v]``.
+    """
+    if graph.number_of_nodes() == 0:
+        return {}, {}
+    clearance = 1.5 * radius
+    layer: dict = {}
+    for n in nx.topological_sort(graph):
+        layer[n] = max((layer[p] + 1 for p in graph.predecessors(n)), default=0)
+    # Placeholders ("bends") of long edges, one per layer crossed.
+    aug = nx.DiGraph()
+    aug.add_nodes_from(graph)
+    chains = {}
+    for u, v in graph.edges:
+        chain = [u, *(("bend", u, v, k) for k in range(layer[u] + 1, layer[v])), v]
+        for a, b in zip(chain[:-1], chain[1:], strict=True):
+            aug.add_edge(a, b)
+        for k, b in enumerate(chain[1:-1], start=layer[u] + 1):
+            layer[b] = k
+        chains[(u, v)] = chain
+    x = _barycentre_order(aug, layer)
+    run = max((abs(x[a] - x[b]) for a, b in aug.edges), default=0.0)
+    h = max(1.0, 1.05 * clearance * run / np.sqrt(1.0 - clearance**2))
+    at = {n: (x[n], -h * layer[n]) for n in aug}
+    pos = {n: at[n] for n in graph}
+    routes = {e: [at[n] for n in chain] for e, chain in chains.items()}
+    hits = edges_through_nodes(graph, pos, clearance, routes=routes)
+    if hits:  # the spacing rule above makes this unreachable; say so loudly if it is not
+        raise RuntimeError(f"Morse graph layout: edges through nodes {hits[:3]}")
+    return pos, routes
+
+
+def _barycentre_order(graph: nx.DiGraph, layer: dict) -> dict:
+    """``x`` of each node: its rank in its layer (centred), layers sorted by barycentres."""
+    depth = max(layer.values()) + 1
+    rows = [sorted((n for n in graph if layer[n] == k), key=str) for k in range(depth)]
+    rank = {n: float(i) for row in rows for i, n in enumerate(row)}
+
+    def sweep(ks, neighbours):
+        for k in ks:
+
+            def key(n):
+                near = [rank[m] for m in neighbours(n)]
+                return (sum(near) / len(near) if near else rank[n], rank[n])
+
+            rows[k].sort(key=key)
+            rank.update({n: float(i) for i, n in enumerate(rows[k])})
+
+    for _ in range(4):
+        sweep(range(1, depth), graph.predecessors)
+        sweep(range(depth - 2, -1, -1), graph.successors)
+    return {n: i - (len(row) - 1) / 2 for row in rows for i, n in enumerate(row)}
+
+
+def edges_through_nodes(
+    graph: nx.DiGraph, pos: dict, clearance: float, *, routes: dict | None = None
+) -> list[tuple]:
+    """``((u, v), w)`` for every edge ``u → v`` passing within ``clearance`` of a node ``w``.
+
+    Edges are straight segments between ``pos`` unless ``routes`` gives their polylines.
+    """
+    hits = []
+    pts = {n: np.asarray(p, dtype=float) for n, p in pos.items()}
+    for u, v in graph.edges:
+        line = np.asarray(routes[(u, v)] if routes else [pos[u], pos[v]], dtype=float)
+        for w in graph:
+            if w in (u, v):
+                continue
+            for a, b in zip(line[:-1], line[1:], strict=True):
+                d = b - a
+                length2 = float(d @ d)
+                t = 0.0 if length2 == 0 else float(np.clip((pts[w] - a) @ d / length2, 0, 1))
+                if np.linalg.norm(pts[w] - (a + t * d)) < clearance:
+                    hits.append(((u, v), w))
+                    break
+    return hits
 
 
 def _label_axes(ax, grid, dims: tuple[int, int], names: Sequence[str] | None) -> None:
@@ -235,10 +367,45 @@ def write_report(
     extra: dict | None = None,
     title: str = "rl-roa verification report",
     names: Sequence[str] | None = None,
+    goal_node: int | None = None,
+    goal_reason: str | None = None,
+    history_name: str = "history.png",
+    history_x: str = "propagations",
+    labels: bool = True,
 ) -> Path:
     """A report directory: ``index.html``, PNG figures and ``report.json``.
 
-    ``names`` labels the state axes of the maps. Returns the path of ``index.html``.
+    The page opens with a summary line — the goal's attractor and its coverage, or why the
+    coverage is 0 (``goal_reason``, from :func:`rl_roa.refine.goal_reason`) — then lists
+    each Morse set with its box in state units and its share of X. Numbers on the page are
+    rounded to 4 significant digits; ``report.json`` keeps them at full precision.
+
+    Parameters
+    ----------
+    out_dir : str or Path
+    result : AnalysisResult
+    history : sequence of dict, optional
+        Rounds or evaluations, drawn against ``history_x`` into ``history_name``.
+    sigma : ndarray, shape (n_cells, M), optional
+        GP σ at the cell centres (``sigma.png``).
+    extra : dict, optional
+        Settings and scores shown in a table (scalars) and stored in ``report.json``.
+    title : str
+    names : sequence of str, optional
+        State names: axis labels and the Morse sets' boxes.
+    goal_node : int, optional
+        The goal's attractor (:func:`rl_roa.refine.goal_attractor`), None when there is none.
+    goal_reason : str, optional
+        Why that attractor or none; without it the page says no goal was given.
+    history_name, history_x : str
+        File name of the history figure and the key on its x axis.
+    labels : bool, default True
+        Store the per-cell labels in ``report.json`` (False when another file holds them).
+
+    Returns
+    -------
+    Path
+        The ``index.html``.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -249,35 +416,102 @@ def write_report(
     if sigma is not None:
         figures["sigma.png"] = plot_sigma(result.grid, sigma, out / "sigma.png", names=names)
     if history:
-        figures["history.png"] = plot_history(history, out / "history.png")
+        figures[history_name] = plot_history(history, out / history_name, x=history_x)
     for fig in figures.values():
         plt.close(fig)
-    data = {"result": json.loads(result.to_json()), "history": list(history), **(extra or {})}
+    coverage = None if goal_node is None else float(result.coverage(goal_node))
+    goal = {"node": goal_node, "coverage": coverage, "reason": goal_reason}
+    data = {
+        "goal": goal,
+        "result": json.loads(result.to_json(labels=labels)),
+        "history": list(history),
+        **(extra or {}),
+    }
     (out / "report.json").write_text(json.dumps(data, default=str, indent=1), encoding="utf-8")
-    summary = result.summary()
-    rows = "".join(
-        f"<tr><td>{n['id']}</td><td>{n['size']}</td><td>{'yes' if n['attractor'] else ''}</td>"
-        f"<td>{n['coverage']:.4f}</td><td>{'yes' if n['reaches_sink'] else ''}</td></tr>"
-        for n in summary["morse_nodes"]
-    )
-    extra_rows = "".join(
-        f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(str(v))}</td></tr>"
-        for k, v in (extra or {}).items()
-        if not isinstance(v, dict | list)
-    )
-    imgs = "".join(f'<figure><img src="{name}" alt="{name}"></figure>' for name in figures)
-    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>{html.escape(title)}</title>
-<style>body{{font-family:sans-serif;margin:2em}}td,th{{padding:2px 8px;text-align:left}}
-figure{{display:inline-block;margin:0 1em 1em 0}}img{{max-width:520px}}</style></head><body>
-<h1>{html.escape(title)}</h1>
-<p>Grid {summary["grid"]["shape"]} over {summary["grid"]["lower"]} – {summary["grid"]["upper"]};
-rule <b>{summary["rule"]}</b>, escape <b>{summary["escape"]}</b>; undecided
-{summary["undecided"]:.2%} of X.</p>
-<table>{extra_rows}</table>
-<h2>Morse sets</h2><table><tr><th>node</th><th>cells</th><th>attractor</th><th>coverage</th>
-<th>reaches sink</th></tr>{rows}</table>
-<h2>Figures</h2>{imgs}
-<p>Full data: <a href="report.json">report.json</a></p></body></html>"""
+    page = _page(result, title, names, goal, extra or {}, list(figures))
     index = out / "index.html"
     index.write_text(page, encoding="utf-8")
     return index
+
+
+def _num(value) -> str:
+    """A number for reading: 4 significant digits, integers with thousands separators."""
+    if isinstance(value, bool) or value is None:
+        return str(value)
+    if isinstance(value, int | np.integer):
+        return f"{int(value):,}"
+    if isinstance(value, float | np.floating):
+        return f"{float(value):.4g}"
+    if isinstance(value, list | tuple) and all(isinstance(v, int | float) for v in value):
+        return "[" + ", ".join(_num(v) for v in value) + "]"
+    return str(value)
+
+
+def _summary_line(goal: dict) -> str:
+    if goal["reason"] is None and goal["node"] is None:
+        return "No goal given: no attractor is singled out; every Morse set is listed below."
+    reason = goal["reason"] or ""
+    reason = reason[:1].upper() + reason[1:] + "."
+    if goal["node"] is not None:
+        if goal["reason"] is None:
+            reason = f"Goal attractor: node {goal['node']}, RoA {goal['coverage']:.1%} of X."
+        return f"<b>{html.escape(reason)}</b>"
+    return f"<b>Certified coverage of the goal: 0.</b> {html.escape(reason)}"
+
+
+def _page(result, title: str, names, goal: dict, extra: dict, figures: list[str]) -> str:
+    summary = result.summary()
+    grid = result.grid
+    names = list(names or [f"x{d}" for d in range(grid.ndim)])
+    n_cells = grid.n_cells
+
+    def box(lower, upper) -> str:
+        # Cell edges at 0 come out of float arithmetic as ±1e-16: show them as 0.
+        def at(v, d):
+            return _num(0.0 if abs(v) < 1e-9 * grid.period[d] else float(v))
+
+        return ", ".join(
+            f"{html.escape(names[d])} [{at(lower[d], d)}, {at(upper[d], d)}]"
+            for d in range(grid.ndim)
+        )
+
+    rows = []
+    for n in summary["morse_nodes"]:
+        is_goal = goal["node"] is not None and n["id"] == goal["node"]
+        css = ' class="goal"' if is_goal else ""
+        roa = f"{n['coverage']:.2%}" if n["attractor"] else ""
+        rows.append(
+            f"<tr{css}><td>{n['id']}</td>"
+            f"<td>{_num(n['size'])}</td><td>{n['size'] / n_cells:.2%}</td>"
+            f"<td>{box(n['lower'], n['upper'])}</td>"
+            f"<td>{'yes' if n['attractor'] else ''}</td><td>{roa}</td>"
+            f"<td>{'yes' if n['reaches_sink'] else ''}</td>"
+            f"<td>{'goal' if is_goal else ''}</td></tr>"
+        )
+    extra_rows = "".join(
+        f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(_num(v))}</td></tr>"
+        for k, v in extra.items()
+        if k != "goal_reason"
+        and not isinstance(v, dict)
+        and not (isinstance(v, list) and len(v) > 8)
+    )
+    periodic = [names[d] for d in range(grid.ndim) if grid.periodic[d]]
+    imgs = "".join(f'<figure><img src="{name}" alt="{name}"></figure>' for name in figures)
+    return f"""<!doctype html><html><head><meta charset="utf-8"><title>{html.escape(title)}</title>
+<style>body{{font-family:sans-serif;margin:2em}}td,th{{padding:2px 8px;text-align:left}}
+tr.goal{{background:#fff3c4}}p.summary{{font-size:1.1em}}
+figure{{display:inline-block;margin:0 1em 1em 0}}img{{max-width:520px}}</style></head><body>
+<h1>{html.escape(title)}</h1>
+<p class="summary" id="summary">{_summary_line(goal)}</p>
+<p>X = {box(grid.lower, grid.upper)}{"; periodic: " + ", ".join(periodic) if periodic else ""};
+grid {" × ".join(str(k) for k in grid.shape)} = {n_cells:,} cells; rule <b>{summary["rule"]}</b>,
+escape <b>{summary["escape"]}</b>; undecided {summary["undecided"]:.2%} of X.</p>
+<h2>Morse sets</h2>
+<p>Each recurrent set of the cell graph, with the box of its cells in state units. An
+attractor's RoA is the share of X certified to reach it; the goal's attractor must lie in
+the goal box grown by the margins, so a large attractor through the goal is not the goal's.</p>
+<table><tr><th>node</th><th>cells</th><th>share of X</th><th>box</th><th>attractor</th>
+<th>RoA (share of X)</th><th>reaches sink</th><th></th></tr>{"".join(rows)}</table>
+<h2>Settings and scores</h2><table>{extra_rows}</table>
+<h2>Figures</h2>{imgs}
+<p>Full precision: <a href="report.json">report.json</a></p></body></html>"""
