@@ -36,6 +36,7 @@ class AckermannEnv(BenchmarkEnv):
     DEFAULT_HORIZON = 40.0
     DEFAULT_HOLD = 2.0
     DEFAULT_TAU = 1.0
+    RECOMMENDED = {"samples": 600, "rounds": 10, "per_round": 20, "subdiv": 15}
 
     def __init__(
         self,
@@ -104,6 +105,19 @@ class AckermannParkEnv(AckermannEnv):
 
     ENV_ID = "rl_roa/Ackermann-v1"
     GOAL_HALFWIDTH = (0.5, 0.5, np.pi)
+    #: Checked and audited within the paper's budget of 10,000 propagations, so the
+    #: certificate states its confidence at the paper's cost.
+    RECOMMENDED = {
+        "samples": 450,
+        "rounds": 10,
+        "per_round": 15,
+        "checks": 2,
+        "audit": 20,
+        "check_horizon": 10,
+        "calibrate": False,
+        "budget": 10_000,
+        "subdiv": 15,
+    }
     #: Speed actions at or below this stand still (V = 0).
     STANDSTILL_ACTION = -0.5
 

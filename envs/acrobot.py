@@ -45,6 +45,27 @@ class AcrobotEnv(BenchmarkEnv):
     DEFAULT_HORIZON = 30.0
     DEFAULT_HOLD = 1.0
     DEFAULT_TAU = 1.0
+    #: The truth on a random subset of cells: every cell of 2^20 would need ~10^10 steps.
+    #: "hybrid" is the paper's reading (its §V): trajectories followed outside X, where the
+    #: swing-up passes 6 rad/s on its way up; one long step (at the paper's 25 s some states
+    #: are still swinging); the GP modelling the images next to the goal. "hybrid/inside"
+    #: stops trajectories at X's edge, as every other system does.
+    RECOMMENDED = {
+        "*": {"padding": 0.0, "truth_cells": 8192},
+        "lqr": {"samples": 500, "rounds": 0, "per_round": 10, "subdiv": 20},
+        "hybrid": {
+            "samples": 312,
+            "rounds": 0,
+            "per_round": 10,
+            "tau": 40.0,
+            "escape": "ignore",
+            "follow_outside": True,
+            "targets": "image",
+            "truth_horizon": 80.0,
+            "subdiv": 16,
+        },
+        "hybrid/inside": {"samples": 1500, "rounds": 0, "per_round": 10, "subdiv": 20},
+    }
 
     def __init__(
         self,

@@ -240,6 +240,11 @@ class BenchmarkEnv(gym.Env[np.ndarray, np.ndarray]):
     DEFAULT_TAU: ClassVar[float] = 1.0
     #: Registered id.
     ENV_ID: ClassVar[str] = ""
+    #: Recommended analysis settings (:func:`rl_roa.settings.recommended_settings`): a dict
+    #: of :class:`rl_roa.settings.GPMGSettings` fields for every controller, or one mapping
+    #: ``"*"``, controller names and ``"controller/variant"`` to such dicts. None: the
+    #: generic settings. The paper benchmark's rows read these, so they are its configuration.
+    RECOMMENDED: ClassVar[dict[str, Any] | None] = None
 
     def __init__(
         self, *, render_mode: str | None = None, reward: str = "sparse", trig_obs: bool = False

@@ -143,6 +143,21 @@ class LunarLander1DLandedEnv(LunarLander1DEnv):
     #: face of a power-of-two grid of X.
     LANDED_STATE = (0.05, 0.1, 0.76)
     DEFAULT_TAU = 5.0
+    #: A long τ lets most descents near the ground end within one step of the map; the
+    #: longer, the more the GP smooths the jump at "landed within τ" into false positives
+    #: (the trade-off measured in RESULTS.md §4). No padding: see the class docstring.
+    RECOMMENDED = {
+        "samples": 300,
+        "rounds": 5,
+        "per_round": 40,
+        "tau": 5.5,
+        "padding": 0.0,
+        "checks": 4,
+        "audit": 40,
+        "calibrate": False,
+        "budget": 300_000,
+        "subdiv": 15,
+    }
 
     def params(self):
         """Physical parameters and the landed state (ground-truth caches key on these)."""

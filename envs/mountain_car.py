@@ -69,6 +69,15 @@ class MountainCarEnv(BenchmarkEnv):
     DEFAULT_HORIZON = 100.0
     DEFAULT_HOLD = 1.0
     DEFAULT_TAU = 1.0
+    #: "ignore": the dynamics keep X invariant and the attractor lies on X's boundary (the
+    #: car at its speed limit), the authors' labelling.
+    RECOMMENDED = {
+        "samples": 200,
+        "rounds": 5,
+        "per_round": 20,
+        "escape": "ignore",
+        "subdiv": 14,
+    }
 
     def action_bounds(self):
         """Force bounds [-1, 1]."""

@@ -36,6 +36,20 @@ class PendulumEnv(BenchmarkEnv):
     DEFAULT_HORIZON = 20.0
     DEFAULT_HOLD = 1.0
     DEFAULT_TAU = 1.0
+    #: Counterexample checks every round and the final audit, instead of widening σ by
+    #: the leave-one-out errors, guard against false certificates (RESULTS.md §4).
+    RECOMMENDED = {
+        "*": {
+            "samples": 400,
+            "rounds": 30,
+            "per_round": 10,
+            "checks": 4,
+            "audit": 40,
+            "calibrate": False,
+            "subdiv": 14,
+        },
+        "lqr": {"samples": 200, "rounds": 25, "per_round": 6},
+    }
 
     def __init__(
         self,

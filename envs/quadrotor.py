@@ -32,6 +32,7 @@ class Quadrotor1DEnv(BenchmarkEnv):
     DEFAULT_HORIZON = 10.0
     DEFAULT_HOLD = 1.0
     DEFAULT_TAU = 0.3
+    RECOMMENDED = {"samples": 400, "rounds": 20, "per_round": 20, "subdiv": 14}
 
     def __init__(self, *, mass: float = 1.0, g: float = 9.81, **kwargs) -> None:
         if not mass > 0:

@@ -19,63 +19,65 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Row", "ROWS", "run_method", "run_paper_suite", "format_tables"]
+from rl_roa.settings import GPMGSettings, recommended_settings
+
+__all__ = ["QUICK", "Row", "ROWS", "run_method", "run_paper_suite", "format_tables"]
 
 POLICIES = Path(__file__).resolve().parents[1] / "train" / "policies"
 
 
+#: ``--quick`` runs: small grids and budgets, the rest of each row's settings unchanged.
+QUICK = {"samples": 200, "rounds": 0, "per_round": 10, "subdiv": 12}
+
+
 @dataclass(frozen=True)
 class Row:
-    """One row of the paper's Table II.
+    """One row of the paper's Table II: a system, its controller, the methods to run.
 
-    ``paper`` maps a method to its (roa_ratio, propagations) in the paper (None where the
-    paper has no figure). ``gpmg`` holds the GPMG budget: initial samples, rounds, samples
-    per round; ``quick`` the same for ``--quick`` runs together with a smaller grid.
+    How each method runs is the env's recommendation, not the row's:
+    :attr:`settings` reads :func:`rl_roa.settings.recommended_settings` of ``env_id`` for
+    ``controller`` (its ``variant``, if named), so ``rl-roa analyze --env E --controller C``
+    runs what the row runs. ``paper`` maps a method to its (roa_ratio, propagations) in the
+    paper (None where the paper has no figure); ``quick`` overrides settings for
+    ``--quick`` runs (where the ground truth covers every cell of the small grid).
     """
 
     key: str
     label: str
     env_id: str
     controller: str
-    subdiv: int
     methods: tuple[str, ...]
     paper: dict[str, tuple[float | None, float | None]]
-    gpmg: tuple[int, int, int] = (300, 0, 10)
-    quick_subdiv: int = 12
-    quick_gpmg: tuple[int, int, int] = (200, 0, 10)
-    tau: float | None = None
-    padding: float = 1.0
-    # "ignore" where the dynamics keep X invariant and the attractor lies on X's boundary
-    # (car at its speed limit): the authors' labelling.
-    escape: str = "conservative"
+    variant: str | None = None
+    quick: dict[str, Any] = field(default_factory=lambda: dict(QUICK))
     baseline_kwargs: dict[str, Any] = field(default_factory=dict)
-    # Passed to gpmg (e.g. counterexample checks and the final audit).
-    gpmg_kwargs: dict[str, Any] = field(default_factory=dict)
-    # Ground truth on this many random cells only (None: every cell): 4-D grids of 2^20
-    # cells would need ~10^10 simulated steps for all of them. Scores are then the subset
-    # estimates of GroundTruth.scores.
-    truth_cells: int | None = None
-    # The paper's reading of the acrobot: trajectories followed outside X (the map's
-    # stop_outside=False and the truth's exits_fail=False) instead of failing at its edge.
-    follow_outside: bool = False
-    # Simulated seconds of the ground truth (None: the system's DEFAULT_HORIZON).
-    truth_horizon: float | None = None
-    # GPMG's GP targets: "displacement" (y - x) or "image" (y - goal: GPSurrogate.fit's
-    # anchor at the goal, for a long tau whose images gather there).
-    targets: str = "displacement"
-
-    def __post_init__(self) -> None:
-        if self.targets not in ("displacement", "image"):
-            raise ValueError(f"row {self.key}: targets must be 'displacement' or 'image'")
 
     @property
     def learned(self) -> bool:
         """Whether the controller is a trained policy (a .zip under ``train/policies``)."""
         return self.controller.endswith(".zip")
 
+    @property
+    def controller_name(self) -> str | None:
+        """The built-in controller's name, None for a learned policy."""
+        return None if self.learned else self.controller
+
+    @property
+    def settings(self) -> GPMGSettings:
+        """The env's recommended settings for this row's controller (and variant)."""
+        from rl_roa.envs.controllers import make_env
+
+        return recommended_settings(make_env(self.env_id), self.controller_name, self.variant)
+
+    def settings_for(self, *, quick: bool = False) -> GPMGSettings:
+        """:attr:`settings`; with ``quick``, :attr:`quick`'s overrides and every cell simulated."""
+        if not quick:
+            return self.settings
+        return self.settings.replace(**self.quick, truth_cells=None)
+
 
 ANALYTIC = ("gpmg", "topmg", "llqr", "lsos", "lnn")
-# The paper's Acro (Hybrid) figures, shared by the strict row and the row in its reading.
+# The paper's Acro (Hybrid) figures, shared by the row in its reading and the one inside X.
 ACRO_HYBRID_PAPER = {"lnn": (0.14, 533e6), "topmg": (0.99, 2.1e9), "gpmg": (1.0, 2.5e6)}
 ROWS: tuple[Row, ...] = (
     Row(
@@ -83,17 +85,14 @@ ROWS: tuple[Row, ...] = (
         "Quad (Learned)",
         "rl_roa/Quadrotor1D-v0",
         str(POLICIES / "quadrotor1d_sac.zip"),
-        14,
         ("gpmg", "topmg"),
         {"gpmg": (1.0, 25_000)},
-        gpmg=(400, 20, 20),
     ),
     Row(
         "pend-lqr",
         "Pend (LQR)",
         "rl_roa/Pendulum-v0",
         "lqr",
-        14,
         ANALYTIC,
         {
             "lnn": (0.98, 667.1e6),
@@ -102,51 +101,32 @@ ROWS: tuple[Row, ...] = (
             "topmg": (0.97, 6.6e6),
             "gpmg": (0.91, 120_000),
         },
-        # Counterexample checks replace the LOO calibration as the guard against false
-        # certificates (calibrated, 1 seed of 3 certified a third of X falsely; RESULTS §4).
-        gpmg=(200, 25, 6),
-        gpmg_kwargs={"checks": 4, "audit": 40, "calibrate": False},
     ),
     Row(
         "pend-learned",
         "Pend (Learned)",
         "rl_roa/Pendulum-v0",
         str(POLICIES / "pendulum_sac.zip"),
-        14,
         ("gpmg", "topmg"),
         {},
-        gpmg=(400, 30, 10),
-        gpmg_kwargs={"checks": 4, "audit": 40, "calibrate": False},
     ),
     Row(
         "car-learned",
         "Car (Learned)",
         "rl_roa/MountainCar-v0",
         str(POLICIES / "mountaincar_sac.zip"),
-        14,
         ("gpmg", "topmg"),
         {"topmg": (1.0, 6.6e6), "gpmg": (1.0, 3_000)},
-        gpmg=(200, 5, 20),
-        escape="ignore",
     ),
     Row(
         "land-toc",
         "Land (TOC)",
         # v1: one absorbing landed state (v0's landed continuum touches the crashes, so
-        # no outer approximation has an attractor there; RESULTS.md §4). A long τ lets
-        # most descents near the ground end within one step of the map; the longer, the
-        # more the GP smooths the jump at "landed within τ" into false positives (GPMG,
-        # 300 + 5 × 40 samples, mean of 3 seeds: τ = 5 s 0.77 / FP 0.13, 5.5 s 0.82 /
-        # FP 0.17, 6 s (250 + 5 × 35) 0.89 / FP 0.23; τ = 3 s 0.62).
+        # no outer approximation has an attractor there; RESULTS.md §4).
         "rl_roa/LunarLander1D-v1",
         "toc",
-        15,
         ("gpmg", "topmg"),
         {"topmg": (1.0, 1e6), "gpmg": (0.79, 300_000)},
-        gpmg=(300, 5, 40),
-        tau=5.5,
-        padding=0.0,
-        gpmg_kwargs={"checks": 4, "audit": 40, "calibrate": False, "budget": 300_000},
     ),
     Row(
         "ack-learned",
@@ -156,45 +136,16 @@ ROWS: tuple[Row, ...] = (
         # learned v0 car creeps around the goal (train/policies/README.md).
         "rl_roa/Ackermann-v1",
         str(POLICIES / "ackermann_park_sac.zip"),
-        15,
         ("gpmg", "topmg"),
         {"lnn": (0.91, 704.6e6), "topmg": (1.0, 520e6), "gpmg": (1.0, 10_000)},
-        # The audit states the certificate's confidence within the paper's 10k budget.
-        gpmg=(450, 10, 15),
-        gpmg_kwargs={
-            "checks": 2,
-            "audit": 20,
-            "check_horizon": 10,
-            "calibrate": False,
-            "budget": 10_000,
-        },
     ),
-    Row(
-        "ack-lqr",
-        "Ack (LQR)",
-        "rl_roa/Ackermann-v0",
-        "lqr",
-        15,
-        ("gpmg", "topmg", "llqr"),
-        {},
-        gpmg=(600, 10, 20),
-    ),
-    Row(
-        "ack-corke",
-        "Ack (Corke)",
-        "rl_roa/Ackermann-v0",
-        "corke",
-        15,
-        ("gpmg", "topmg"),
-        {},
-        gpmg=(600, 10, 20),
-    ),
+    Row("ack-lqr", "Ack (LQR)", "rl_roa/Ackermann-v0", "lqr", ("gpmg", "topmg", "llqr"), {}),
+    Row("ack-corke", "Ack (Corke)", "rl_roa/Ackermann-v0", "corke", ("gpmg", "topmg"), {}),
     Row(
         "acro-lqr",
         "Acro (LQR)",
         "rl_roa/Acrobot-v0",
         "lqr",
-        20,
         ANALYTIC,
         {
             "lnn": (0.89, 5.7e9),
@@ -203,71 +154,56 @@ ROWS: tuple[Row, ...] = (
             "topmg": (0.96, 1.1e9),
             "gpmg": (1.0, 100_000),
         },
-        gpmg=(500, 0, 10),
-        quick_subdiv=12,
-        quick_gpmg=(300, 0, 10),
-        padding=0.0,
-        truth_cells=8192,
+        quick={**QUICK, "samples": 300},
     ),
+    # Trajectories stopped at X's edge, as on every other system (the env's variant).
     Row(
         "acro-hybrid",
         "Acro (Hybrid)",
         "rl_roa/Acrobot-v0",
         "hybrid",
-        20,
         ("gpmg", "topmg"),
         ACRO_HYBRID_PAPER,
-        gpmg=(1500, 0, 10),
-        quick_subdiv=12,
-        quick_gpmg=(400, 0, 10),
-        padding=0.0,
-        truth_cells=8192,
+        variant="inside",
+        quick={**QUICK, "samples": 400},
     ),
-    # The paper's reading (its §V): trajectories followed outside X, where the swing-up's
-    # velocities pass 6 rad/s on their way up (the truth is then 0.99 of X, not 0.10), one
-    # long step (τ = 40 s: at the paper's 25 s, about 2 % of states are still swinging) and
-    # the GP modelling the images next to the goal. 312 samples × 4,000 steps = 1.25 M
-    # propagations, half the paper's 2.5 M.
+    # The paper's reading (the env's recommendation for "hybrid").
     Row(
         "acro-hybrid-outside",
         "Acro (Hybrid), followed outside X",
         "rl_roa/Acrobot-v0",
         "hybrid",
-        16,
         ("gpmg", "topmg"),
         ACRO_HYBRID_PAPER,
-        gpmg=(312, 0, 10),
-        quick_subdiv=12,
-        quick_gpmg=(312, 0, 10),
-        tau=40.0,
-        padding=0.0,
-        escape="ignore",
-        truth_cells=8192,
-        follow_outside=True,
-        truth_horizon=80.0,
-        targets="image",
+        quick={**QUICK, "samples": 312},
     ),
 )
 
 
-def _truth(row: Row, controller, grid, *, quick: bool, show_progress: bool, ray_address=None):
-    """The row's ground truth (on a random cell subset when ``row.truth_cells`` is set)."""
+def _truth(row: Row, controller, grid, *, settings, show_progress: bool, ray_address=None):
+    """The row's ground truth (on a random cell subset when the settings' ``truth_cells``)."""
     from rl_roa.envs.ground_truth import ground_truth_roa
 
-    cells = None
-    if row.truth_cells is not None and not quick and row.truth_cells < grid.n_cells:
-        rng = np.random.default_rng(0)
-        cells = rng.choice(grid.n_cells, size=row.truth_cells, replace=False)
     return ground_truth_roa(
         row.env_id,
         controller,
         grid,
-        horizon=row.truth_horizon,
+        horizon=settings.truth_horizon,
         progress=show_progress,
-        cells=cells,
-        exits_fail=not row.follow_outside,
+        cells=truth_subset(grid, settings.truth_cells),
+        exits_fail=not settings.follow_outside,
         ray_address=ray_address,
     )
+
+
+def truth_subset(grid, truth_cells: int | None) -> np.ndarray | None:
+    """The random cells a ground truth of ``truth_cells`` cells simulates (None: all).
+
+    Seeded, so the benchmark and ``rl-roa analyze`` score against the same cells.
+    """
+    if truth_cells is None or truth_cells >= grid.n_cells:
+        return None
+    return np.random.default_rng(0).choice(grid.n_cells, size=truth_cells, replace=False)
 
 
 def _controller(row: Row, env_id: str):
@@ -276,11 +212,11 @@ def _controller(row: Row, env_id: str):
     return load_controller(row.controller, env_id)
 
 
-def _with_targets(row: Row, goal) -> dict[str, Any]:
-    """The row's gpmg keywords, with the GP anchored at the goal for ``targets="image"``."""
-    kwargs = dict(row.gpmg_kwargs)
-    if row.targets == "image":
-        kwargs["fit_kwargs"] = {**kwargs.get("fit_kwargs", {}), "anchor": goal}
+def gpmg_kwargs(settings: GPMGSettings, goal) -> dict[str, Any]:
+    """``gpmg``'s keywords of ``settings``, with the GP anchored at the goal for images."""
+    kwargs = settings.gpmg_kwargs()
+    if settings.targets == "image":
+        kwargs["fit_kwargs"] = {"anchor": goal}
     return kwargs
 
 
@@ -292,18 +228,26 @@ def run_method(
     seed: int = 0,
     truth=None,
     show_progress: bool = False,
+    settings: GPMGSettings | None = None,
 ) -> dict[str, Any]:
-    """Run one method on one row and score it against the ground truth."""
+    """Run one method on one row and score it against the ground truth.
+
+    ``settings`` replaces the row's (its env's recommendation) for a trial of other values;
+    a ``truth`` passed in must then have been simulated on the same grid.
+    """
     from rl_roa import TrueMap, analyze
     from rl_roa.envs.closed_loop import closed_loop_map, default_grid
     from rl_roa.refine import goal_attractor, gpmg
     from rl_roa.roa import false_positive, roa_ratio
 
-    grid = default_grid(row.env_id, subdiv=row.quick_subdiv if quick else row.subdiv)
+    settings = row.settings_for(quick=quick) if settings is None else settings
+    grid = default_grid(row.env_id, subdiv=settings.subdiv)
     controller = _controller(row, row.env_id)
     if truth is None:
-        truth = _truth(row, controller, grid, quick=quick, show_progress=show_progress)
-    phi = closed_loop_map(row.env_id, controller, tau=row.tau, stop_outside=not row.follow_outside)
+        truth = _truth(row, controller, grid, settings=settings, show_progress=show_progress)
+    phi = closed_loop_map(
+        row.env_id, controller, tau=settings.tau, stop_outside=not settings.follow_outside
+    )
     goal = phi.system.goal.center
     halfwidth = phi.system.goal.halfwidth
     t0 = time.perf_counter()
@@ -316,29 +260,27 @@ def run_method(
     }
     if method == "topmg":
         res = analyze(
-            TrueMap(phi, padding=row.padding), grid, escape=row.escape, show_progress=show_progress
+            TrueMap(phi, padding=settings.padding),
+            grid,
+            escape=settings.escape,
+            show_progress=show_progress,
         )
         node = goal_attractor(res, goal, halfwidth)
         est = res.labels == node if node is not None else np.zeros(grid.n_cells, bool)
         out.update(morse_nodes=res.n_morse, attractors=len(res.attractors))
     elif method == "gpmg":
-        samples, rounds, per_round = row.quick_gpmg if quick else row.gpmg
         run = gpmg(
             phi,
             grid,
-            samples=samples,
-            rounds=rounds,
-            per_round=per_round,
             goal_point=goal,
             goal_halfwidth=halfwidth,
             seed=seed,
-            escape=row.escape,
             show_progress=show_progress,
-            **_with_targets(row, goal),
+            **gpmg_kwargs(settings, goal),
         )
         node = run.goal
         if run.audit is not None:
-            out.update(run.audit.summary())
+            out.update(run.audit.summary(settings.confidence))
         res = run.analysis
         est = res.labels == node if node is not None else np.zeros(grid.n_cells, bool)
         out.update(
@@ -357,7 +299,7 @@ def run_method(
         est = estimate.inside
     out["seconds"] = time.perf_counter() - t0
     out["propagations"] = int(phi.propagations)
-    if getattr(truth, "cells", None) is not None:  # a random cell subset (Row.truth_cells)
+    if getattr(truth, "cells", None) is not None:  # a random cell subset (truth_cells)
         out.update(truth.scores(est), truth_cells=len(truth.cells))
     else:
         out["roa_ratio"] = roa_ratio(est, truth.true_fraction)
@@ -414,12 +356,12 @@ def run_paper_suite(
         if row.learned and not Path(row.controller).is_file():
             results.append({"row": row.key, "method": "*", "skipped": "no trained policy"})
             continue
-        grid = default_grid(row.env_id, subdiv=row.quick_subdiv if quick else row.subdiv)
+        grid = default_grid(row.env_id, subdiv=row.settings_for(quick=quick).subdiv)
         truth = _truth(
             row,
             _controller(row, row.env_id),
             grid,
-            quick=quick,
+            settings=row.settings_for(quick=quick),
             show_progress=show_progress,
             ray_address=ray_address,
         )
@@ -445,7 +387,7 @@ def run_paper_suite(
         "seeds": list(seeds),
         "python": platform.python_version(),
         "date": time.strftime("%Y-%m-%d %H:%M"),
-        "rows": [asdict(r) for r in chosen],
+        "rows": [{**asdict(r), "settings": r.settings_for(quick=quick).to_dict()} for r in chosen],
     }
     (out / "results.json").write_text(
         json.dumps({"meta": meta, "results": results}, default=str, indent=1)

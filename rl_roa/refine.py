@@ -19,6 +19,7 @@ from rl_roa.data import Pairs, pairs_from_images, propagate, rollout_pairs, samp
 from rl_roa.grid import Grid
 from rl_roa.maps import GPMap
 from rl_roa.progress import progress
+from rl_roa.settings import GPMGSettings
 from rl_roa.surrogate import GPSurrogate
 
 __all__ = [
@@ -404,12 +405,13 @@ def gpmg(
     step: Callable[[np.ndarray], np.ndarray],
     grid: Grid,
     *,
-    samples: int = 300,
-    rounds: int = 0,
-    per_round: int = 10,
-    strategy: str = "roa",
-    confidence: float = 0.95,
-    calibrate: bool = True,
+    settings: GPMGSettings | None = None,
+    samples: int | None = None,
+    rounds: int | None = None,
+    per_round: int | None = None,
+    strategy: str | None = None,
+    confidence: float | None = None,
+    calibrate: bool | None = None,
     goal_point=None,
     goal_halfwidth=None,
     budget: int | None = None,
@@ -417,14 +419,14 @@ def gpmg(
     true_fraction: np.ndarray | None = None,
     initial: str = "sobol",
     seed: int = 0,
-    rule: str = "downset",
-    escape: str = "conservative",
+    rule: str | None = None,
+    escape: str | None = None,
     fit_kwargs: dict | None = None,
-    refit_every: int = 10,
-    checks: int = 0,
-    audit: int = 0,
-    audit_rounds: int = 5,
-    check_horizon: int = 20,
+    refit_every: int | None = None,
+    checks: int | None = None,
+    audit: int | None = None,
+    audit_rounds: int | None = None,
+    check_horizon: int | None = None,
     initial_pairs: Pairs | None = None,
     memory_limit: int | None = None,
     show_progress: bool = False,
@@ -439,6 +441,13 @@ def gpmg(
         only at sampled initial states. A ``propagations`` attribute, when present, counts
         the integrator steps it spends.
     grid : Grid
+    settings : GPMGSettings, optional
+        Where every keyword below left at None takes its value (e.g.
+        :func:`rl_roa.settings.recommended_settings` of the system); default
+        ``GPMGSettings()``, whose values the defaults below state. A keyword given here
+        overrides it (``budget=None`` cannot lift a budget of ``settings``: pass
+        ``settings.replace(budget=None)``). ``targets``, the grid, τ and ``follow_outside``
+        are the caller's to apply (they shape ``step``, ``grid`` and ``fit_kwargs``).
     samples : int, default 300
         Initial states (scrambled Sobol by default, ``initial="uniform"`` for i.i.d.).
     rounds, per_round : int
@@ -501,6 +510,29 @@ def gpmg(
     callback : callable, optional
         Called with each round's history entry.
     """
+    given = {
+        "samples": samples,
+        "rounds": rounds,
+        "per_round": per_round,
+        "strategy": strategy,
+        "confidence": confidence,
+        "calibrate": calibrate,
+        "budget": budget,
+        "rule": rule,
+        "escape": escape,
+        "refit_every": refit_every,
+        "checks": checks,
+        "audit": audit,
+        "audit_rounds": audit_rounds,
+        "check_horizon": check_horizon,
+    }
+    s = (GPMGSettings() if settings is None else settings).replace(
+        **{k: v for k, v in given.items() if v is not None}
+    )
+    samples, rounds, per_round, strategy = s.samples, s.rounds, s.per_round, s.strategy
+    confidence, calibrate, budget = s.confidence, s.calibrate, s.budget
+    rule, escape, refit_every = s.rule, s.escape, s.refit_every
+    checks, audit, audit_rounds, check_horizon = s.checks, s.audit, s.audit_rounds, s.check_horizon
     rng = np.random.default_rng(seed)
     fit_kwargs = {"seed": seed, **(fit_kwargs or {})}
     pairs = Pairs(np.empty((0, grid.ndim)), np.empty((0, grid.ndim)))

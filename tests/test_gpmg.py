@@ -204,15 +204,13 @@ def test_cli_rejects_targets_where_no_gp_uses_them(extra, tmp_path):
 
 
 def test_benchmark_rows_check_their_targets_and_anchor_the_gp_at_the_goal():
-    from dataclasses import replace
-
-    from rl_roa.benchmark import ROWS, _with_targets
+    from rl_roa.benchmark import ROWS, gpmg_kwargs
 
     row = next(r for r in ROWS if r.key == "acro-hybrid-outside")
-    assert row.follow_outside and row.targets == "image"
-    kwargs = _with_targets(row, np.array([np.pi, 0.0, 0.0, 0.0]))
+    assert row.settings.follow_outside and row.settings.targets == "image"
+    kwargs = gpmg_kwargs(row.settings, np.array([np.pi, 0.0, 0.0, 0.0]))
     np.testing.assert_array_equal(kwargs["fit_kwargs"]["anchor"], [np.pi, 0, 0, 0])
     plain = next(r for r in ROWS if r.key == "pend-lqr")
-    assert "fit_kwargs" not in _with_targets(plain, np.zeros(2))
+    assert "fit_kwargs" not in gpmg_kwargs(plain.settings, np.zeros(2))
     with pytest.raises(ValueError, match="targets"):
-        replace(plain, targets="images")
+        plain.settings.replace(targets="images")

@@ -30,12 +30,13 @@ def main(argv: list[str] | None = None) -> None:
     from rl_roa.benchmark import ROWS, run_method
 
     row = next(r for r in ROWS if r.key == "ack-learned")
-    changes = {"controller": args.policy}
+    row = dataclasses.replace(row, controller=args.policy)
+    settings = row.settings
     if args.gpmg:
-        changes["gpmg"] = tuple(int(n) for n in args.gpmg.split(","))
-    row = dataclasses.replace(row, **changes)
+        samples, rounds, per_round = (int(n) for n in args.gpmg.split(","))
+        settings = settings.replace(samples=samples, rounds=rounds, per_round=per_round)
     for method in args.methods.split(","):
-        res = run_method(row, method, seed=args.seed)
+        res = run_method(row, method, seed=args.seed, settings=settings)
         print(json.dumps({"policy": args.policy, **res}, default=str), flush=True)
 
 

@@ -1,0 +1,307 @@
+"""One settings object for an analysis: :class:`GPMGSettings` and :func:`recommended_settings`.
+
+A GPMG analysis is steered by a dozen numbers — initial samples, refinement rounds, checks and
+the final audit on the true system, σ calibration, the grid, τ, … — and the right ones depend
+on the system. Each benchmark env declares its own in a class attribute ``RECOMMENDED`` (a
+plain dict, see :func:`recommended_settings` for its forms); ``rl-roa analyze``, the paper
+benchmark, :func:`rl_roa.refine.gpmg` and the callback all read them through
+:func:`recommended_settings` and merge the user's choices on top with
+:meth:`GPMGSettings.replace`.
+
+The engine reads ``RECOMMENDED`` off whatever system object it is given (``getattr``); it never
+imports ``rl_roa.envs``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = [
+    "GENERIC",
+    "GPMGSettings",
+    "recommended_settings",
+    "recommended_source",
+]
+
+_CHOICES = {
+    "strategy": ("roa", "sigma", "uniform"),
+    "targets": ("displacement", "image"),
+    "escape": ("conservative", "ignore"),
+    "rule": ("downset", "strict"),
+}
+
+
+@dataclass(frozen=True)
+class GPMGSettings:
+    """How to analyse a closed loop: the data budget, the tests on the true map, the grid.
+
+    The field defaults are the engine's neutral settings (those :func:`rl_roa.refine.gpmg`
+    has always had); :func:`recommended_settings` adds what a system recommends.
+
+    Attributes
+    ----------
+    samples : int, default 300
+        Initial states (scrambled Sobol).
+    rounds, per_round : int, default 0 and 10
+        Refinement rounds and new states per round (paper, Step 4).
+    strategy : {"roa", "sigma", "uniform"}, default "roa"
+        Where refinement states go (:func:`rl_roa.refine.propose_states`).
+    budget : int or None, default None
+        Hard cap on the propagations of the true system (None: no cap).
+    refit_every : int, default 10
+        Rounds between ML-II re-fits of the GP's hyperparameters.
+    confidence : float, default 0.95
+        Pointwise confidence 1 − δ of the map, and of the audit's precision bound.
+    calibrate : bool, default True
+        Widen σ by the GP's leave-one-out errors (:class:`rl_roa.GPMap`).
+    targets : {"displacement", "image"}, default "displacement"
+        The GP models y − x, or the images as offsets from the goal (a long τ).
+    checks : int, default 0
+        Trajectories per round that test the certificate on the true map.
+    audit : int, default 0
+        Trajectories that test the final certificate (0: no audit).
+    audit_rounds : int, default 5
+        Re-analyses a failing audit may trigger.
+    check_horizon : int, default 20
+        τ-steps a test trajectory may take to reach the goal's Morse set.
+    subdiv : int, default 14
+        The grid has ``2**subdiv`` cells over the system's state box (CMGDB's convention).
+    tau : float or None, default None
+        Seconds of the time-τ map (None: the system's ``DEFAULT_TAU``).
+    rule : {"downset", "strict"}, default "downset"
+        RoA rule (DESIGN §1.6).
+    escape : {"conservative", "ignore"}, default "conservative"
+        Whether images leaving X go to the sink.
+    padding : float, default 1.0
+        TopMG: image boxes of the true map padded by this many cells.
+    follow_outside : bool, default False
+        Follow trajectories beyond X's bounds (map and ground truth) instead of stopping
+        them there.
+    truth_horizon : float or None, default None
+        Simulated seconds of the ground truth (None: the system's ``DEFAULT_HORIZON``).
+    truth_cells : int or None, default None
+        Simulate the ground truth on this many random cells only (None: every cell).
+    """
+
+    samples: int = 300
+    rounds: int = 0
+    per_round: int = 10
+    strategy: str = "roa"
+    budget: int | None = None
+    refit_every: int = 10
+    confidence: float = 0.95
+    calibrate: bool = True
+    targets: str = "displacement"
+    checks: int = 0
+    audit: int = 0
+    audit_rounds: int = 5
+    check_horizon: int = 20
+    subdiv: int = 14
+    tau: float | None = None
+    rule: str = "downset"
+    escape: str = "conservative"
+    padding: float = 1.0
+    follow_outside: bool = False
+    truth_horizon: float | None = None
+    truth_cells: int | None = None
+
+    def __post_init__(self) -> None:
+        for name, allowed in _CHOICES.items():
+            value = getattr(self, name)
+            if value not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
+        for name in ("samples", "rounds", "per_round", "checks", "audit", "audit_rounds"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
+        for name in ("refit_every", "check_horizon", "subdiv"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        for name in ("budget", "truth_cells"):
+            value = getattr(self, name)
+            if value is not None and (
+                isinstance(value, bool) or not isinstance(value, int) or value < 1
+            ):
+                raise ValueError(f"{name} must be None or an integer >= 1, got {value!r}")
+        if not 0.0 < self.confidence < 1.0:
+            raise ValueError(f"confidence must lie in (0, 1), got {self.confidence!r}")
+        for name in ("tau", "truth_horizon"):
+            value = getattr(self, name)
+            if value is not None and not value > 0:
+                raise ValueError(f"{name} must be None or > 0 seconds, got {value!r}")
+        if not self.padding >= 0:
+            raise ValueError(f"padding must be >= 0 cells, got {self.padding!r}")
+
+    @classmethod
+    def fields(cls) -> tuple[str, ...]:
+        """The names of the settings, in declaration order."""
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> GPMGSettings:
+        """Settings from a plain mapping (e.g. a YAML section); missing keys keep defaults.
+
+        Raises
+        ------
+        ValueError
+            On a key that is no setting (the message names the known ones) or a bad value.
+        """
+        return cls().replace(**dict(values))
+
+    def replace(self, **changes: Any) -> GPMGSettings:
+        """A copy with ``changes`` applied (user overrides on top of a recommendation).
+
+        Raises
+        ------
+        ValueError
+            On a key that is no setting (the message names the known ones) or a bad value.
+        """
+        unknown = sorted(set(changes) - set(self.fields()))
+        if unknown:
+            raise ValueError(f"unknown settings {unknown}; known: {list(self.fields())}")
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """All settings as a plain dict (JSON-ready), in declaration order."""
+        return dataclasses.asdict(self)
+
+    def gpmg_kwargs(self) -> dict[str, Any]:
+        """The keywords of :func:`rl_roa.refine.gpmg` these settings fix.
+
+        ``targets`` becomes ``fit_kwargs["anchor"]`` only with a goal, so it is left to the
+        caller (as are the grid, τ and the map's ``follow_outside``, which build ``step``).
+        """
+        names = (
+            "samples",
+            "rounds",
+            "per_round",
+            "strategy",
+            "budget",
+            "refit_every",
+            "confidence",
+            "calibrate",
+            "checks",
+            "audit",
+            "audit_rounds",
+            "check_horizon",
+            "rule",
+            "escape",
+        )
+        return {name: getattr(self, name) for name in names}
+
+
+#: What every system is recommended unless it says otherwise: the final certificate is
+#: tested on the true system (DESIGN §1, "How sound is a GPMG certificate?" in the README).
+GENERIC: dict[str, Any] = {"audit": 40}
+
+
+def _layers(system, controller: str | None, variant: str | None) -> list[tuple[str, dict]]:
+    """The dicts that make up a system's recommendation, lowest precedence first."""
+    declared = getattr(system, "RECOMMENDED", None)
+    layers: list[tuple[str, dict]] = [("generic", dict(GENERIC))]
+    if declared is None:
+        if variant is not None:
+            raise ValueError(f"variant {variant!r}: {_name(system)} declares no RECOMMENDED")
+        return layers
+    if not isinstance(declared, Mapping):
+        raise TypeError(f"{_name(system)}.RECOMMENDED must be a dict, got {declared!r}")
+    names = set(GPMGSettings.fields())
+    if set(declared) <= names:  # one dict for every controller
+        if variant is not None:
+            raise ValueError(f"variant {variant!r}: {_name(system)} declares none")
+        layers.append(("RECOMMENDED", dict(declared)))
+        return layers
+    for key, value in declared.items():
+        if not isinstance(value, Mapping):
+            raise TypeError(
+                f"{_name(system)}.RECOMMENDED[{key!r}] must be a dict of settings (a per-"
+                f"controller RECOMMENDED maps controller names and '*' to dicts), got {value!r}"
+            )
+    layers.append(("RECOMMENDED['*']", dict(declared.get("*", {}))))
+    if variant is not None:
+        key = f"{controller}/{variant}"
+        if key not in declared:
+            known = sorted(k for k in declared if "/" in k)
+            raise ValueError(f"{_name(system)} has no variant {key!r}; known: {known}")
+        layers.append((f"RECOMMENDED[{key!r}]", dict(declared[key])))
+    elif controller is not None and controller in declared:
+        layers.append((f"RECOMMENDED[{controller!r}]", dict(declared[controller])))
+    return layers
+
+
+def _name(system) -> str:
+    """The system's env id, else its class's name (``system`` may be a class)."""
+    cls = system if isinstance(system, type) else type(system)
+    return getattr(system, "ENV_ID", None) or cls.__name__
+
+
+def recommended_settings(
+    system, controller: str | None = None, variant: str | None = None
+) -> GPMGSettings:
+    """The settings ``system`` recommends for ``controller``, complete and concrete.
+
+    Parameters
+    ----------
+    system : object
+        Anything with an optional ``RECOMMENDED`` attribute (a benchmark env class or
+        instance, an adapter, …) and optional ``DEFAULT_TAU`` / ``DEFAULT_HORIZON``, which fill
+        ``tau`` and ``truth_horizon`` when the recommendation leaves them open.
+    controller : str, optional
+        A built-in controller's name (``"lqr"``, ``"hybrid"``, …); None (a learned policy,
+        a user's callable) takes the system's recommendation for any controller.
+    variant : str, optional
+        A named alternative the system declares for ``controller`` (``"inside"`` for the
+        acrobot's ``"hybrid/inside"``); it replaces the controller's own entry.
+
+    Returns
+    -------
+    GPMGSettings
+        :data:`GENERIC` (the final audit) under the system's ``RECOMMENDED``, which is either
+        a dict of settings for every controller, or a dict mapping ``"*"`` (every controller),
+        controller names and ``"controller/variant"`` to such dicts; a controller's entry is
+        merged over ``"*"``.
+
+    Raises
+    ------
+    ValueError
+        On an unknown setting name or variant, or a bad value.
+
+    Examples
+    --------
+    >>> class Toy:
+    ...     RECOMMENDED = {"*": {"samples": 100}, "lqr": {"rounds": 5}}
+    ...     DEFAULT_TAU = 0.5
+    >>> s = recommended_settings(Toy, "lqr")
+    >>> s.samples, s.rounds, s.tau, s.audit
+    (100, 5, 0.5, 40)
+    """
+    merged: dict[str, Any] = {}
+    for where, layer in _layers(system, controller, variant):
+        unknown = sorted(set(layer) - set(GPMGSettings.fields()))
+        if unknown:
+            raise ValueError(
+                f"{_name(system)} {where}: unknown settings {unknown}; "
+                f"known: {list(GPMGSettings.fields())}"
+            )
+        merged.update(layer)
+    if merged.get("tau") is None and getattr(system, "DEFAULT_TAU", None) is not None:
+        merged["tau"] = float(system.DEFAULT_TAU)
+    if merged.get("truth_horizon") is None and getattr(system, "DEFAULT_HORIZON", None):
+        merged["truth_horizon"] = float(system.DEFAULT_HORIZON)
+    return GPMGSettings.from_dict(merged)
+
+
+def recommended_source(system, controller: str | None = None, variant: str | None = None) -> str:
+    """Where :func:`recommended_settings` took its values from, for reports.
+
+    >>> class Toy:
+    ...     RECOMMENDED = {"*": {"samples": 100}, "lqr": {"rounds": 5}}
+    >>> recommended_source(Toy, "lqr")
+    "Toy.RECOMMENDED['lqr'] over Toy.RECOMMENDED['*'] over the generic settings"
+    """
+    layers = [w for w, layer in _layers(system, controller, variant)[1:] if layer]
+    return " over ".join([f"{_name(system)}.{w}" for w in layers[::-1]] + ["the generic settings"])
