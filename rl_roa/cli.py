@@ -73,95 +73,162 @@ def _takes_no_arguments(fn) -> bool:
     )
 
 
+#: ``rl-roa analyze`` flags that set a :class:`rl_roa.settings.GPMGSettings` field (``--grid``
+#: sets ``subdiv`` as well, when given as 2^K). Each defaults to None: the env's setting.
+SETTING_FLAGS = (
+    "samples",
+    "rounds",
+    "per_round",
+    "strategy",
+    "budget",
+    "confidence",
+    "calibrate",
+    "targets",
+    "checks",
+    "audit",
+    "check_horizon",
+    "tau",
+    "rule",
+    "escape",
+    "padding",
+    "follow_outside",
+    "truth_horizon",
+    "truth_cells",
+)
+
+
+def builtin_controller_name(spec: str) -> str | None:
+    """``spec`` when it names a built-in controller, None for ``module:callable`` or a .zip."""
+    return None if spec.endswith(".zip") or ":" in spec else spec
+
+
+def resolve_settings(args: argparse.Namespace, system):
+    """The settings of one ``rl-roa analyze``: the env's recommendation, then the flags given.
+
+    Returns
+    -------
+    settings : rl_roa.settings.GPMGSettings
+    grid : dict
+        ``parse_grid``'s answer for ``--grid`` (``{"subdiv": settings.subdiv}`` without it).
+    record : dict
+        For ``result.json``: where the settings came from and the flags that overrode them.
+    """
+    from rl_roa.settings import recommended_settings, recommended_source
+
+    name = builtin_controller_name(args.controller)
+    base = recommended_settings(system, name, args.variant)
+    given = {k: getattr(args, k) for k in SETTING_FLAGS if getattr(args, k) is not None}
+    grid = {"subdiv": base.subdiv}
+    if args.grid is not None:
+        grid = parse_grid(args.grid, len(system.periodic))
+        if "subdiv" in grid:
+            given["subdiv"] = grid["subdiv"]
+    for key in ("budget", "truth_cells"):  # "none" / "all" lift the env's value
+        if given.get(key) == 0:
+            given[key] = None
+    settings = base.replace(**given)
+    # Recommended values a method or source does not use are recorded as not used.
+    if args.method != "gpmg" or args.source == "model":
+        settings = settings.replace(targets="displacement")
+    if args.source == "model":
+        settings = settings.replace(follow_outside=False)
+    record = {
+        "recommended": recommended_source(system, name, args.variant),
+        "controller_key": name,
+        "variant": args.variant,
+        "overridden": sorted(("grid" if k == "subdiv" else k) for k in given),
+    }
+    if "shape" in grid:
+        record["grid_shape"] = list(grid["shape"])
+    return settings, grid, record
+
+
+def _reject_flags_that_do_not_apply(args: argparse.Namespace, goal) -> None:
+    """User errors among the flags given (recommended values that do not apply are dropped)."""
+    if args.targets == "image" and goal is None:
+        raise SystemExit(f"--targets image anchors the GP at the goal, and {args.env} has none")
+    if args.source == "model" and (
+        args.follow_outside or args.targets not in (None, "displacement")
+    ):
+        raise SystemExit("--follow-outside and --targets apply to --source probe only")
+    if args.targets not in (None, "displacement") and args.method != "gpmg":
+        raise SystemExit(f"--targets shapes the GP of --method gpmg, not of {args.method}")
+
+
 def _analyze(args: argparse.Namespace) -> int:
-    from rl_roa import analyze
     from rl_roa.envs.closed_loop import as_system, closed_loop_map, default_grid
     from rl_roa.refine import gpmg
 
     system = as_system(args.env)
-    ndim = len(system.periodic)
-    grid = default_grid(system, **parse_grid(args.grid, ndim))
+    settings, grid_spec, record = resolve_settings(args, system)
+    grid = default_grid(system, **grid_spec)
     controller = load_controller(args.controller, args.env)
-    phi = closed_loop_map(system, controller, tau=args.tau, stop_outside=not args.follow_outside)
+    phi = closed_loop_map(
+        system, controller, tau=settings.tau, stop_outside=not settings.follow_outside
+    )
+    settings = settings.replace(tau=float(phi.tau))
     goal = getattr(getattr(system, "goal", None), "center", None)
     halfwidth = getattr(getattr(system, "goal", None), "halfwidth", None)
-    if args.targets == "image" and goal is None:
-        raise SystemExit(f"--targets image anchors the GP at the goal, and {args.env} has none")
-    if args.source == "model" and (args.follow_outside or args.targets != "displacement"):
-        raise SystemExit("--follow-outside and --targets apply to --source probe only")
-    if args.targets != "displacement" and args.method != "gpmg":
-        raise SystemExit(f"--targets shapes the GP of --method gpmg, not of {args.method}")
+    _reject_flags_that_do_not_apply(args, goal)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    overridden = ", ".join(record["overridden"]) or "none"
+    where = f"{record['recommended']}; overridden: {overridden}"
+    record = {"settings": settings.to_dict(), "settings_from": record}
 
     truth = None
     t0 = time.perf_counter()
     if args.ground_truth:
+        from rl_roa.benchmark import truth_subset
         from rl_roa.envs.ground_truth import ground_truth_roa
 
         truth = ground_truth_roa(
             args.env,
             controller,
             grid,
-            horizon=args.truth_horizon,
-            exits_fail=not args.follow_outside,
+            horizon=settings.truth_horizon,
+            exits_fail=not settings.follow_outside,
+            cells=truth_subset(grid, settings.truth_cells),
             progress=True,
         )
     t_truth = time.perf_counter() - t0
 
     if args.source == "model":
-        return _analyze_model(args, system, grid, controller, truth, t_truth, out)
+        return _analyze_model(args, settings, record, system, grid, phi, truth, t_truth, out)
     if args.method in ("llqr", "lsos", "lnn"):
-        return _baseline(args, phi, grid, truth, out)
+        return _baseline(args, settings, record, phi, grid, truth, out)
 
     t0 = time.perf_counter()
     history: list[dict] = []
     sigma = None
     extra: dict = {}
     if args.method == "topmg":
-        result = analyze(
-            phi, grid, padding=args.padding, rule=args.rule, escape=args.escape, show_progress=True
-        )
+        from rl_roa import analyze
         from rl_roa.refine import goal_attractor
 
+        result = analyze(
+            phi,
+            grid,
+            padding=settings.padding,
+            rule=settings.rule,
+            escape=settings.escape,
+            show_progress=True,
+        )
         node = goal_attractor(result, goal, halfwidth)
         propagations = phi.propagations  # the analysis; the audit's are reported apart
-        if args.audit and node is not None:  # the true map's certificate, tested
-            from rl_roa.refine import search_counterexamples, strict_fallback
-
-            rng = np.random.default_rng(args.seed)
-            before = phi.propagations
-            found = search_counterexamples(phi, result, node, args.audit, rng=rng)
-            if found.failed and args.rule == "downset":
-                held = result.recurrent_share(node)
-                result, found, _ = strict_fallback(
-                    phi, result, node, found, args.audit, confidence=args.confidence, rng=rng
-                )
-                if result.rule == "strict":
-                    # What the down-set RoA held, and why the audit failed it.
-                    extra.update(rule_fallback="strict", recurrent_in_roa_downset=held)
-            extra["audit_propagations"] = int(phi.propagations - before)
-            extra.update(found.summary(args.confidence))
+        result, audited = audit_certificate(phi, result, node, settings, seed=args.seed)
+        extra.update(audited)
     else:
+        exact = truth is not None and truth.cells is None  # history scores need every cell
         run = gpmg(
             phi,
             grid,
-            samples=args.samples,
-            rounds=args.rounds,
-            per_round=args.per_round,
-            strategy=args.strategy,
-            confidence=args.confidence,
+            settings=settings,
             goal_point=goal,
             goal_halfwidth=halfwidth,
-            budget=args.budget,
-            true_fraction=None if truth is None else truth.true_fraction,
+            true_fraction=truth.true_fraction if exact else None,
             seed=args.seed,
-            rule=args.rule,
-            escape=args.escape,
-            calibrate=args.calibrate,
-            checks=args.checks,
-            audit=args.audit,
-            fit_kwargs={"anchor": goal} if args.targets == "image" else None,
+            fit_kwargs={"anchor": goal} if settings.targets == "image" else None,
             show_progress=True,
         )
         result, node, history, sigma = run.analysis, run.goal, run.history, run.sigma
@@ -173,27 +240,81 @@ def _analyze(args: argparse.Namespace) -> int:
                 recurrent_in_roa_downset=last["recurrent_in_roa_downset"],
             )
         if run.audit is not None:
-            extra.update(run.audit.summary(args.confidence))
+            extra.update(run.audit.summary(settings.confidence))
+            # What the test of the certificate cost, inside ``propagations``.
+            extra["audit_propagations"] = int(run.propagations - history[-1]["propagations"])
+        else:
+            extra.update(_no_audit(settings, node))
     seconds = time.perf_counter() - t0
 
     head = {"env": args.env, "controller": args.controller, "method": args.method, "tau": phi.tau}
-    if args.follow_outside:
+    if settings.follow_outside:
         head["follow_outside"] = True
-    if args.method == "gpmg" and args.targets != "displacement":
-        head["targets"] = args.targets
+    if args.method == "gpmg" and settings.targets != "displacement":
+        head["targets"] = settings.targets
     return _report(
         result,
         node,
         truth,
         out,
         head,
-        {"propagations": int(propagations), **extra},
+        {"propagations": int(propagations), **extra, "settings": where},
         seconds,
         t_truth,
         sigma=sigma,
         history=history,
+        extra=record,
         names=getattr(system, "state_names", None),
+        goal=(goal, halfwidth),
     )
+
+
+def _no_audit(settings, node) -> dict:
+    """Why a certificate carries no audit (``audit_skipped``), for the summary."""
+    if settings.audit <= 0:
+        return {"audit_skipped": "--audit 0"}
+    if node is None:
+        return {"audit_skipped": "no goal attractor: nothing is certified"}
+    return {"audit_skipped": "the propagation budget left nothing for it"}
+
+
+def audit_certificate(phi, result, node, settings, *, seed: int):
+    """Test RoA(node) of a map other than GPMG's own on the true closed loop ``phi``.
+
+    ``settings.audit`` trajectories from the certified region (:func:`search_counterexamples`);
+    a failed ``downset`` certificate falls back to its ``strict`` reading when that tests
+    better (:func:`strict_fallback`). Returns the result kept and the summary entries:
+    the audit's counts, its precision bound and ``audit_propagations`` (spent on the test,
+    not in the analysis' ``propagations``).
+    """
+    from rl_roa.refine import search_counterexamples, strict_fallback
+
+    if settings.audit <= 0 or node is None:
+        return result, _no_audit(settings, node)
+    extra: dict = {}
+    rng = np.random.default_rng(seed)
+    before = phi.propagations
+    found = search_counterexamples(
+        phi, result, node, settings.audit, horizon=settings.check_horizon, rng=rng
+    )
+    if found.failed and settings.rule == "downset":
+        held = result.recurrent_share(node)
+        result, found, _ = strict_fallback(
+            phi,
+            result,
+            node,
+            found,
+            settings.audit,
+            horizon=settings.check_horizon,
+            confidence=settings.confidence,
+            rng=rng,
+        )
+        if result.rule == "strict":
+            # What the down-set RoA held, and why the audit failed it.
+            extra.update(rule_fallback="strict", recurrent_in_roa_downset=held)
+    extra.update(found.summary(settings.confidence))
+    extra["audit_propagations"] = int(phi.propagations - before)
+    return result, extra
 
 
 def load_transitions(path) -> dict:
@@ -224,8 +345,12 @@ def load_transitions(path) -> dict:
     return data
 
 
-def _analyze_model(args, system, grid, controller, truth, t_truth, out: Path) -> int:
-    """``--source model``: the RoA through a GP of the recorded open-loop dynamics."""
+def _analyze_model(args, settings, record, system, grid, phi, truth, t_truth, out: Path) -> int:
+    """``--source model``: the RoA through a GP of the recorded open-loop dynamics.
+
+    The certificate is audited on the true closed loop ``phi`` like any other; those
+    propagations are reported apart (``audit_propagations``), the model's own stay 0.
+    """
     from rl_roa import analyze
     from rl_roa.dynamics_model import DynamicsModel, system_outside
     from rl_roa.refine import goal_attractor
@@ -234,7 +359,7 @@ def _analyze_model(args, system, grid, controller, truth, t_truth, out: Path) ->
         raise SystemExit("--source model needs --data transitions.npz")
     data = load_transitions(args.data)
     dt = data.get("dt", float(system.dt))
-    tau = args.tau if args.tau is not None else float(getattr(system, "DEFAULT_TAU", 1.0))
+    tau = settings.tau
     t0 = time.perf_counter()
     low = getattr(system, "action_space", None)
     bounds = None if low is None else (low.low, low.high)
@@ -250,18 +375,19 @@ def _analyze_model(args, system, grid, controller, truth, t_truth, out: Path) ->
         seed=args.seed,
     )
     mmap = model.closed_loop_map(
-        controller,
+        phi.controller,
         tau,
-        confidence=args.confidence,
+        confidence=settings.confidence,
         corners=args.corners,
         outside=args.outside or system_outside(system, grid),
         seed=args.seed,
     )
-    result = analyze(mmap, grid, rule=args.rule, escape=args.escape, show_progress=True)
-    seconds = time.perf_counter() - t0
+    result = analyze(mmap, grid, rule=settings.rule, escape=settings.escape, show_progress=True)
     goal = getattr(getattr(system, "goal", None), "center", None)
     halfwidth = getattr(getattr(system, "goal", None), "halfwidth", None)
     node = goal_attractor(result, goal, halfwidth)
+    result, audited = audit_certificate(phi, result, node, settings, seed=args.seed)
+    seconds = time.perf_counter() - t0
     head = {
         "env": args.env,
         "controller": args.controller,
@@ -276,9 +402,14 @@ def _analyze_model(args, system, grid, controller, truth, t_truth, out: Path) ->
         "model_rmse": model.info["holdout_rmse"],
         "extrapolating_share": mmap.diagnostics["extrapolating_share"],
         "samples": mmap.n_samples,
+        **audited,
     }
     info = {"model": model.info, "map": mmap.diagnostics}
-    outputs = {"extra": {"model": info}, "names": getattr(system, "state_names", None)}
+    outputs = {
+        "extra": {"model": info, **record},
+        "names": getattr(system, "state_names", None),
+        "goal": (goal, halfwidth),
+    }
     return _report(result, node, truth, out, head, middle, seconds, t_truth, **outputs)
 
 
@@ -296,8 +427,13 @@ def _report(
     history=(),
     extra: dict | None = None,
     names=None,
+    goal=(None, None),
 ) -> int:
-    """Summary table, figures, ``analysis.json`` and ``result.json`` of one analysis."""
+    """Summary table, figures, ``analysis.json`` and ``result.json`` of one analysis.
+
+    ``goal`` is the system's (goal point, half-widths): with a ground truth and no goal
+    attractor, ``roa_ratio`` is 0 and ``no_goal_attractor`` says why.
+    """
     from rl_roa.report import plot_history, plot_morse_graph, plot_roa, plot_sigma
 
     grid = result.grid
@@ -308,22 +444,25 @@ def _report(
         "morse_nodes": result.n_morse,
         "attractors": len(result.attractors),
         "goal_node": node,
-        "coverage": None if node is None else result.coverage(node),
-        "recurrent_in_roa": None if node is None else result.recurrent_share(node),
+        "coverage": 0.0 if node is None else result.coverage(node),
+        "recurrent_in_roa": 0.0 if node is None else result.recurrent_share(node),
         **middle,
         "seconds": round(seconds, 3),
         "seconds_ground_truth": round(t_truth, 3),
         "stages": {k: round(v, 4) for k, v in result.seconds.items()},
     }
+    if node is None:
+        from rl_roa.refine import no_goal_attractor_reason
+
+        summary["no_goal_attractor"] = no_goal_attractor_reason(result, *goal)
     if truth is not None:
         summary.update(_truth_setting(truth))
-    if truth is not None and node is not None:
-        summary.update(result.compare(node, truth.true_fraction))
+        summary.update(_scores(result, node, truth))
     strict = result.under_strict()
     if node is not None and strict is not None and strict is not result:  # DESIGN §1.6: both
         summary["coverage_strict"] = strict.coverage(node)
         if truth is not None:
-            scores = strict.compare(node, truth.true_fraction)
+            scores = _scores(strict, node, truth)
             summary.update({f"{k}_strict": v for k, v in scores.items()})
     plot_roa(result, out / "roa.png", names=names).clf()
     plot_morse_graph(result, out / "morse_graph.png").clf()
@@ -358,6 +497,19 @@ def _print_summary(summary: dict, out: Path) -> None:
     print(f"wrote {out}/result.json and figures")
 
 
+def _scores(result, node, truth) -> dict:
+    """``roa_ratio`` and ``false_positive`` of RoA(node); both 0 without a goal attractor.
+
+    On a ground truth of a cell subset, the subset estimates (``GroundTruth.scores``).
+    """
+    if node is None:  # nothing certified: none of the true RoA is found, nothing is false
+        return {"roa_ratio": 0.0, "false_positive": 0.0}
+    scores = truth.scores(result.labels == node)
+    if truth.cells is not None:
+        scores["truth_cells"] = len(truth.cells)
+    return scores
+
+
 def _truth_setting(truth) -> dict:
     """What the scores are measured against: the truth's horizon and its rule at X's edge."""
     return {
@@ -366,9 +518,14 @@ def _truth_setting(truth) -> dict:
     }
 
 
-def _baseline(args: argparse.Namespace, phi, grid, truth, out: Path) -> int:
-    """``--method llqr|lsos|lnn``: a Lyapunov baseline, scored like GPMG and TopMG."""
+def _baseline(args, settings, record, phi, grid, truth, out: Path) -> int:
+    """``--method llqr|lsos|lnn``: a Lyapunov baseline, scored and audited like GPMG and TopMG.
+
+    The audit draws states from the certified sublevel set, which must reach the goal box
+    (its cells) on the true closed loop.
+    """
     from rl_roa.baselines import estimate_roa
+    from rl_roa.refine import check_region
 
     estimate = estimate_roa(args.method, phi, grid)
     summary = {
@@ -382,11 +539,35 @@ def _baseline(args: argparse.Namespace, phi, grid, truth, out: Path) -> int:
         "propagations": int(estimate.propagations),
         "seconds": round(estimate.seconds, 3),
     }
+    goal = phi.system.goal
+    if settings.audit > 0 and estimate.inside.any():
+        centers = grid.cell_centers()
+        target = np.all(
+            np.abs(grid.wrap_difference(centers - goal.center)) <= goal.halfwidth + grid.width / 2,
+            axis=1,
+        )
+        before = phi.propagations
+        found = check_region(
+            phi,
+            grid,
+            estimate.inside,
+            target,
+            settings.audit,
+            horizon=settings.check_horizon,
+            rng=np.random.default_rng(args.seed),
+        )
+        summary.update(found.summary(settings.confidence))
+        summary["audit_propagations"] = int(phi.propagations - before)
+    else:
+        reason = "--audit 0" if settings.audit <= 0 else "the estimate certifies no cell"
+        summary["audit_skipped"] = reason
     if truth is not None:
-        summary.update(_truth_setting(truth), **estimate.compare(truth.true_fraction))
+        inside = estimate.inside
+        summary.update(_truth_setting(truth), **truth.scores(inside))
     estimate.plot(out / "roa.png", true_fraction=None if truth is None else truth.true_fraction)
     estimate.to_json(out / "analysis.json")
-    (out / "result.json").write_text(json.dumps({"summary": summary}, default=str, indent=1))
+    payload = {"summary": summary, **record}
+    (out / "result.json").write_text(json.dumps(payload, default=str, indent=1))
     _print_summary(summary, out)
     return 0
 
@@ -422,72 +603,184 @@ def _benchmark(args: argparse.Namespace) -> int:
     return bench.main((["--quick"] if args.quick else []) + ["--out", str(args.out)])
 
 
+#: The env and controller whose recommended settings ``--help`` shows as examples.
+EXAMPLE_ENV, EXAMPLE_CONTROLLER = "rl_roa/Pendulum-v0", "lqr"
+
+
+def _env_default_help(text: str, name: str, fmt=str, none: str = "none") -> str:
+    """``text`` and its default: the env's recommended setting, with the example env's value."""
+    from rl_roa.envs.controllers import make_env
+    from rl_roa.settings import recommended_settings
+
+    value = getattr(recommended_settings(make_env(EXAMPLE_ENV), EXAMPLE_CONTROLLER), name)
+    shown = none if value is None else fmt(value)
+    return (
+        f"{text}; default: the env's recommended setting (e.g. {shown} for {EXAMPLE_ENV} "
+        f"with {EXAMPLE_CONTROLLER})"
+    )
+
+
+def _int_or_none(word: str):
+    """An argparse type: an integer >= 1, or ``word`` for None (parsed as 0)."""
+
+    def parse(text: str) -> int:
+        if text.strip().lower() == word:
+            return 0
+        value = int(text)
+        if value < 1:
+            raise argparse.ArgumentTypeError(f"need an integer >= 1 or {word!r}, got {text!r}")
+        return value
+
+    parse.__name__ = f"int or {word!r}"
+    return parse
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``rl-roa``."""
     parser = argparse.ArgumentParser(prog="rl-roa", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
-    a = sub.add_parser("analyze", help="Morse graph and RoA of a controller on a benchmark env")
-    a.add_argument("--env", default="rl_roa/Pendulum-v0")
+    a = sub.add_parser(
+        "analyze",
+        help="Morse graph and RoA of a controller on a benchmark env",
+        description="Morse graph and RoA of a controller on a benchmark env. Every setting "
+        "without a flag takes the env's recommended value (its RECOMMENDED; the generic "
+        "settings for an env without one), the values the paper rows of `rl-roa benchmark` "
+        "run; result.json records the settings used and the flags that overrode them.",
+    )
+    a.add_argument("--env", default="rl_roa/Pendulum-v0", help="env id (default: %(default)s)")
     a.add_argument(
         "--controller",
         default="lqr",
-        help="built-in name, module:callable, or a saved SB3 policy (.zip)",
+        help="built-in name, module:callable, or a saved SB3 policy (.zip) (default: "
+        "%(default)s); the env's recommended settings may differ per built-in controller",
     )
-    a.add_argument("--method", choices=("gpmg", "topmg", "llqr", "lsos", "lnn"), default="gpmg")
-    a.add_argument("--confidence", type=float, default=0.95)
-    a.add_argument("--samples", type=int, default=300)
-    a.add_argument("--rounds", type=int, default=0)
-    a.add_argument("--per-round", type=int, default=10)
-    a.add_argument("--strategy", choices=("roa", "sigma", "uniform"), default="roa")
-    a.add_argument("--budget", type=int, default=None, help="propagation budget")
     a.add_argument(
-        "--checks", type=int, default=0, help="GPMG: test trajectories per round (counterexamples)"
+        "--variant",
+        default=None,
+        help="a named alternative to the env's recommended settings for this controller, "
+        "e.g. 'inside' for rl_roa/Acrobot-v0 with hybrid (default: none)",
+    )
+    a.add_argument(
+        "--method",
+        choices=("gpmg", "topmg", "llqr", "lsos", "lnn"),
+        default="gpmg",
+        help="default: %(default)s, the method of every paper row",
+    )
+    env_arg = _env_default_help
+    a.add_argument("--confidence", type=float, help=env_arg("pointwise confidence", "confidence"))
+    a.add_argument("--samples", type=int, help=env_arg("GPMG: initial samples", "samples"))
+    a.add_argument("--rounds", type=int, help=env_arg("GPMG: refinement rounds", "rounds"))
+    a.add_argument(
+        "--per-round", type=int, help=env_arg("GPMG: new samples per round", "per_round")
+    )
+    a.add_argument(
+        "--strategy",
+        choices=("roa", "sigma", "uniform"),
+        help=env_arg("GPMG: where refinement samples go", "strategy"),
+    )
+    a.add_argument(
+        "--budget",
+        type=_int_or_none("none"),
+        help=env_arg("GPMG: hard cap on propagations, 'none' for no cap", "budget"),
+    )
+    a.add_argument(
+        "--checks",
+        type=int,
+        help=env_arg("GPMG: test trajectories per round (counterexamples)", "checks"),
     )
     a.add_argument(
         "--audit",
         type=int,
-        default=40,
-        help="GPMG/TopMG: trajectories that test the final certificate (0: none)",
+        help=env_arg(
+            "trajectories from the certified RoA that test the final certificate on the true "
+            "system, on every method and source (0: no audit)",
+            "audit",
+        ),
+    )
+    a.add_argument(
+        "--check-horizon",
+        type=int,
+        help=env_arg("tau-steps a test trajectory may take to arrive", "check_horizon"),
     )
     a.add_argument(
         "--calibrate",
         action=argparse.BooleanOptionalAction,
-        default=True,
-        help="GPMG: widen σ by the GP's leave-one-out errors",
+        default=None,
+        help=env_arg("GPMG: widen σ by the GP's leave-one-out errors", "calibrate"),
     )
-    a.add_argument("--grid", default="2^14")
-    a.add_argument("--tau", type=float, default=None, help="seconds (default: the env's)")
-    a.add_argument("--padding", type=float, default=1.0, help="TopMG padding in cells")
-    a.add_argument("--rule", choices=("downset", "strict"), default="downset")
-    a.add_argument("--escape", choices=("conservative", "ignore"), default="conservative")
-    a.add_argument("--ground-truth", action=argparse.BooleanOptionalAction, default=True)
     a.add_argument(
-        "--truth-horizon", type=float, default=None, help="simulated seconds (default: env's)"
+        "--grid",
+        default=None,
+        help="2^K (K bisections), N (N per dimension) or AxB…; "
+        + env_arg("", "subdiv", fmt=lambda v: f"2^{v}").lstrip("; "),
+    )
+    a.add_argument("--tau", type=float, help=env_arg("seconds of the time-τ map", "tau"))
+    a.add_argument("--padding", type=float, help=env_arg("TopMG padding in cells", "padding"))
+    a.add_argument("--rule", choices=("downset", "strict"), help=env_arg("RoA rule", "rule"))
+    a.add_argument(
+        "--escape",
+        choices=("conservative", "ignore"),
+        help=env_arg("images leaving X go to the sink (conservative) or not", "escape"),
+    )
+    a.add_argument(
+        "--ground-truth",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="simulate the true RoA and score against it (default: on)",
+    )
+    a.add_argument(
+        "--truth-horizon",
+        type=float,
+        help=env_arg("ground truth: simulated seconds", "truth_horizon"),
+    )
+    a.add_argument(
+        "--truth-cells",
+        type=_int_or_none("all"),
+        help=env_arg(
+            "ground truth on this many random cells, 'all' for every cell",
+            "truth_cells",
+            none="all",
+        ),
     )
     a.add_argument(
         "--follow-outside",
-        action="store_true",
-        help="follow trajectories outside X (the map and the truth) instead of failing them "
-        "at its edge: the paper's reading of the acrobot",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help=env_arg(
+            "follow trajectories outside X (the map and the truth) instead of failing them "
+            "at its edge: the paper's reading of the acrobot",
+            "follow_outside",
+        ),
     )
     a.add_argument(
         "--targets",
         choices=("displacement", "image"),
-        default="displacement",
-        help="GPMG: the GP models y - x, or the images relative to the goal (long tau)",
+        help=env_arg(
+            "GPMG: the GP models y - x, or the images relative to the goal (long tau)",
+            "targets",
+        ),
     )
-    a.add_argument("--seed", type=int, default=0)
+    a.add_argument("--seed", type=int, default=0, help="default: %(default)s")
     a.add_argument(
         "--source",
         choices=("probe", "model"),
         default="probe",
         help="probe: roll out the true closed loop (GPMG); model: a GP of the recorded "
-        "open-loop dynamics (--data), zero propagations",
+        "open-loop dynamics (--data), zero propagations but the audit's (default: %(default)s)",
     )
-    a.add_argument("--data", default=None, help="transitions .npz for --source model")
-    a.add_argument("--max-pairs", type=int, default=200, help="model source: GP size")
-    a.add_argument("--corners", choices=("mean", "samples"), default="mean")
+    a.add_argument(
+        "--data", default=None, help="transitions .npz for --source model (default: none)"
+    )
+    a.add_argument(
+        "--max-pairs", type=int, default=200, help="model source: GP size (default: %(default)s)"
+    )
+    a.add_argument(
+        "--corners",
+        choices=("mean", "samples"),
+        default="mean",
+        help="model source: corner images (default: %(default)s)",
+    )
     a.add_argument(
         "--outside",
         choices=("escape", "clip"),
@@ -495,7 +788,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="model states beyond X: escape (sink) or clip (systems saturating at X); "
         "default: the system's (clip for stock Pendulum-v1 and MountainCarContinuous-v0)",
     )
-    a.add_argument("--out", default="out/analyze")
+    a.add_argument("--out", default="out/analyze", help="default: %(default)s")
     a.set_defaults(func=_analyze)
 
     b = sub.add_parser("benchmark", help="benchmark suites")

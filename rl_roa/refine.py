@@ -28,9 +28,11 @@ __all__ = [
     "GPMGResult",
     "goal_attractor",
     "gpmg",
+    "no_goal_attractor_reason",
     "propose_states",
     "search_counterexamples",
     "strict_fallback",
+    "check_region",
 ]
 
 STRATEGIES = ("roa", "sigma", "uniform")
@@ -149,6 +151,30 @@ def goal_attractor(
     # Ties in the box: the nearer the centre.
     near = [a for a in result.attractors if dist(a)[0] < 0.05 and near_enough(a)]
     return min(near, key=dist) if near else None
+
+
+def no_goal_attractor_reason(result: AnalysisResult, goal_point, halfwidth=None) -> str:
+    """Why :func:`goal_attractor` found no attractor of the goal, in a sentence for reports."""
+    if goal_point is None:
+        return "the system declares no goal"
+    if not result.attractors:
+        return "the Morse graph has no attractor (every recurrent set reaches another or the sink)"
+    node = result.node_containing(goal_point)
+    if node is None:
+        return (
+            f"no Morse set holds the goal and none of the {len(result.attractors)} attractors "
+            "comes near enough to the goal box"
+        )
+    if node not in result.attractors:
+        size = len(result.morse_set_cells(node))
+        return (
+            f"the Morse set holding the goal (node {node}, {size} cells) is not an attractor: "
+            "it reaches another Morse set or the sink"
+        )
+    return (
+        f"the attractor holding the goal (node {node}) reaches beyond the goal box grown by "
+        "max(2 cells, 15 % of X): a recurrent set passing through the goal certifies nothing"
+    )
 
 
 def _boundary_cells(grid: Grid, mask: np.ndarray) -> np.ndarray:
@@ -296,12 +322,46 @@ def search_counterexamples(
     later step the running trajectories the budget cannot pay for stop and count as failed
     (``cut``) — not shown to reach, so the precision bound stays conservative.
     """
-    if int(step_cost) != step_cost or step_cost < 1:
-        raise ValueError(f"step_cost must be an integer >= 1, got {step_cost!r}")
     grid = result.grid
     target = np.zeros(grid.n_cells, dtype=bool)
     target[result.morse_set_cells(goal)] = True
-    certified = np.flatnonzero(result.labels == goal)
+    return check_region(
+        step,
+        grid,
+        result.labels == goal,
+        target,
+        n,
+        horizon=horizon,
+        hold=hold,
+        rng=rng,
+        max_propagations=max_propagations,
+        step_cost=step_cost,
+    )
+
+
+def check_region(
+    step: Callable[[np.ndarray], np.ndarray],
+    grid: Grid,
+    certified: np.ndarray,
+    target: np.ndarray,
+    n: int,
+    *,
+    horizon: int = 20,
+    hold: int = 1,
+    rng: np.random.Generator,
+    max_propagations: int | None = None,
+    step_cost: int = 1,
+) -> Counterexamples:
+    """:func:`search_counterexamples` of any certified region: masks of cells, shape (n_cells,).
+
+    ``n`` states drawn uniformly from the ``certified`` cells must enter the ``target``
+    cells and stay ``hold`` τ-steps within ``horizon`` τ-steps (e.g. a Lyapunov baseline's
+    sublevel set and the goal box's cells).
+    """
+    if int(step_cost) != step_cost or step_cost < 1:
+        raise ValueError(f"step_cost must be an integer >= 1, got {step_cost!r}")
+    target = np.asarray(target, dtype=bool)
+    certified = np.flatnonzero(np.asarray(certified, dtype=bool))
     empty = Pairs(np.empty((0, grid.ndim)), np.empty((0, grid.ndim)))
     if n <= 0 or certified.size == 0:
         return Counterexamples(empty, 0, 0, np.empty((0, grid.ndim)))

@@ -343,17 +343,27 @@ def test_cli_model_source(tmp_path, monkeypatch):
     out = tmp_path / "out"
     argv = ["analyze", "--source", "model", "--data", str(data), "--grid", "2^8"]
     argv += ["--no-ground-truth", "--confidence", "0.8", "--corners", "mean"]
-    argv += ["--max-pairs", "80", "--out", str(out)]
+    argv += ["--max-pairs", "80"]
+    # No env step at all, so no audit (it runs on the true system: see below).
     with monkeypatch.context() as mp:
         mp.setattr(PendulumEnv, "step_batch", _forbidden)
         with pytest.warns(ModelMapWarning, match="dropped 1 of 400"):
-            assert main(argv) == 0
+            assert main([*argv, "--audit", "0", "--out", str(out)]) == 0
     import json
 
     summary = json.loads((out / "result.json").read_text())["summary"]
     assert summary["source"] == "model" and summary["propagations"] == 0
     assert summary["recorded_transitions"] == 400 and summary["model_pairs"] == 80
     assert summary["goal_node"] is not None and summary["coverage"] > 0.1
+    assert summary["audit_skipped"] == "--audit 0"
+    # By default the model's certificate is audited on the true system; its propagations
+    # are the audit's alone, reported apart from the model's zero.
+    with pytest.warns(ModelMapWarning, match="dropped 1 of 400"):
+        assert main([*argv, "--out", str(tmp_path / "audited")]) == 0
+    audited = json.loads((tmp_path / "audited" / "result.json").read_text())["summary"]
+    assert audited["propagations"] == 0 and audited["audit_propagations"] > 0
+    assert audited["audit_checked"] == 40 and "precision_bound" in audited
+    assert audited["goal_node"] is not None
 
 
 def test_escaping_trajectories_go_to_the_sink():
