@@ -237,7 +237,7 @@ def run_method(
     """
     from rl_roa import TrueMap, analyze
     from rl_roa.envs.closed_loop import closed_loop_map, default_grid
-    from rl_roa.refine import goal_attractor, gpmg
+    from rl_roa.refine import audit_certificate, audit_region, goal_attractor, gpmg
     from rl_roa.roa import false_positive, roa_ratio
 
     settings = row.settings_for(quick=quick) if settings is None else settings
@@ -266,6 +266,9 @@ def run_method(
             show_progress=show_progress,
         )
         node = goal_attractor(res, goal, halfwidth)
+        spent = phi.propagations  # the analysis; the audit's are reported apart
+        res, audited = audit_certificate(phi, res, node, settings, seed=seed)
+        out.update(audited)
         est = res.labels == node if node is not None else np.zeros(grid.n_cells, bool)
         out.update(morse_nodes=res.n_morse, attractors=len(res.attractors))
     elif method == "gpmg":
@@ -279,8 +282,11 @@ def run_method(
             **gpmg_kwargs(settings, goal),
         )
         node = run.goal
+        spent = phi.propagations  # GPMG's own audit is part of the method
         if run.audit is not None:
             out.update(run.audit.summary(settings.confidence))
+            # The test of the final certificate, inside ``propagations``.
+            out["audit_propagations"] = int(run.propagations - run.history[-1]["propagations"])
         res = run.analysis
         est = res.labels == node if node is not None else np.zeros(grid.n_cells, bool)
         out.update(
@@ -297,8 +303,10 @@ def run_method(
             kwargs.setdefault("seed", seed)
         estimate = estimate_roa(method, phi, grid, **kwargs)
         est = estimate.inside
+        spent = phi.propagations
+        out.update(audit_region(phi, grid, est, goal, halfwidth, settings, seed=seed))
     out["seconds"] = time.perf_counter() - t0
-    out["propagations"] = int(phi.propagations)
+    out["propagations"] = int(spent)
     if getattr(truth, "cells", None) is not None:  # a random cell subset (truth_cells)
         out.update(truth.scores(est), truth_cells=len(truth.cells))
     else:

@@ -157,7 +157,7 @@ def _reject_flags_that_do_not_apply(args: argparse.Namespace, goal) -> None:
 
 def _analyze(args: argparse.Namespace) -> int:
     from rl_roa.envs.closed_loop import as_system, closed_loop_map, default_grid
-    from rl_roa.refine import gpmg
+    from rl_roa.refine import gpmg, no_audit_reason
 
     system = as_system(args.env)
     settings, grid_spec, record = resolve_settings(args, system)
@@ -204,7 +204,7 @@ def _analyze(args: argparse.Namespace) -> int:
     extra: dict = {}
     if args.method == "topmg":
         from rl_roa import analyze
-        from rl_roa.refine import goal_attractor
+        from rl_roa.refine import audit_certificate, goal_attractor
 
         result = analyze(
             phi,
@@ -244,7 +244,7 @@ def _analyze(args: argparse.Namespace) -> int:
             # What the test of the certificate cost, inside ``propagations``.
             extra["audit_propagations"] = int(run.propagations - history[-1]["propagations"])
         else:
-            extra.update(_no_audit(settings, node))
+            extra.update(no_audit_reason(settings, node))
     seconds = time.perf_counter() - t0
 
     head = {"env": args.env, "controller": args.controller, "method": args.method, "tau": phi.tau}
@@ -267,54 +267,6 @@ def _analyze(args: argparse.Namespace) -> int:
         names=getattr(system, "state_names", None),
         goal=(goal, halfwidth),
     )
-
-
-def _no_audit(settings, node) -> dict:
-    """Why a certificate carries no audit (``audit_skipped``), for the summary."""
-    if settings.audit <= 0:
-        return {"audit_skipped": "--audit 0"}
-    if node is None:
-        return {"audit_skipped": "no goal attractor: nothing is certified"}
-    return {"audit_skipped": "the propagation budget left nothing for it"}
-
-
-def audit_certificate(phi, result, node, settings, *, seed: int):
-    """Test RoA(node) of a map other than GPMG's own on the true closed loop ``phi``.
-
-    ``settings.audit`` trajectories from the certified region (:func:`search_counterexamples`);
-    a failed ``downset`` certificate falls back to its ``strict`` reading when that tests
-    better (:func:`strict_fallback`). Returns the result kept and the summary entries:
-    the audit's counts, its precision bound and ``audit_propagations`` (spent on the test,
-    not in the analysis' ``propagations``).
-    """
-    from rl_roa.refine import search_counterexamples, strict_fallback
-
-    if settings.audit <= 0 or node is None:
-        return result, _no_audit(settings, node)
-    extra: dict = {}
-    rng = np.random.default_rng(seed)
-    before = phi.propagations
-    found = search_counterexamples(
-        phi, result, node, settings.audit, horizon=settings.check_horizon, rng=rng
-    )
-    if found.failed and settings.rule == "downset":
-        held = result.recurrent_share(node)
-        result, found, _ = strict_fallback(
-            phi,
-            result,
-            node,
-            found,
-            settings.audit,
-            horizon=settings.check_horizon,
-            confidence=settings.confidence,
-            rng=rng,
-        )
-        if result.rule == "strict":
-            # What the down-set RoA held, and why the audit failed it.
-            extra.update(rule_fallback="strict", recurrent_in_roa_downset=held)
-    extra.update(found.summary(settings.confidence))
-    extra["audit_propagations"] = int(phi.propagations - before)
-    return result, extra
 
 
 def load_transitions(path) -> dict:
@@ -353,7 +305,7 @@ def _analyze_model(args, settings, record, system, grid, phi, truth, t_truth, ou
     """
     from rl_roa import analyze
     from rl_roa.dynamics_model import DynamicsModel, system_outside
-    from rl_roa.refine import goal_attractor
+    from rl_roa.refine import audit_certificate, goal_attractor
 
     if args.data is None:
         raise SystemExit("--source model needs --data transitions.npz")
@@ -525,7 +477,7 @@ def _baseline(args, settings, record, phi, grid, truth, out: Path) -> int:
     (its cells) on the true closed loop.
     """
     from rl_roa.baselines import estimate_roa
-    from rl_roa.refine import check_region
+    from rl_roa.refine import audit_region
 
     estimate = estimate_roa(args.method, phi, grid)
     summary = {
@@ -540,27 +492,11 @@ def _baseline(args, settings, record, phi, grid, truth, out: Path) -> int:
         "seconds": round(estimate.seconds, 3),
     }
     goal = phi.system.goal
-    if settings.audit > 0 and estimate.inside.any():
-        centers = grid.cell_centers()
-        target = np.all(
-            np.abs(grid.wrap_difference(centers - goal.center)) <= goal.halfwidth + grid.width / 2,
-            axis=1,
+    summary.update(
+        audit_region(
+            phi, grid, estimate.inside, goal.center, goal.halfwidth, settings, seed=args.seed
         )
-        before = phi.propagations
-        found = check_region(
-            phi,
-            grid,
-            estimate.inside,
-            target,
-            settings.audit,
-            horizon=settings.check_horizon,
-            rng=np.random.default_rng(args.seed),
-        )
-        summary.update(found.summary(settings.confidence))
-        summary["audit_propagations"] = int(phi.propagations - before)
-    else:
-        reason = "--audit 0" if settings.audit <= 0 else "the estimate certifies no cell"
-        summary["audit_skipped"] = reason
+    )
     if truth is not None:
         inside = estimate.inside
         summary.update(_truth_setting(truth), **truth.scores(inside))

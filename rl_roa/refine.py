@@ -25,9 +25,12 @@ from rl_roa.surrogate import GPSurrogate
 __all__ = [
     "STRATEGIES",
     "Counterexamples",
+    "audit_certificate",
+    "audit_region",
     "GPMGResult",
     "goal_attractor",
     "gpmg",
+    "no_audit_reason",
     "no_goal_attractor_reason",
     "propose_states",
     "search_counterexamples",
@@ -777,3 +780,103 @@ def gpmg(
             "precision_bound": tested.precision_bound(confidence),
         }
     return GPMGResult(result, gp, pairs, goal, history, gmap.center_sigma, tested)
+
+
+def no_audit_reason(settings: GPMGSettings, goal: int | None) -> dict[str, str]:
+    """``{"audit_skipped": why}`` for a certificate reported without an audit."""
+    if settings.audit <= 0:
+        return {"audit_skipped": "--audit 0"}
+    if goal is None:
+        return {"audit_skipped": "no goal attractor: nothing is certified"}
+    return {"audit_skipped": "the propagation budget left nothing for it"}
+
+
+def audit_certificate(
+    step: Callable[[np.ndarray], np.ndarray],
+    result: AnalysisResult,
+    goal: int | None,
+    settings: GPMGSettings,
+    *,
+    seed: int = 0,
+) -> tuple[AnalysisResult, dict[str, Any]]:
+    """Test RoA(goal) of a finished analysis (TopMG, the model source) on the true map ``step``.
+
+    ``settings.audit`` trajectories from the certified region (:func:`search_counterexamples`,
+    ``settings.check_horizon``); a failed ``downset`` certificate falls back to its
+    ``strict`` reading when that tests better (:func:`strict_fallback`). GPMG audits inside
+    :func:`gpmg`, where counterexamples become data.
+
+    Returns
+    -------
+    result : AnalysisResult
+        ``result``, or its strict relabelling after the fallback.
+    summary : dict
+        :meth:`Counterexamples.summary`, ``audit_propagations`` (spent by the tests, counted
+        by ``step.propagations``) and, after a fallback, ``rule_fallback`` and
+        ``recurrent_in_roa_downset``; or :func:`no_audit_reason`.
+    """
+    if settings.audit <= 0 or goal is None:
+        return result, no_audit_reason(settings, goal)
+    extra: dict[str, Any] = {}
+    rng = np.random.default_rng(seed)
+    before = getattr(step, "propagations", 0)
+    found = search_counterexamples(
+        step, result, goal, settings.audit, horizon=settings.check_horizon, rng=rng
+    )
+    if found.failed and settings.rule == "downset":
+        held = result.recurrent_share(goal)
+        result, found, _ = strict_fallback(
+            step,
+            result,
+            goal,
+            found,
+            settings.audit,
+            horizon=settings.check_horizon,
+            confidence=settings.confidence,
+            rng=rng,
+        )
+        if result.rule == "strict":
+            # What the down-set RoA held, and why the audit failed it.
+            extra.update(rule_fallback="strict", recurrent_in_roa_downset=held)
+    extra.update(found.summary(settings.confidence))
+    extra["audit_propagations"] = int(getattr(step, "propagations", 0) - before)
+    return result, extra
+
+
+def audit_region(
+    step: Callable[[np.ndarray], np.ndarray],
+    grid: Grid,
+    certified: np.ndarray,
+    goal_center,
+    goal_halfwidth,
+    settings: GPMGSettings,
+    *,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Test a certified region that is no Morse-graph RoA (a Lyapunov sublevel set).
+
+    ``settings.audit`` states drawn from the ``certified`` cells (mask, shape (n_cells,))
+    must reach the cells meeting the goal box within ``settings.check_horizon`` τ-steps of
+    ``step`` (:func:`check_region`). Returns the summary entries as
+    :func:`audit_certificate` does.
+    """
+    certified = np.asarray(certified, dtype=bool)
+    if settings.audit <= 0:
+        return {"audit_skipped": "--audit 0"}
+    if not certified.any():
+        return {"audit_skipped": "the estimate certifies no cell"}
+    gap = np.abs(grid.wrap_difference(grid.cell_centers() - np.asarray(goal_center, float)))
+    target = np.all(gap <= np.asarray(goal_halfwidth, float) + grid.width / 2, axis=1)
+    before = getattr(step, "propagations", 0)
+    found = check_region(
+        step,
+        grid,
+        certified,
+        target,
+        settings.audit,
+        horizon=settings.check_horizon,
+        rng=np.random.default_rng(seed),
+    )
+    summary = found.summary(settings.confidence)
+    summary["audit_propagations"] = int(getattr(step, "propagations", 0) - before)
+    return summary

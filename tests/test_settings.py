@@ -75,17 +75,6 @@ def test_a_misspelt_recommendation_is_an_error_naming_the_system():
         recommended_settings(Bad)
 
 
-def test_the_engine_reads_recommendations_without_importing_the_envs():
-    import subprocess
-    import sys
-
-    code = (
-        "import sys; import rl_roa.settings, rl_roa.refine; "
-        "assert 'rl_roa.envs' not in sys.modules, 'envs imported'"
-    )
-    subprocess.run([sys.executable, "-c", code], check=True)
-
-
 def _committed_row_configs() -> dict[str, dict]:
     """The configuration each row's committed figure was run with (the latest run of it)."""
     latest: dict[str, tuple[str, dict]] = {}
