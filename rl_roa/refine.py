@@ -19,18 +19,23 @@ from rl_roa.data import Pairs, pairs_from_images, propagate, rollout_pairs, samp
 from rl_roa.grid import Grid
 from rl_roa.maps import GPMap
 from rl_roa.progress import progress
+from rl_roa.settings import GPMGSettings
 from rl_roa.surrogate import GPSurrogate
 
 __all__ = [
     "STRATEGIES",
     "Counterexamples",
+    "audit_certificate",
+    "audit_region",
     "GPMGResult",
     "goal_attractor",
     "goal_reason",
     "gpmg",
+    "no_audit_reason",
     "propose_states",
     "search_counterexamples",
     "strict_fallback",
+    "check_region",
 ]
 
 STRATEGIES = ("roa", "sigma", "uniform")
@@ -406,12 +411,46 @@ def search_counterexamples(
     later step the running trajectories the budget cannot pay for stop and count as failed
     (``cut``) — not shown to reach, so the precision bound stays conservative.
     """
-    if int(step_cost) != step_cost or step_cost < 1:
-        raise ValueError(f"step_cost must be an integer >= 1, got {step_cost!r}")
     grid = result.grid
     target = np.zeros(grid.n_cells, dtype=bool)
     target[result.morse_set_cells(goal)] = True
-    certified = np.flatnonzero(result.labels == goal)
+    return check_region(
+        step,
+        grid,
+        result.labels == goal,
+        target,
+        n,
+        horizon=horizon,
+        hold=hold,
+        rng=rng,
+        max_propagations=max_propagations,
+        step_cost=step_cost,
+    )
+
+
+def check_region(
+    step: Callable[[np.ndarray], np.ndarray],
+    grid: Grid,
+    certified: np.ndarray,
+    target: np.ndarray,
+    n: int,
+    *,
+    horizon: int = 20,
+    hold: int = 1,
+    rng: np.random.Generator,
+    max_propagations: int | None = None,
+    step_cost: int = 1,
+) -> Counterexamples:
+    """:func:`search_counterexamples` of any certified region: masks of cells, shape (n_cells,).
+
+    ``n`` states drawn uniformly from the ``certified`` cells must enter the ``target``
+    cells and stay ``hold`` τ-steps within ``horizon`` τ-steps (e.g. a Lyapunov baseline's
+    sublevel set and the goal box's cells).
+    """
+    if int(step_cost) != step_cost or step_cost < 1:
+        raise ValueError(f"step_cost must be an integer >= 1, got {step_cost!r}")
+    target = np.asarray(target, dtype=bool)
+    certified = np.flatnonzero(np.asarray(certified, dtype=bool))
     empty = Pairs(np.empty((0, grid.ndim)), np.empty((0, grid.ndim)))
     if n <= 0 or certified.size == 0:
         return Counterexamples(empty, 0, 0, np.empty((0, grid.ndim)))
@@ -515,12 +554,13 @@ def gpmg(
     step: Callable[[np.ndarray], np.ndarray],
     grid: Grid,
     *,
-    samples: int = 300,
-    rounds: int = 0,
-    per_round: int = 10,
-    strategy: str = "roa",
-    confidence: float = 0.95,
-    calibrate: bool = True,
+    settings: GPMGSettings | None = None,
+    samples: int | None = None,
+    rounds: int | None = None,
+    per_round: int | None = None,
+    strategy: str | None = None,
+    confidence: float | None = None,
+    calibrate: bool | None = None,
     goal_point=None,
     goal_halfwidth=None,
     budget: int | None = None,
@@ -528,14 +568,14 @@ def gpmg(
     true_fraction: np.ndarray | None = None,
     initial: str = "sobol",
     seed: int = 0,
-    rule: str = "downset",
-    escape: str = "conservative",
+    rule: str | None = None,
+    escape: str | None = None,
     fit_kwargs: dict | None = None,
-    refit_every: int = 10,
-    checks: int = 0,
-    audit: int = 0,
-    audit_rounds: int = 5,
-    check_horizon: int = 20,
+    refit_every: int | None = None,
+    checks: int | None = None,
+    audit: int | None = None,
+    audit_rounds: int | None = None,
+    check_horizon: int | None = None,
     initial_pairs: Pairs | None = None,
     memory_limit: int | None = None,
     show_progress: bool = False,
@@ -550,6 +590,13 @@ def gpmg(
         only at sampled initial states. A ``propagations`` attribute, when present, counts
         the integrator steps it spends.
     grid : Grid
+    settings : GPMGSettings, optional
+        Where every keyword below left at None takes its value (e.g.
+        :func:`rl_roa.settings.recommended_settings` of the system); default
+        ``GPMGSettings()``, whose values the defaults below state. A keyword given here
+        overrides it (``budget=None`` cannot lift a budget of ``settings``: pass
+        ``settings.replace(budget=None)``). ``targets``, the grid, τ and ``follow_outside``
+        are the caller's to apply (they shape ``step``, ``grid`` and ``fit_kwargs``).
     samples : int, default 300
         Initial states (scrambled Sobol by default, ``initial="uniform"`` for i.i.d.).
     rounds, per_round : int
@@ -612,6 +659,29 @@ def gpmg(
     callback : callable, optional
         Called with each round's history entry.
     """
+    given = {
+        "samples": samples,
+        "rounds": rounds,
+        "per_round": per_round,
+        "strategy": strategy,
+        "confidence": confidence,
+        "calibrate": calibrate,
+        "budget": budget,
+        "rule": rule,
+        "escape": escape,
+        "refit_every": refit_every,
+        "checks": checks,
+        "audit": audit,
+        "audit_rounds": audit_rounds,
+        "check_horizon": check_horizon,
+    }
+    s = (GPMGSettings() if settings is None else settings).replace(
+        **{k: v for k, v in given.items() if v is not None}
+    )
+    samples, rounds, per_round, strategy = s.samples, s.rounds, s.per_round, s.strategy
+    confidence, calibrate, budget = s.confidence, s.calibrate, s.budget
+    rule, escape, refit_every = s.rule, s.escape, s.refit_every
+    checks, audit, audit_rounds, check_horizon = s.checks, s.audit, s.audit_rounds, s.check_horizon
     rng = np.random.default_rng(seed)
     fit_kwargs = {"seed": seed, **(fit_kwargs or {})}
     pairs = Pairs(np.empty((0, grid.ndim)), np.empty((0, grid.ndim)))
@@ -798,3 +868,103 @@ def gpmg(
             "precision_bound": tested.precision_bound(confidence),
         }
     return GPMGResult(result, gp, pairs, goal, history, gmap.center_sigma, tested)
+
+
+def no_audit_reason(settings: GPMGSettings, goal: int | None) -> dict[str, str]:
+    """``{"audit_skipped": why}`` for a certificate reported without an audit."""
+    if settings.audit <= 0:
+        return {"audit_skipped": "--audit 0"}
+    if goal is None:
+        return {"audit_skipped": "no goal attractor: nothing is certified"}
+    return {"audit_skipped": "the propagation budget left nothing for it"}
+
+
+def audit_certificate(
+    step: Callable[[np.ndarray], np.ndarray],
+    result: AnalysisResult,
+    goal: int | None,
+    settings: GPMGSettings,
+    *,
+    seed: int = 0,
+) -> tuple[AnalysisResult, dict[str, Any]]:
+    """Test RoA(goal) of a finished analysis (TopMG, the model source) on the true map ``step``.
+
+    ``settings.audit`` trajectories from the certified region (:func:`search_counterexamples`,
+    ``settings.check_horizon``); a failed ``downset`` certificate falls back to its
+    ``strict`` reading when that tests better (:func:`strict_fallback`). GPMG audits inside
+    :func:`gpmg`, where counterexamples become data.
+
+    Returns
+    -------
+    result : AnalysisResult
+        ``result``, or its strict relabelling after the fallback.
+    summary : dict
+        :meth:`Counterexamples.summary`, ``audit_propagations`` (spent by the tests, counted
+        by ``step.propagations``) and, after a fallback, ``rule_fallback`` and
+        ``recurrent_in_roa_downset``; or :func:`no_audit_reason`.
+    """
+    if settings.audit <= 0 or goal is None:
+        return result, no_audit_reason(settings, goal)
+    extra: dict[str, Any] = {}
+    rng = np.random.default_rng(seed)
+    before = getattr(step, "propagations", 0)
+    found = search_counterexamples(
+        step, result, goal, settings.audit, horizon=settings.check_horizon, rng=rng
+    )
+    if found.failed and settings.rule == "downset":
+        held = result.recurrent_share(goal)
+        result, found, _ = strict_fallback(
+            step,
+            result,
+            goal,
+            found,
+            settings.audit,
+            horizon=settings.check_horizon,
+            confidence=settings.confidence,
+            rng=rng,
+        )
+        if result.rule == "strict":
+            # What the down-set RoA held, and why the audit failed it.
+            extra.update(rule_fallback="strict", recurrent_in_roa_downset=held)
+    extra.update(found.summary(settings.confidence))
+    extra["audit_propagations"] = int(getattr(step, "propagations", 0) - before)
+    return result, extra
+
+
+def audit_region(
+    step: Callable[[np.ndarray], np.ndarray],
+    grid: Grid,
+    certified: np.ndarray,
+    goal_center,
+    goal_halfwidth,
+    settings: GPMGSettings,
+    *,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Test a certified region that is no Morse-graph RoA (a Lyapunov sublevel set).
+
+    ``settings.audit`` states drawn from the ``certified`` cells (mask, shape (n_cells,))
+    must reach the cells meeting the goal box within ``settings.check_horizon`` τ-steps of
+    ``step`` (:func:`check_region`). Returns the summary entries as
+    :func:`audit_certificate` does.
+    """
+    certified = np.asarray(certified, dtype=bool)
+    if settings.audit <= 0:
+        return {"audit_skipped": "--audit 0"}
+    if not certified.any():
+        return {"audit_skipped": "the estimate certifies no cell"}
+    gap = np.abs(grid.wrap_difference(grid.cell_centers() - np.asarray(goal_center, float)))
+    target = np.all(gap <= np.asarray(goal_halfwidth, float) + grid.width / 2, axis=1)
+    before = getattr(step, "propagations", 0)
+    found = check_region(
+        step,
+        grid,
+        certified,
+        target,
+        settings.audit,
+        horizon=settings.check_horizon,
+        rng=np.random.default_rng(seed),
+    )
+    summary = found.summary(settings.confidence)
+    summary["audit_propagations"] = int(getattr(step, "propagations", 0) - before)
+    return summary

@@ -121,12 +121,13 @@ def _positive(args, name: str, *, zero: bool = False) -> None:
 
 def check_analyze_args(args: argparse.Namespace) -> None:
     """Check the values of ``rl-roa analyze`` that need no env: ranges and files."""
-    c = args.confidence
-    if not 0.0 < c < 1.0:
+    c = args.confidence  # None: the env's recommended setting
+    if c is not None and not 0.0 < c < 1.0:
         raise UsageError(f"--confidence {c}: must lie strictly between 0 and 1, e.g. 0.95")
-    for name in ("samples", "per_round", "max_pairs", "tau", "truth_horizon", "budget"):
+    for name in ("samples", "per_round", "max_pairs", "tau", "truth_horizon"):
         _positive(args, name)
-    for name in ("rounds", "checks", "audit", "padding"):
+    # budget and truth_cells: 0 is how "none" / "all" arrive (no cap, every cell).
+    for name in ("rounds", "checks", "audit", "padding", "budget", "truth_cells"):
         _positive(args, name, zero=True)
     spec = args.controller
     if spec.endswith(".zip") and not Path(spec).is_file():
