@@ -54,9 +54,9 @@ from rl_roa.system import (
     UnknownStateError,
     auto_tau,
     auto_tau_from_transitions,
+    complete_system,
     detect_periodic,
     infer_box,
-    termination_rule,
 )
 
 __all__ = [
@@ -720,40 +720,10 @@ class RoACallback(BaseCallback):
     # ------------------------------------------------------------------ setup
     def _complete_simulator(self, system: SimulatorSystem, tr: dict | None) -> None:
         """Fill in what a simulator-backed system lacks from the recorded transitions."""
-        found = self.found
-        found.update(system="simulator", state_access=system.access)
-        if tr is not None and len(tr["states"]) >= 4:
-            states, nxt = tr["states"], tr["next_states"]
-            if not system.periodic.any() and getattr(system.raw, "periodic", None) is None:
-                periodic, plo, phi_ = detect_periodic(states, nxt)
-                if periodic.any():
-                    system.periodic = periodic
-                    found["periodic_detected"] = periodic.tolist()
-            else:
-                plo = system.state_space.low if system.state_space is not None else None
-                phi_ = system.state_space.high if system.state_space is not None else None
-            if system.state_space is None:
-                lo, hi = infer_box(np.concatenate([states, nxt]), system.periodic, plo, phi_)
-                system.with_box(lo, hi)
-                system.box_source = "recorded"
-            if "rewards" in tr and len(tr["rewards"]) == len(states):
-                system.terminal = termination_rule(tr["terminated"], tr["rewards"])
-            if system.needs_observation_model and tr.get("observations") is not None:
-                obs = tr["observations"]
-                if len(obs) == len(states) and obs.size:
-                    system.learn_observation(states, obs)
-        if system.state_space is None:
-            raise _NotReady(
-                f"{system.ENV_ID}: the observation space is unbounded and no transitions are "
-                "recorded yet, so the state box is unknown (wrap the env in "
-                "TransitionRecorder, or pass system=... with a state_space)"
-            )
-        if system.needs_observation_model:
-            raise _NotReady(
-                f"{system.ENV_ID}: the observation of a given state is unknown (no _get_obs) "
-                "and no (state, observation) pairs are recorded yet (TransitionRecorder)"
-            )
-        found.update(system.config())
+        try:
+            self.found.update(complete_system(system, tr))
+        except ValueError as exc:  # nothing recorded yet to find it from
+            raise _NotReady(str(exc)) from None
 
     def _data_system(self, tr: dict | None) -> DataSystem:
         """A data-only system (``source="model"``) from the recorded transitions."""

@@ -43,6 +43,7 @@ __all__ = [
     "UnknownStateError",
     "auto_tau",
     "auto_tau_from_transitions",
+    "complete_system",
     "detect_periodic",
     "finite_box",
     "in_box",
@@ -662,6 +663,60 @@ class SimulatorSystem:
         with np.errstate(invalid="ignore"):
             x = np.where((x > box.high) & (x <= box.high + tol), box.high, x)
             return np.where((x < box.low) & (x >= box.low - tol), box.low, x)
+
+
+def complete_system(system: SimulatorSystem, transitions: dict | None) -> dict[str, Any]:
+    """Find what a simulator-backed system does not declare, from recorded transitions.
+
+    In place: periodic dims (unless declared), the state box (unless known), the
+    termination rule, and a learned ``obs_from_state`` when the env offers none
+    (DESIGN §4.1). ``transitions`` is a :meth:`TransitionRecorder.get_transitions` dict.
+
+    Returns
+    -------
+    dict
+        What was found (``system.config()`` and ``periodic_detected``), for reports.
+
+    Raises
+    ------
+    ValueError
+        When the box or the observation map is still unknown (no data to find it from).
+    """
+    found: dict[str, Any] = {"system": "simulator", "state_access": system.access}
+    tr = transitions
+    if tr is not None and len(tr["states"]) >= 4:
+        states, nxt = tr["states"], tr["next_states"]
+        box = system.state_space
+        plo = phi = None
+        if not system.periodic.any() and getattr(system.raw, "periodic", None) is None:
+            periodic, plo, phi = detect_periodic(states, nxt)
+            if periodic.any():
+                system.periodic = periodic
+                found["periodic_detected"] = periodic.tolist()
+        elif box is not None:
+            plo, phi = box.low, box.high
+        if box is None:
+            system.with_box(*infer_box(np.concatenate([states, nxt]), system.periodic, plo, phi))
+            system.box_source = "recorded"
+        if len(tr.get("rewards", ())) == len(states):
+            system.terminal = termination_rule(tr["terminated"], tr["rewards"])
+        obs = tr.get("observations")
+        if system.needs_observation_model and obs is not None and obs.size:
+            if len(obs) == len(states):
+                system.learn_observation(states, obs)
+    if system.state_space is None:
+        raise ValueError(
+            f"{system.ENV_ID}: the observation space is unbounded and no transitions are "
+            "recorded yet, so the state box is unknown (wrap the env in TransitionRecorder, "
+            "give recorded transitions, or a state_space)"
+        )
+    if system.needs_observation_model:
+        raise ValueError(
+            f"{system.ENV_ID}: the observation of a given state is unknown (no _get_obs) and "
+            "no (state, observation) pairs are recorded yet (TransitionRecorder)"
+        )
+    found.update(system.config())
+    return found
 
 
 class DataSystem:

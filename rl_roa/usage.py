@@ -64,8 +64,8 @@ def _accepted_envs() -> str:
 def check_env(env_id: str):
     """The system of ``env_id`` (:func:`rl_roa.envs.closed_loop.as_system`), or a UsageError.
 
-    Unknown ids and envs rl-roa cannot step (discrete actions, no batched dynamics or state
-    adapter, e.g. ``CartPole-v1``) get a message listing the ids that work.
+    Unknown ids and envs rl-roa cannot step (discrete actions, e.g. ``CartPole-v1``, or a
+    state that can be neither read nor written) get a message listing the declared ids.
     """
     import gymnasium
 
@@ -73,7 +73,7 @@ def check_env(env_id: str):
 
     try:
         return as_system(env_id)
-    except gymnasium.error.Error as e:  # NameNotFound, VersionNotFound, ...
+    except (gymnasium.error.Error, ValueError) as e:  # NameNotFound, no readable state, ...
         raise UsageError(
             f"--env {env_id!r}: {one_line(e)} Use one of: {_accepted_envs()}"
         ) from None
