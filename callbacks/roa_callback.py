@@ -1686,9 +1686,22 @@ class RoACallback(BaseCallback):
         }
         from rl_roa.refine import goal_reason
 
-        node = self._goal_node(self.last_result)
+        node = self.last_result.metadata.get("goal_node")
+        last = next((h for h in reversed(self.history) if "error" not in h), {})
         if self.goal is None:
-            reason = "no goal given: the attractor of largest coverage is reported"
+            reason = last.get("goal_reason") or (
+                "the attractor near which the recorded rewards are highest"
+                if self._goal_inferred
+                else "no goal given: the attractor of largest coverage is reported"
+            )
+        elif self._point_goal:
+            reason = goal_reason(
+                self.last_result,
+                self.goal,
+                np.zeros(self.grid.ndim),
+                margin_fraction=POINT_GOAL_FRACTION,
+                names=self._names(),
+            )
         else:
             reason = goal_reason(
                 self.last_result, self.goal, self._goal_halfwidth, names=self._names()

@@ -176,6 +176,41 @@ def _reject_flags_that_do_not_apply(args: argparse.Namespace, goal) -> None:
         raise UsageError(f"--targets shapes the GP of --method gpmg, not of {args.method}")
 
 
+def _complete_generic(args: argparse.Namespace, system) -> dict:
+    """An env with no declared dynamics: its box, periodic dims, ... from ``--data``; its goal.
+
+    Returns what was found ({} for a declared system).
+    """
+    from rl_roa.system import BoxGoal, SimulatorSystem, complete_system
+
+    if not isinstance(system, SimulatorSystem):
+        if args.goal is not None:
+            raise UsageError(f"--goal: {args.env} declares its goal; --goal is for other envs")
+        return {}
+    tr = load_transitions(args.data) if args.data is not None else None
+    try:
+        found = complete_system(system, tr)
+    except ValueError as e:
+        raise UsageError(
+            f"--env {args.env}: {one_line(e)}; give --data transitions.npz "
+            "(a TransitionRecorder's buffer, e.g. train/sac.py's transitions.npz)"
+        ) from None
+    if args.goal is not None:
+        point = np.array([float(v) for v in args.goal.split(",")])
+        m = system.periodic.size
+        if point.shape != (m,):
+            raise UsageError(f"--goal {args.goal}: needs {m} comma-separated numbers")
+        box = system.state_space
+        system.goal = BoxGoal(point, np.zeros(m), system.periodic, box.high - box.low)
+        found["goal"] = point.tolist()
+    elif args.ground_truth:
+        raise UsageError(
+            f"--env {args.env} declares no goal: give --goal x1,x2,... (a state) for the "
+            "ground truth and the goal attractor, or --no-ground-truth"
+        )
+    return found
+
+
 def _analyze(args: argparse.Namespace) -> int:
     from rl_roa.analysis import PRUNE_AUTO_CELLS
     from rl_roa.envs.closed_loop import closed_loop_map, default_grid
@@ -183,12 +218,13 @@ def _analyze(args: argparse.Namespace) -> int:
 
     check_analyze_args(args)
     system = check_env(args.env)
+    found = _complete_generic(args, system)
     settings, grid_spec, record = resolve_settings(args, system)
     grid = default_grid(system, **grid_spec)
     # Before the ground truth or any sample: both allocate per cell.
     pruned = grid.n_cells > PRUNE_AUTO_CELLS and settings.escape != "ignore"
     check_grid_memory(grid, pruned=pruned)
-    controller = load_controller(args.controller, args.env)
+    controller = load_controller(args.controller, system if found else args.env)
     phi = closed_loop_map(
         system, controller, tau=settings.tau, stop_outside=not settings.follow_outside
     )
@@ -201,6 +237,8 @@ def _analyze(args: argparse.Namespace) -> int:
     overridden = ", ".join(record["overridden"]) or "none"
     where = f"{record['recommended']}; overridden: {overridden}"
     record = {"settings": settings.to_dict(), "settings_from": record}
+    if found:
+        record["found"] = found
 
     truth = None
     t0 = time.perf_counter()
@@ -209,7 +247,7 @@ def _analyze(args: argparse.Namespace) -> int:
         from rl_roa.envs.ground_truth import ground_truth_roa
 
         truth = ground_truth_roa(
-            args.env,
+            system,
             controller,
             grid,
             horizon=settings.truth_horizon,
@@ -298,8 +336,9 @@ def _analyze(args: argparse.Namespace) -> int:
 def load_transitions(path) -> dict:
     """Recorded transitions from an ``.npz``: ``states``, ``actions``, ``next_states``.
 
-    Optional: ``dones`` (or ``terminated`` / ``truncated``, combined) and ``dt`` (a scalar or
-    one value per row, which must all agree), as written by
+    Optional: ``dones`` (or ``terminated`` / ``truncated``, combined), ``dt`` (a scalar or
+    one value per row, which must all agree), and ``terminated``, ``rewards`` and
+    ``observations`` (kept as they are, for an env without declared dynamics), as written by
     ``np.savez(path, **TransitionRecorder.get_transitions())``.
     """
     with np.load(path, allow_pickle=False) as z:
@@ -315,6 +354,9 @@ def load_transitions(path) -> dict:
             for k in ("terminated", "truncated"):
                 if k in z:
                     data["dones"] |= np.asarray(z[k], dtype=bool).reshape(-1)
+        for k in ("terminated", "rewards", "observations"):  # what complete_system reads
+            if k in z:
+                data[k] = np.asarray(z[k])
         if "dt" in z:
             dt = np.unique(np.asarray(z["dt"], dtype=np.float64).reshape(-1))
             if dt.size != 1:
@@ -763,8 +805,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="model states beyond X: escape (sink) or clip (systems saturating at X); "
         "default: the system's (clip for stock Pendulum-v1 and MountainCarContinuous-v0)",
     )
+    a.add_argument(
+        "--goal",
+        default=None,
+        help="envs without a declared goal: the goal state, comma-separated (default: none)",
+    )
     a.add_argument("--out", default="out/analyze", help="default: %(default)s")
-    a.add_argument("--debug", action="store_true", help="show the traceback of an error")
+    a.add_argument(
+        "--debug", action="store_true", help="show the traceback of an error (default: off)"
+    )
     a.set_defaults(func=_analyze)
 
     b = sub.add_parser("benchmark", help="benchmark suites")

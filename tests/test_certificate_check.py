@@ -19,8 +19,10 @@ torch.set_num_threads(THREADS)
 class WrongGoal(RoACallback):
     """Deliberately broken: calls the largest attractor the goal's, wherever it is."""
 
-    def _goal_node(self, result):
-        return max(result.attractors, key=result.coverage) if result.attractors else None
+    def _goal_node(self, result, snap):
+        if not result.attractors:
+            return None, "no attractor"
+        return max(result.attractors, key=result.coverage), ""
 
 
 def test_a_wrong_certificate_is_caught_and_flagged(tmp_path):

@@ -120,7 +120,7 @@ def test_callback_certifies_a_user_pendulum_from_the_env_alone(tmp_path):
 
 # ---------------------------------------------------------------------- stock MuJoCo
 @pytest.mark.parametrize("source", ["probe", "model"])
-def test_inverted_pendulum_v5_logs_coverage_at_every_evaluation(tmp_path, source, one_thread):
+def test_inverted_pendulum_v5_logs_coverage_at_every_evaluation(tmp_path, source):
     pytest.importorskip("mujoco")
     env = TransitionRecorder(gym.make("InvertedPendulum-v5"))
     model = tiny_model("SAC", env, tmp_path, learning_starts=200)
@@ -134,7 +134,7 @@ def test_inverted_pendulum_v5_logs_coverage_at_every_evaluation(tmp_path, source
 
 
 # ---------------------------------------------------------------------- vec envs
-def test_generic_path_through_several_dummy_and_subproc_envs(tmp_path, one_thread):
+def test_generic_path_through_several_dummy_and_subproc_envs(tmp_path):
     from stable_baselines3.common.vec_env import SubprocVecEnv
 
     for i, cls in enumerate((DummyVecEnv, SubprocVecEnv)):
@@ -250,3 +250,29 @@ def test_mountain_car_through_its_simulator_matches_the_adapter():
         coverage.append(0.0 if node is None else result.coverage(node))
     assert coverage[0] > 0.5
     assert abs(coverage[0] - coverage[1]) <= 0.05, coverage
+
+
+# ---------------------------------------------------------------------- the command line
+def test_cli_analyzes_a_registered_env_it_never_saw(tmp_path, capsys):
+    """``rl-roa analyze --env InvertedPendulum-v5``: box from --data, MuJoCo stepped."""
+    pytest.importorskip("mujoco")
+    import json
+
+    from rl_roa.cli import main
+
+    env = TransitionRecorder(gym.make("InvertedPendulum-v5"))
+    model = tiny_model("SAC", env, tmp_path, learning_starts=10**9)
+    model.learn(400)
+    np.savez(tmp_path / "tr.npz", **env.get_transitions())
+    model.save(tmp_path / "policy.zip")
+    base = ["analyze", "--env", "InvertedPendulum-v5", "--controller", str(tmp_path / "policy.zip")]
+    assert main(base + ["--out", str(tmp_path / "x")]) == 2  # no box without data
+    assert "give --data" in capsys.readouterr().err
+    argv = base + ["--data", str(tmp_path / "tr.npz"), "--goal", "0,0,0,0", "--grid", "2^8"]
+    argv += ["--samples", "40", "--rounds", "0", "--audit", "4", "--out", str(tmp_path / "o")]
+    argv += ["--truth-cells", "64", "--truth-horizon", "2", "--tau", "0.08"]  # untrained: it falls
+    assert main(argv) == 0, capsys.readouterr().err
+    summary = json.loads((tmp_path / "o" / "result.json").read_text())
+    found = summary["found"]
+    assert found["box_source"] == "recorded" and found["state_access"] == "mujoco"
+    assert "roa_ratio" in summary["summary"]
