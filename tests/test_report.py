@@ -178,6 +178,6 @@ def test_the_page_loads_its_figures_in_a_headless_browser(tmp_path):
         text=True,
         timeout=120,
     ).stdout
-    loaded = re.findall(r"(\S+\.png) (\d+)x(\d+)", dom)
+    loaded = re.findall(r"([\w.-]+\.png) (\d+)x(\d+)", dom)
     assert sorted(n for n, _, _ in loaded) == sorted(names), dom[-2000:]
     assert all(int(w) > 100 and int(h) > 100 for _, w, h in loaded)
