@@ -59,6 +59,20 @@ def _learn(background: bool, tmp_path, steps: int = 1_500, delay: float = 1.0):
     return cb, model, elapsed
 
 
+@pytest.fixture
+def torch_single_thread():
+    """One torch thread: the worker beats the synchronous loop only with a core to spare.
+
+    The suite's second pass (``RL_ROA_THREADS=2``) would give every op both cores; this
+    test is about wall time, not rounding, so it keeps the setting it measures under.
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.mark.usefixtures("torch_single_thread")
 def test_background_logs_at_snapshot_steps_and_beats_the_synchronous_wall_time(tmp_path):
     sync, _, t_sync = _learn(False, tmp_path / "sync")
     bg, model, t_bg = _learn(True, tmp_path / "bg")
