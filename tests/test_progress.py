@@ -9,7 +9,9 @@ import struct
 import subprocess
 import sys
 import termios
+from pathlib import Path
 
+ROOT = str(Path(__file__).resolve().parents[1])  # for `import tests.systems`
 SCRIPT = """
 import numpy as np
 from rl_roa import Grid, analyze
@@ -22,7 +24,7 @@ print(res.n_morse)
 
 
 def _run(stderr) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": os.getcwd()}
+    env = {**os.environ, "PYTHONPATH": ROOT}
     return subprocess.run(
         [sys.executable, "-c", SCRIPT], stdout=subprocess.PIPE, stderr=stderr, env=env, timeout=120
     )
@@ -42,7 +44,7 @@ def test_a_terminal_gets_a_bar():
     leader, follower = pty.openpty()
     # A real terminal's size: tqdm sizes its bar to the width, and a new pty has 0 columns.
     fcntl.ioctl(follower, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))
-    env = {**os.environ, "PYTHONPATH": os.getcwd()}
+    env = {**os.environ, "PYTHONPATH": ROOT}
     proc = subprocess.Popen(
         [sys.executable, "-c", SCRIPT], stdout=subprocess.DEVNULL, stderr=follower, env=env
     )
