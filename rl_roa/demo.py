@@ -2,10 +2,11 @@
 
 1. A closed-form bistable system (two attractors and a saddle) with its exact time-τ map.
 2. The damped pendulum under a saturated LQR controller: TopMG (true dynamics) on 2^14
-   cells, then GPMG from 350 short rollouts with counterexample checks and a final audit,
-   both against the simulated ground truth.
-3. A short SAC run on ``rl_roa/Pendulum-v0`` with the recorder and :class:`RoACallback`,
-   logging ``roa/*`` to TensorBoard and writing a verification report.
+   cells, then GPMG from short rollouts with counterexample checks and a final audit, both
+   against the simulated ground truth (``--gpmg-rounds 25``: the benchmark row's setting).
+3. SAC learning to hover ``rl_roa/Quadrotor1D-v0`` with the recorder and
+   :class:`RoACallback` (:mod:`rl_roa.callbacks.demo`): the certified coverage of the hover
+   rises from 0 as the policy learns; ``roa/*`` in TensorBoard, a coverage curve, a report.
 
 Sits on top of the engine like the CLI (it imports the envs and callbacks).
 """
@@ -62,8 +63,12 @@ def _print_result(name: str, result, goal_node=None, truth=None) -> None:
         )
 
 
-def analyse_examples(out: Path) -> None:
-    """Steps 1 and 2: the bistable system and the LQR pendulum (TopMG and GPMG)."""
+def analyse_examples(out: Path, gpmg_rounds: int = 4) -> None:
+    """Steps 1 and 2: the bistable system and the LQR pendulum (TopMG and GPMG).
+
+    ``gpmg_rounds`` refinement rounds of 6 rollouts each after 200 initial ones; the
+    benchmark row's 25 take several minutes on two shared cores, 4 about a minute.
+    """
     from rl_roa.envs.closed_loop import closed_loop_map, default_grid
     from rl_roa.envs.ground_truth import ground_truth_roa
     from rl_roa.refine import goal_attractor, gpmg
@@ -94,7 +99,7 @@ def analyse_examples(out: Path) -> None:
         phi,
         grid,
         samples=200,
-        rounds=25,
+        rounds=gpmg_rounds,
         per_round=6,
         checks=4,
         audit=40,
@@ -124,19 +129,35 @@ def analyse_examples(out: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the demo; ``--no-sac`` skips the training part."""
-    parser = argparse.ArgumentParser(prog="python -m rl_roa.demo", description=__doc__)
-    parser.add_argument("--out", default="runs/demo")
-    parser.add_argument("--sac-steps", type=int, default=8000)
-    parser.add_argument("--no-sac", action="store_true")
+    """Run the demo; ``--no-sac`` skips the training part, ``--sac-only`` the rest."""
+    parser = argparse.ArgumentParser(
+        prog="python -m rl_roa.demo",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
+    parser.add_argument("--sac-steps", type=int, default=10_000, help="SAC timesteps")
+    parser.add_argument(
+        "--roa-every", type=int, default=1_000, help="timesteps between RoA evaluations"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the SAC run")
+    parser.add_argument(
+        "--gpmg-rounds", type=int, default=4, help="refinement rounds of the pendulum's GPMG"
+    )
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("--no-sac", action="store_true", help="skip the SAC run")
+    group.add_argument("--sac-only", action="store_true", help="only the SAC run")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    analyse_examples(out)
+    t0 = time.perf_counter()
+    if not args.sac_only:
+        analyse_examples(out, gpmg_rounds=args.gpmg_rounds)
     if not args.no_sac:
         from rl_roa.callbacks.demo import run_demo
 
-        run_demo(out / "sac", steps=args.sac_steps)
+        run_demo(out / "sac", steps=args.sac_steps, roa_every=args.roa_every, seed=args.seed)
+    print(f"\ndemo done in {time.perf_counter() - t0:.0f} s")
     return 0
 
 
