@@ -33,9 +33,9 @@ DEMO_ENV = "rl_roa/Quadrotor1D-v0"
 class _GoalPull(gym.Wrapper):
     """Add ``-weight * sum(|x - goal| / halfwidth)`` to the reward (from ``info["state"]``).
 
-    The env's shaped reward is quadratic, so flat near the goal: SAC's hover then settled
-    on the edge of the goal box (z = 1.10, half its time outside) and the ground truth
-    rejected it. A term linear in the distance keeps pulling to the centre.
+    The env's shaped reward is quadratic, so flat near the goal: SAC's hover then settles
+    where the goal box ends or just outside, which the ground truth rejects (it asks for the
+    goal box itself). A term linear in the distance keeps pulling to the centre.
     """
 
     def __init__(self, env: gym.Env, weight: float) -> None:
@@ -77,13 +77,13 @@ def run_demo(
     steps: int = 10_000,
     *,
     roa_every: int = 1_000,
-    seed: int = 0,
+    seed: int = 1,
     ground_truth: bool = True,
     net_arch: tuple[int, ...] = (64, 64),
     learning_rate: float = 1e-3,
     learning_starts: int = 500,
     max_probe: int = 256,
-    goal_pull: float = 0.1,
+    goal_pull: float = 0.3,
     verbose: int = 1,
 ) -> DemoResult:
     """Train SAC on the 1-D quadrotor with the RoA callback; plot the coverage curve.
@@ -97,8 +97,10 @@ def run_demo(
         SAC timesteps.
     roa_every : int, default 1_000
         Timesteps between RoA evaluations (``eval_every_timesteps``).
-    seed : int, default 0
-        Seeds random, numpy, torch, the env, SAC and the callback's probes.
+    seed : int, default 1
+        Seeds random, numpy, torch, the env, SAC and the callback's probes. Runs are
+        reproducible: the same seed gives the same curve (the callback does not perturb
+        training's random stream).
     ground_truth : bool, default True
         Also simulate the true closed loop from every grid cell at each evaluation
         (``roa/roa_ratio``, ``roa/false_positive``; about a second each).
@@ -110,9 +112,12 @@ def run_demo(
         Uniform random steps before the first gradient step.
     max_probe : int, default 256
         Probe rollouts of the callback's GP per evaluation.
-    goal_pull : float, default 0.1
+    goal_pull : float, default 0.3
         Weight of a reward term linear in the distance to the hover state, in goal-box
-        half-widths (0: the env's shaped reward alone).
+        half-widths (0: the env's shaped reward alone). Without it SAC's hover settled on
+        the edge of the goal box or just outside it (seed 0: z = 1.10 at 12,000 steps,
+        1.17 at 10,000 with a weight of 0.1); with 0.3 it came inside by 9,000-10,000 steps
+        (seeds 0 and 1).
     verbose : int, default 1
         0 silent; 1 a line per evaluation and a summary.
 
@@ -220,7 +225,7 @@ def plot_coverage(
     ax.set_ylabel("share of the state box X")
     ax.set_ylim(-0.02, 1.02)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="center right")
+    ax.legend(fontsize=8, loc="upper left")
     ax.set_title(f"{DEMO_ENV}: region of attraction of the hover", fontsize=10)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

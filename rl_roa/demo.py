@@ -140,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--roa-every", type=int, default=1_000, help="timesteps between RoA evaluations"
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the SAC run")
+    parser.add_argument("--seed", type=int, default=1, help="seed of the SAC run")
     parser.add_argument(
         "--gpmg-rounds", type=int, default=4, help="refinement rounds of the pendulum's GPMG"
     )
