@@ -107,17 +107,15 @@ def run_demo(
     net_arch : tuple of int, default (64, 64)
         Hidden layers of SAC's actor and critics.
     learning_rate : float, default 1e-3
-        SAC's Adam step; SB3's default 3e-4 had certified nothing by 14,000 steps (seed 0).
+        SAC's Adam step (SB3's default 3e-4 learns too slowly for a demo).
     learning_starts : int, default 500
         Uniform random steps before the first gradient step.
     max_probe : int, default 256
         Probe rollouts of the callback's GP per evaluation.
     goal_pull : float, default 0.3
         Weight of a reward term linear in the distance to the hover state, in goal-box
-        half-widths (0: the env's shaped reward alone). Without it SAC's hover settled on
-        the edge of the goal box or just outside it (seed 0: z = 1.10 at 12,000 steps,
-        1.17 at 10,000 with a weight of 0.1); with 0.3 it came inside by 9,000-10,000 steps
-        (seeds 0 and 1).
+        half-widths (0: the env's shaped reward alone; see :class:`_GoalPull` and
+        ``benchmarks/RESULTS.md`` §9 for the weights tried).
     verbose : int, default 1
         0 silent; 1 a line per evaluation and a summary.
 
@@ -252,12 +250,14 @@ def _print_summary(result: DemoResult, steps: int) -> None:
             + f" {h.get('seconds', np.nan):9.1f}"
         )
     print(
-        "  coverage: share of the state box X = [0, 2] m x [-0.5, 1.5] m/s certified (95 %\n"
-        "  pointwise confidence of the GP map) to reach the hover attractor at z = 1 m;\n"
-        "  0 while the policy crashes or hovers elsewhere, near 1 once it hovers from almost\n"
-        "  anywhere. roa_ratio / false_pos score the certificate against a simulation of the\n"
-        "  true closed loop from every cell (share of the true RoA certified / share of X\n"
-        "  certified that does not reach the goal)."
+        "  coverage    share of X = [0, 2] m x [-0.5, 1.5] m/s certified (GP map, 95 % pointwise\n"
+        "              confidence) to reach an attractor at the hover: one inside the goal box\n"
+        "              z = 1 +- 0.1 m, z_dot = 0 +- 0.1 m/s grown by max(2 cells, 15 % of X)\n"
+        "  true_share  share of X whose simulated closed loop reaches and holds the goal box\n"
+        "  roa_ratio   share of that true RoA certified; false_pos: share of X certified\n"
+        "              but not in it\n"
+        "  The coverage rises from 0 once SAC hovers near z = 1; the false positives fall as\n"
+        "  its hover moves into the goal box itself."
     )
     print(f"coverage curve: {result.coverage_figure}")
     if result.report_path is not None:
