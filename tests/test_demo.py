@@ -45,3 +45,23 @@ def test_demo_logs_coverage_at_each_evaluation(tmp_path, one_thread, capsys):
 def test_demo_rejects_bad_budgets(tmp_path):
     with pytest.raises(ValueError, match="roa_every"):
         run_demo(tmp_path, steps=100, roa_every=0)
+
+
+def test_goal_pull_adds_the_distance_in_half_widths():
+    """The demo's reward term: -weight * sum(|x - goal| / halfwidth), on top of the env's."""
+    import gymnasium as gym
+    import rl_roa.envs  # noqa: F401  (registers the ids)
+    from rl_roa.callbacks.demo import DEMO_ENV, _GoalPull
+
+    plain = gym.make(DEMO_ENV, reward="shaped")
+    pulled = _GoalPull(gym.make(DEMO_ENV, reward="shaped"), 0.3)
+    start = {"state": np.array([1.3, 0.2])}
+    plain.reset(seed=0, options=start)
+    pulled.reset(seed=0, options=start)
+    action = np.array([0.1], dtype=np.float32)
+    _, r0, *_, info = plain.step(action)
+    _, r1, *_ = pulled.step(action)
+    goal = plain.unwrapped.goal
+    expected = -0.3 * np.sum(np.abs(info["state"] - goal.center) / goal.halfwidth)
+    assert r1 - r0 == pytest.approx(expected)
+    assert expected < -1.0  # about 3 and 2 half-widths off the hover: the pull is felt
