@@ -57,6 +57,7 @@ from rl_roa.system import (
     complete_system,
     detect_periodic,
     infer_box,
+    visited_states,
 )
 
 __all__ = [
@@ -732,7 +733,7 @@ class RoACallback(BaseCallback):
             raise _NotReady(f"source='model' needs recorded transitions, the recorders hold {n}")
         states, nxt = tr["states"], tr["next_states"]
         periodic, plo, phi_ = detect_periodic(states, nxt)
-        lo, hi = infer_box(np.concatenate([states, nxt]), periodic, plo, phi_)
+        lo, hi = infer_box(visited_states(tr), periodic, plo, phi_)
         obs_model = None
         obs = tr.get("observations")
         same = obs is not None and obs.shape == states.shape and np.allclose(obs, states, 1e-5)
@@ -771,6 +772,12 @@ class RoACallback(BaseCallback):
                 )
         if self.goal is not None and self._goal_halfwidth is None:
             self._point_goal = True
+        if self.goal is not None and getattr(self.system, "goal", None) is None:
+            # For ground truths and checks: a point goal's neighbourhood as the goal box.
+            hw = self._goal_halfwidth
+            if hw is None:
+                hw = np.maximum(2 * self.grid.width, POINT_GOAL_FRACTION * self.grid.period)
+            self.system.goal = BoxGoal.around(self.goal, self.grid, hw)
         if self.goal is not None and self.goal.shape != (self.grid.ndim,):
             raise ValueError(f"goal must have {self.grid.ndim} entries, got {self.goal.tolist()}")
         if self.tau is None and hasattr(self.system, "DEFAULT_TAU"):

@@ -201,7 +201,9 @@ def _complete_generic(args: argparse.Namespace, system) -> dict:
         if point.shape != (m,):
             raise UsageError(f"--goal {args.goal}: needs {m} comma-separated numbers")
         box = system.state_space
-        system.goal = BoxGoal(point, np.zeros(m), system.periodic, box.high - box.low)
+        extent = box.high - box.low
+        # A point's neighbourhood of 5 % of X a side: what the truth must reach and hold.
+        system.goal = BoxGoal(point, 0.05 * extent, system.periodic, extent)
         found["goal"] = point.tolist()
     elif args.ground_truth:
         raise UsageError(

@@ -52,6 +52,7 @@ __all__ = [
     "state_access",
     "state_grid",
     "termination_rule",
+    "visited_states",
     "wrap_states",
 ]
 
@@ -665,6 +666,15 @@ class SimulatorSystem:
             return np.where((x < box.low) & (x >= box.low - tol), box.low, x)
 
 
+def visited_states(tr: dict) -> np.ndarray:
+    """The recorded states an episode went on from: a terminal step's next state is not."""
+    nxt = np.asarray(tr["next_states"], dtype=np.float64)
+    term = np.asarray(tr.get("terminated", np.zeros(len(nxt), bool)), dtype=bool)
+    if term.shape != (len(nxt),):
+        term = np.zeros(len(nxt), bool)
+    return np.concatenate([np.asarray(tr["states"], dtype=np.float64), nxt[~term]])
+
+
 def complete_system(system: SimulatorSystem, transitions: dict | None) -> dict[str, Any]:
     """Find what a simulator-backed system does not declare, from recorded transitions.
 
@@ -696,7 +706,7 @@ def complete_system(system: SimulatorSystem, transitions: dict | None) -> dict[s
         elif box is not None:
             plo, phi = box.low, box.high
         if box is None:
-            system.with_box(*infer_box(np.concatenate([states, nxt]), system.periodic, plo, phi))
+            system.with_box(*infer_box(visited_states(tr), system.periodic, plo, phi))
             system.box_source = "recorded"
         if len(tr.get("rewards", ())) == len(states):
             system.terminal = termination_rule(tr["terminated"], tr["rewards"])

@@ -61,8 +61,12 @@ def test_audit_logs_a_precision_bound_and_pays_for_it(tmp_path):
     # is a certificate for the audit (reach the certified attractor's Morse set) to test.
     grid = default_grid(ENV_ID, subdiv=10)
     hanging = [np.pi, 0.0]
-    plain = RoACallback(eval_freq=300, grid=grid, goal=hanging, **FAST)
-    audited = RoACallback(eval_freq=300, grid=grid, goal=hanging, audit=16, **FAST)
+    # A point goal's attractor must lie within max(2 cells, 5 % of X) of it: at the env's
+    # tau this coarse GP's hanging attractor is most of X, at tau="auto" (longer horizons
+    # until the images gather) it is 2 cells.
+    settings = {"grid": grid, "goal": hanging, "tau": "auto", **FAST}
+    plain = RoACallback(eval_freq=300, **settings)
+    audited = RoACallback(eval_freq=300, audit=16, **settings)
     for cb, sub in ((plain, "plain"), (audited, "audited")):
         tiny_model("SAC", gym.make(ENV_ID), tmp_path / sub).learn(300, callback=cb)
     (a,) = [h for h in audited.history if "error" not in h]
