@@ -65,3 +65,17 @@ def test_goal_pull_adds_the_distance_in_half_widths():
     expected = -0.3 * np.sum(np.abs(info["state"] - goal.center) / goal.halfwidth)
     assert r1 - r0 == pytest.approx(expected)
     assert expected < -1.0  # about 3 and 2 half-widths off the hover: the pull is felt
+
+
+@pytest.mark.slow
+def test_demo_coverage_rises_from_zero(tmp_path, one_thread):
+    """The demo's own settings, stopped at 4,000 steps: 0 at first, then a certificate.
+
+    The run is deterministic for a seed (the callback leaves SAC's random stream alone),
+    so this is the first 4,000 steps of ``make demo``'s curve, without the ground truth.
+    """
+    result = run_demo(tmp_path, steps=4_000, roa_every=1_000, ground_truth=False, verbose=0)
+    coverage = [h["coverage"] for h in result.callback.history]
+    assert len(coverage) == 4
+    assert coverage[0] == 0.0
+    assert max(coverage) > 0.1, coverage
