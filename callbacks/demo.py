@@ -24,9 +24,9 @@ from rl_roa.callbacks.training import make_recorded_env, seed_everything
 
 __all__ = ["DemoResult", "plot_coverage", "run_demo"]
 
-#: The demo's system: a double integrator with gravity, the task SAC learns fastest of the
-#: benchmark envs (``train/policies/README.md``) and whose hover GPMG certifies from a few
-#: hundred probe rollouts (the paper's "Quad" row).
+#: The demo's system: a double integrator with gravity. SAC learns its hover within the
+#: demo's budget (the swing-up pendulums need several times more) and GPMG certifies a
+#: hover from a few hundred probe rollouts (the paper's "Quad" row).
 DEMO_ENV = "rl_roa/Quadrotor1D-v0"
 
 
@@ -61,9 +61,9 @@ class DemoResult:
     """Its :attr:`~RoACallback.history` holds one dict per evaluation."""
     run_dir: Path
     tensorboard_dir: Path
-    """``tensorboard --logdir`` this folder."""
+    """The SAC run's event folder (``tb/sac_1``); ``tensorboard --logdir`` its parent."""
     coverage_figure: Path
-    """Certified coverage (and roa_ratio, false positives) against timesteps."""
+    """Certified coverage, true-RoA share and false positives against timesteps."""
     report_path: Path | None
     """The final verification report's ``index.html``."""
     seconds: float
