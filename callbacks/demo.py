@@ -103,7 +103,7 @@ def run_demo(
         training's random stream).
     ground_truth : bool, default True
         Also simulate the true closed loop from every grid cell at each evaluation
-        (``roa/roa_ratio``, ``roa/false_positive``; about a second each).
+        (``roa/roa_ratio``, ``roa/false_positive``, and the true share in the figure).
     net_arch : tuple of int, default (64, 64)
         Hidden layers of SAC's actor and critics.
     learning_rate : float, default 1e-3
