@@ -646,6 +646,7 @@ class RoACallback(BaseCallback):
         self._holdout_x: np.ndarray | None = None
         self._has_recorder = False
         self._ready = False
+        self._generic = False
         self._tau_found = False
         self._user_periodic = False
         self._point_goal = False
@@ -747,6 +748,7 @@ class RoACallback(BaseCallback):
 
     def _setup(self, tr: dict | None) -> None:
         """Grid, tau, goal and probe states; raises :class:`_NotReady` until they can be found."""
+        self._generic = self.system is None or isinstance(self.system, SimulatorSystem)
         if self.system is None:
             self.system = self._data_system(tr)
         elif isinstance(self.system, SimulatorSystem):
@@ -1222,6 +1224,9 @@ class RoACallback(BaseCallback):
             refit_every=1,
             audit=self.audit,
             memory_limit=self.memory_limit,
+            # A simulator that terminates (a pole that falls) leaves X over regions, not
+            # cells: nearer an escaped probe than a kept one is taken to escape too.
+            escape_rule="nearest" if self._generic else "cell",
         )
         return run, step
 

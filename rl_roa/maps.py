@@ -297,6 +297,31 @@ def confidence_z(confidence: float, ndim: int) -> float:
     return float(norm.ppf(1.0 - alpha / 2.0))
 
 
+def nearest_is_escaped(grid: Grid, ids: np.ndarray, escaped, kept) -> np.ndarray:
+    """Whether each cell's centre is nearer an escaped sample than any kept one, (len(ids),).
+
+    Distances in cell widths, wrapped on periodic dims (a k-d tree over the samples).
+    """
+    from scipy.spatial import cKDTree
+
+    n = np.asarray(grid.shape, dtype=np.float64)
+    per = grid.periodic
+    # Non-periodic dims sit in the middle third of a box three times their size: no wrap.
+    size = np.where(per, n, 3 * n)
+    shift = np.where(per, 0.0, n)
+
+    def unit(x):
+        u = grid.wrap(np.asarray(x, dtype=np.float64).reshape(-1, grid.ndim)) - grid.lower
+        u = u / grid.width + shift
+        return np.mod(u, size)
+
+    esc = unit(escaped)
+    pts = np.concatenate([esc, unit(kept)]) if kept is not None and len(kept) else esc
+    tree = cKDTree(pts, boxsize=size)
+    _, nearest = tree.query(unit(grid.cell_centers(ids)), k=1)
+    return np.asarray(nearest) < len(esc)
+
+
 class GPMap:
     """Pointwise-confidence map F_μ of a GP surrogate (paper, Step 3).
 
@@ -317,6 +342,14 @@ class GPMap:
     escaped : array_like, shape (K, M), optional
         Sampled states whose true image left X (``Pairs.escaped``): the GP never saw those
         images, so their cells map to the sink (DESIGN §1.1) instead of to the GP's guess.
+    escape_rule : {"cell", "nearest"}, default "cell"
+        ``"cell"``: the cells holding an escaped state go to the sink. ``"nearest"``: every
+        cell whose centre lies nearer (in cell widths, wrapped) to an escaped state than to
+        any of the ``kept`` ones — a nearest-neighbour reading of where the true map leaves
+        X, for systems that terminate (a pole that falls) over regions the GP, which never
+        sees those images, would extrapolate into.
+    kept : array_like, shape (N, M), optional
+        The sampled states whose pairs the GP was fitted to (``escape_rule="nearest"``).
     calibrate : bool, default True
         Widen σ, per output, by ``max(1, q / z)`` where ``q`` is the ``1 − α`` quantile of
         the surrogate's leave-one-out standardised errors (``loo_scores``, when it has
@@ -340,7 +373,14 @@ class GPMap:
         chunk_size: int = 16384,
         escaped=None,
         calibrate: bool = True,
+        *,
+        kept=None,
+        escape_rule: str = "cell",
     ) -> None:
+        if escape_rule not in ("cell", "nearest"):
+            raise ValueError(f"escape_rule must be 'cell' or 'nearest', got {escape_rule!r}")
+        if escape_rule == "nearest" and kept is None:
+            raise ValueError("escape_rule='nearest' needs the kept sampled states (kept=...)")
         if not hasattr(surrogate, "predict"):
             raise TypeError(f"surrogate needs a predict method, got {type(surrogate).__name__}")
         confidence_z(confidence, 1)  # validates
@@ -349,6 +389,8 @@ class GPMap:
         self.padding = float(padding)
         self.chunk_size = int(chunk_size)
         self.escaped = None if escaped is None else np.asarray(escaped, dtype=np.float64)
+        self.kept = None if kept is None else np.asarray(kept, dtype=np.float64)
+        self.escape_rule = escape_rule
         self.center_sigma: np.ndarray | None = None  # σ at the cell centres, kept for plots
         self._cache: dict = {}
         self.calibrate = bool(calibrate)
@@ -438,8 +480,11 @@ class GPMap:
         return BoxImages(lo, hi, invalid, n_eval + len(centers), mu, pad, cells=cells)
 
     def _mark_escaped(self, grid: Grid, ids: np.ndarray, invalid: np.ndarray) -> None:
-        """Cells holding a sampled state whose true image left X go to the sink."""
+        """Cells holding (or nearest to) a sampled state whose true image left X: the sink."""
         if self.escaped is None or not len(self.escaped):
+            return
+        if self.escape_rule == "nearest":
+            invalid |= nearest_is_escaped(grid, ids, self.escaped, self.kept)
             return
         hit = grid.point_to_cell(grid.wrap(self.escaped.reshape(-1, grid.ndim)))
         hit = hit[hit >= 0]

@@ -580,6 +580,7 @@ def gpmg(
     memory_limit: int | None = None,
     show_progress: bool = False,
     callback: Callable[[dict[str, Any]], None] | None = None,
+    escape_rule: str = "cell",
 ) -> GPMGResult:
     """The GPMG method on a black-box closed-loop map.
 
@@ -658,6 +659,10 @@ def gpmg(
         Passed to :func:`rl_roa.analyze`.
     callback : callable, optional
         Called with each round's history entry.
+    escape_rule : {"cell", "nearest"}, default "cell"
+        Where the sampled states whose images left X send the map to the sink (see
+        :class:`rl_roa.GPMap`): their cells, or every cell nearer to one of them than to a
+        kept sample (systems that terminate).
     """
     given = {
         "samples": samples,
@@ -789,7 +794,14 @@ def gpmg(
         else:
             gp = gp.condition(pairs.X, pairs.Y)
         t_fit = time.perf_counter() - t
-        gmap = GPMap(gp, confidence=confidence, calibrate=calibrate, escaped=pairs.escaped)
+        gmap = GPMap(
+            gp,
+            confidence=confidence,
+            calibrate=calibrate,
+            escaped=pairs.escaped,
+            kept=pairs.X,
+            escape_rule=escape_rule,
+        )
         result = analyze(
             gmap,
             grid,
