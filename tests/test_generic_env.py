@@ -15,7 +15,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from rl_roa.closed_loop import ClosedLoopMap
-from rl_roa.system import SimulatorSystem, detect_periodic
+from rl_roa.system import SimulatorSystem, UnknownStateError, detect_periodic
 
 POLICIES = Path(__file__).resolve().parents[1] / "train" / "policies"
 
@@ -276,3 +276,48 @@ def test_cli_analyzes_a_registered_env_it_never_saw(tmp_path, capsys):
     found = summary["found"]
     assert found["box_source"] == "recorded" and found["state_access"] == "mujoco"
     assert "roa_ratio" in summary["summary"]
+
+
+class HiddenState(UserPendulum):
+    """The user pendulum with its state hidden: only observations (cos, sin, speed) are seen."""
+
+    def __init__(self):
+        super().__init__()
+        self._hidden = None
+
+    @property
+    def state(self):  # nothing the recorder or a simulator could read
+        return None
+
+    @state.setter
+    def state(self, value):
+        self._hidden = value
+
+    def observe(self):
+        th, thd = self._hidden
+        return np.array([np.cos(th), np.sin(th), thd], dtype=np.float32)
+
+    def step(self, action):
+        th, thd = self._hidden
+        u = float(np.clip(action, -2.0, 2.0)[0])
+        thd = np.clip(thd + (15.0 * np.sin(th) + 3.0 * u) * self.dt, -8.0, 8.0)
+        th = (th + thd * self.dt + np.pi) % (2 * np.pi) - np.pi
+        self._hidden = np.array([th, thd])
+        return self.observe(), -(th**2), False, False, {}
+
+    def reset(self, *, seed=None, options=None):
+        gym.Env.reset(self, seed=seed)
+        self._hidden = self.np_random.uniform([-np.pi, -1.0], [np.pi, 1.0])
+        return self.observe(), {}
+
+
+def test_data_only_path_when_the_state_cannot_be_read(tmp_path):
+    """source='model' on an env whose state is hidden: the observation is the state."""
+    model = tiny_model("SAC", TransitionRecorder(HiddenState()), tmp_path, learning_starts=50)
+    cb = RoACallback(eval_freq=300, source="model", grid=8, model_pairs=60)
+    model.learn(300, callback=cb)
+    assert cb.failures == 0, [h.get("error") for h in cb.history]
+    assert cb.found["path"] == "data" and cb.found["observation"] == "state"
+    assert len(cb.found["low"]) == 3  # (cos, sin, speed) recorded as the state
+    with pytest.raises(UnknownStateError, match="source='model'"):
+        resolve_system(HiddenState())
