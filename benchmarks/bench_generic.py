@@ -37,7 +37,8 @@ def evaluate(model, env_fn, fill: int, **kwargs) -> tuple[RoACallback, dict, flo
     """One ``analyze_policy`` of ``model`` on ``env_fn``'s env after ``fill`` policy steps."""
     model.set_env(DummyVecEnv([lambda: TransitionRecorder(env_fn())]))
     model.set_random_seed(0)
-    model.learning_starts = 10**9  # stochastic policy actions fill the recorder; no training
+    model.learning_starts = 0  # the policy's own (stochastic) actions fill the recorder...
+    model.gradient_steps = 0  # ...and it does not train
     cb = RoACallback(eval_freq=0, final_analysis=False, **kwargs)
     model.learn(fill, callback=cb)
     t = time.perf_counter()

@@ -1123,9 +1123,13 @@ class RoACallback(BaseCallback):
 
         level = 0
         if probe and self._tau_found:
-            while level + 1 < self.horizons and not self._gathered(ys[level]):
+            # Run on until most images gather; stop where they start to scatter or escape
+            # instead (a cart drifting out of the recorded box) and keep the best horizon.
+            shares = [self._gather_point(ys[0])[1]]
+            while len(ys) < self.horizons and shares[-1] < 0.5 and shares[-1] >= max(shares):
                 extend()
-                level += 1
+                shares.append(self._gather_point(ys[-1])[1])
+            level = int(np.argmax(shares))
         # A declared or given tau is the user's horizon: it is analysed as it is.
         tries = 2 if probe and self._tau_found and self.horizons > 1 else 1
         for attempt in range(tries):
@@ -1154,10 +1158,6 @@ class RoACallback(BaseCallback):
         gp_info = None if run.surrogate is None else run.surrogate.info
         info = {"gp": gp_info, "tau_requested": float(self.tau), "tau": horizon}
         return run.analysis, run.sigma, info
-
-    def _gathered(self, images: np.ndarray) -> bool:
-        """Whether most images lie within a point goal's neighbourhood of where they gather."""
-        return bool(self._gather_point(images)[1] >= 0.5)
 
     def _gather_point(self, images: np.ndarray) -> tuple[np.ndarray | None, float]:
         """The goal point (else the densest cell's centre) and the share of images near it."""
