@@ -69,12 +69,15 @@ def main() -> None:
     parser.add_argument("--policy", default=str(POLICY))
     parser.add_argument("--fill", type=int, default=2000, help="recorded steps before analysing")
     parser.add_argument("--checks", type=int, default=1000, help="states of the real-sim check")
+    parser.add_argument(
+        "--model", action="store_true", help="also the model source (slow at 2^16 cells in 4-D)"
+    )
     parser.add_argument("--out", default=str(HERE / "results_generic.md"))
     args = parser.parse_args()
     torch.set_num_threads(1)
     rows = []
     ip = SAC.load(args.policy, device="cpu")
-    for source in ("probe", "model"):
+    for source in ("probe", "model") if args.model else ("probe",):
         cb, entry, secs = evaluate(
             ip, lambda: gym.make("InvertedPendulum-v5"), args.fill, source=source
         )
