@@ -155,19 +155,8 @@ class TransitionRecorder(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstr
         self.n_recorded = 0
         self._episode = -1
         self._state: np.ndarray | None = None
-        self._rings = {
-            name: _Ring(self.capacity)
-            for name in (
-                "states",
-                "observations",
-                "actions",
-                "rewards",
-                "next_states",
-                "terminated",
-                "truncated",
-                "episode",
-            )
-        }
+        columns = [k for k in TRANSITION_KEYS if k != "dt"] + ["episode"]  # dt is constant
+        self._rings = {name: _Ring(self.capacity) for name in columns}
         space = env.observation_space
         self._record_obs = (
             isinstance(space, gym.spaces.Box)

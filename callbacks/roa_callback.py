@@ -648,7 +648,6 @@ class RoACallback(BaseCallback):
         self._ready = False
         self._generic = False
         self._tau_found = False
-        self._user_periodic = False
         self._point_goal = False
         self._goal_inferred = False
         self.found: dict[str, Any] = {}
