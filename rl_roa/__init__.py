@@ -15,11 +15,13 @@ from rl_roa.data import (
 from rl_roa.grid import Grid, GridTooLargeError
 from rl_roa.maps import BoxImages, GPMap, TrueMap, confidence_z
 from rl_roa.roa import false_positive, roa_ratio
+from rl_roa.settings import GPMGSettings, recommended_settings
 
 __all__ = [
     "AnalysisResult",
     "BoxImages",
     "GPMGResult",
+    "GPMGSettings",
     "GPFitWarning",
     "GPMap",
     "GPSurrogate",
@@ -33,6 +35,7 @@ __all__ = [
     "false_positive",
     "gpmg",
     "merge_duplicates",
+    "recommended_settings",
     "roa_ratio",
     "rollout_pairs",
     "sample_states",
