@@ -75,13 +75,16 @@ def test_a_misspelt_recommendation_is_an_error_naming_the_system():
         recommended_settings(Bad)
 
 
-def _committed_row_configs() -> dict[str, dict]:
-    """The configuration each row's committed figure was run with (the latest run of it)."""
+def _committed_row_configs(recorded: bool) -> dict[str, dict]:
+    """The configuration of each row's latest committed run: ``recorded`` runs (made since
+    the settings moved to the envs) record their settings whole, the others their fields."""
     latest: dict[str, tuple[str, dict]] = {}
     for path in sorted(PAPER_RUN.glob("**/*.json")):
         metas = json.loads(path.read_text())["meta"]
         for meta in metas if isinstance(metas, list) else [metas]:
             for row in meta["rows"]:
+                if ("settings" in row) != recorded:
+                    continue
                 if row["key"] not in latest or meta["date"] > latest[row["key"]][0]:
                     latest[row["key"]] = (meta["date"], row)
     return {key: row for key, (_, row) in latest.items()}
@@ -97,8 +100,11 @@ def test_each_paper_row_runs_its_envs_recommended_settings_as_committed():
 
     for name in ("samples", "subdiv", "tau", "gpmg_kwargs", "escape", "padding", "gpmg"):
         assert name not in {f.name for f in dataclasses.fields(Row)}
-    committed = _committed_row_configs()
+    committed = _committed_row_configs(recorded=False)
     assert {r.key for r in ROWS} == set(committed)
+    for key, old in _committed_row_configs(recorded=True).items():
+        row = next(r for r in ROWS if r.key == key)
+        assert GPMGSettings.from_dict(old["settings"]) == row.settings, key
     for row in ROWS:
         env = make_env(row.env_id)
         assert row.settings == recommended_settings(env, row.controller_name, row.variant)
