@@ -127,6 +127,7 @@ def resolve_settings(args: argparse.Namespace, system):
         if given.get(key) == 0:
             given[key] = None
     settings = base.replace(**given)
+    grid_flag = set() if args.grid is None else {"grid"}
     # Recommended values a method or source does not use are recorded as not used.
     if args.method != "gpmg" or args.source == "model":
         settings = settings.replace(targets="displacement")
@@ -136,7 +137,7 @@ def resolve_settings(args: argparse.Namespace, system):
         "recommended": recommended_source(system, name, args.variant),
         "controller_key": name,
         "variant": args.variant,
-        "overridden": sorted(("grid" if k == "subdiv" else k) for k in given),
+        "overridden": sorted({"grid" if k == "subdiv" else k for k in given} | grid_flag),
     }
     if "shape" in grid:
         record["grid_shape"] = list(grid["shape"])
