@@ -32,6 +32,7 @@ from rl_roa.envs.base import trig_backend, using_trig
 from rl_roa.envs.closed_loop import as_system
 
 import rl_roa.grid as grid_module
+from rl_roa.system import in_box
 
 __all__ = ["GroundTruth", "ground_truth_roa", "default_cache_dir"]
 
@@ -135,11 +136,7 @@ def _in_box(system, x: np.ndarray) -> np.ndarray:
     check = getattr(system, "in_state_space", None)
     if check is not None:
         return check(x)
-    low, high = system.state_space.low, system.state_space.high
-    with np.errstate(invalid="ignore"):
-        ok = (x >= low) & (x <= high)
-    ok[:, np.asarray(system.periodic, dtype=bool)] = True
-    return np.all(ok & np.isfinite(x), axis=1)
+    return in_box(x, system.state_space.low, system.state_space.high, system.periodic)
 
 
 def _simulate(system, controller, x, n_periods, substeps, hold_periods, exits_fail=True):
