@@ -319,14 +319,28 @@ class RoACallback(BaseCallback):
         Evaluate whenever ``num_timesteps`` has advanced this much since the last
         evaluation, whatever ``n_envs`` is; overrides ``eval_freq``.
     system : object, optional
-        Batched dynamics (``step_batch``, ``obs_from_state``, ``state_space``, ...; see
-        :func:`rl_roa.callbacks.resolve_system`). Default: found from ``env``.
+        A :class:`rl_roa.system.System` (``step_batch``, ``obs_from_state``,
+        ``state_space``, ...). Default: found from ``env`` by
+        :func:`rl_roa.callbacks.resolve_system` — declared dynamics, else the env's own
+        simulator (a private copy whose state is written and stepped), else, with
+        ``source="model"``, the recorded transitions alone. What such a system does not
+        declare (box, periodic dims, observation map, termination, ``tau``) is found from
+        the recorder's transitions at the first evaluation and kept in :attr:`found`.
     grid : Grid or int, optional
         Default: the env's declared state box with ``2**min(6 M, 16)`` cells (64 x 64 for a
         2-D state). An int ``k``: that box with ``2**k`` cells (handy in YAML files, e.g.
         rl-baselines3-zoo's).
-    tau : float, optional
-        Horizon of the time-``tau`` map in seconds. Default: the env's ``DEFAULT_TAU``, else 1.
+    tau : float or "auto", optional
+        Horizon of the time-``tau`` map in seconds. Default: the env's ``DEFAULT_TAU``; for
+        an env without one (simulator-backed or data-only systems) ``"auto"``: the shortest
+        whole number of env steps that moves the median cell two cells
+        (:func:`rl_roa.system.auto_tau`). With a found ``tau`` the probes' images are run
+        on to longer horizons (see ``horizons``); a declared or given ``tau`` is analysed
+        as it is. ``roa/tau`` logs the horizon analysed.
+    horizons : int, default 8
+        With ``tau="auto"``: horizon levels ``tau * 2**k``, ``k < horizons``, the probes'
+        images may be run on to, while they gather (the goal's basin is the same at every
+        horizon; its attractor's outer approximation tightens as the images gather).
     confidence : float, default 0.95
         Pointwise confidence of the GP map.
     source : {"probe", "recorded", "both", "model"}, default "probe"
@@ -362,8 +376,12 @@ class RoACallback(BaseCallback):
         Refinement rounds (paper, Step 4) per evaluation, each adding ``refine_points``
         states inside and around the goal's RoA.
     refine_points : int, default 32
-    goal : array_like, shape (M,), optional
-        A state in the attractor of interest. Default: the env's ``goal.center``.
+    goal : array_like, (low, high), BoxGoal or callable, optional
+        A point (its attractor must lie within max(2 cells, 5 % of X) of it), a box (the
+        attractor inside it grown by max(2 cells, 15 % of X)), or a predicate on states
+        (N, M) -> bool (every cell centre of the attractor satisfies it). Default: the
+        env's goal box; without one, the attractor near which the recorded rewards are
+        highest (ties: the largest basin), as tight as a point goal's.
     ground_truth : array_like, object or callable, optional
         The share of each grid cell in the true RoA of the goal (an array ``(n_cells,)`` or an
         object with ``true_fraction``), or a callable ``ground_truth(phi, grid)`` returning
@@ -437,6 +455,12 @@ class RoACallback(BaseCallback):
     last_result : AnalysisResult or None
         Its ``metadata["policy_sha256"]`` names the policy it certifies.
     failures : int
+    skipped : int
+        Evaluations skipped because the analysis could not be set up yet (no recorded data
+        to find the state box from); logged as ``roa/skipped``.
+    found : dict
+        The defaults found from the env and the recorded transitions (also in the report's
+        ``found`` and the hparams ``roa/found/*``).
     superseded : int
         Background snapshots replaced by a newer one before their analysis started.
     best_coverage : float
