@@ -126,6 +126,11 @@ class _NotReady(RuntimeError):
 POINT_GOAL_FRACTION = 0.05
 
 
+def _point_reach(grid: Grid) -> np.ndarray:
+    """Half-widths of a point goal's neighbourhood: max(2 cells, POINT_GOAL_FRACTION of X)."""
+    return np.maximum(2 * grid.width, POINT_GOAL_FRACTION * grid.period)
+
+
 def simulated_ground_truth(
     samples_per_cell: int | None = 1, horizon: float | None = None, hold: float | None = None
 ):
@@ -801,7 +806,7 @@ class RoACallback(BaseCallback):
             # For ground truths and checks: a point goal's neighbourhood as the goal box.
             hw = self._goal_halfwidth
             if hw is None:
-                hw = np.maximum(2 * self.grid.width, POINT_GOAL_FRACTION * self.grid.period)
+                hw = _point_reach(self.grid)
             self.system.goal = BoxGoal.around(self.goal, self.grid, hw)
         if self.goal is not None and self.goal.shape != (self.grid.ndim,):
             raise ValueError(f"goal must have {self.grid.ndim} entries, got {self.goal.tolist()}")
@@ -994,7 +999,7 @@ class RoACallback(BaseCallback):
             node = _attractor_of_highest_reward(result, tr)
             d = result.morse_graph.nodes[node]
             extent = np.asarray(d["upper"]) - np.asarray(d["lower"])
-            reach = np.maximum(2 * grid.width, POINT_GOAL_FRACTION * grid.period)
+            reach = _point_reach(grid)
             if np.any(extent > 2 * reach + 1e-12):
                 return None, (
                     f"the attractor of the highest recorded reward (node {node}) spans "
@@ -1198,7 +1203,7 @@ class RoACallback(BaseCallback):
         else:
             cells = grid.point_to_cell(y)
             centre = grid.cell_centers(np.array([np.bincount(cells).argmax()]))[0]
-        reach = np.maximum(2 * grid.width, POINT_GOAL_FRACTION * grid.period)
+        reach = _point_reach(grid)
         near = np.all(np.abs(grid.wrap_difference(y - centre)) <= reach, axis=1)
         return centre, float(near.sum() / len(images))
 
