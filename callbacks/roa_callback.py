@@ -862,7 +862,11 @@ class RoACallback(BaseCallback):
             phi = ClosedLoopMap(self.system, controller, dt)
             x = sample_states(self.grid, 64, "sobol", seed=self.seed + 2)
             tau, moved = auto_tau(phi, self.grid, x, dt)
-        self.found["tau_rule"] = f"median cell moves {moved:.2f} cells in {tau:g} s"
+        self.found["tau_rule"] = (
+            f"median cell moves {moved:.2f} cells in {tau:g} s"
+            if np.isfinite(moved)
+            else f"most states leave X or end the episode within {tau:g} s"
+        )
         return float(tau)
 
     def _obs_transform(self):
@@ -1151,10 +1155,10 @@ class RoACallback(BaseCallback):
 
         level = 0
         if probe and self._tau_found:
-            # Run on until most images gather; stop where they start to scatter or escape
-            # instead (a cart drifting out of the recorded box) and keep the best horizon.
+            # Run on until most images gather and keep the best horizon: the share may dip
+            # on the way (a cart swinging out of the recorded box before it settles).
             shares = [self._gather_point(ys[0])[1]]
-            while len(ys) < self.horizons and shares[-1] < 0.5 and shares[-1] >= max(shares):
+            while len(ys) < self.horizons and shares[-1] < 0.5:
                 extend()
                 shares.append(self._gather_point(ys[-1])[1])
             level = int(np.argmax(shares))

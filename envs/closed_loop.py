@@ -107,7 +107,7 @@ class ClosedLoopMap(_EngineClosedLoopMap):
         tau: float,
         control_period=None,
         *,
-        stop_outside: bool = True,
+        stop_outside: bool | None = None,
     ) -> None:
         super().__init__(
             as_system(system), controller, tau, control_period, stop_outside=stop_outside
@@ -115,7 +115,12 @@ class ClosedLoopMap(_EngineClosedLoopMap):
 
 
 def closed_loop_map(
-    system, controller, tau: float | None = None, control_period=None, *, stop_outside: bool = True
+    system,
+    controller,
+    tau: float | None = None,
+    control_period=None,
+    *,
+    stop_outside: bool | None = None,
 ):
     """The time-τ closed-loop map for the engine (:class:`ClosedLoopMap`).
 
@@ -129,9 +134,10 @@ def closed_loop_map(
         Seconds (default: the system's ``DEFAULT_TAU``).
     control_period : float, optional
         Zero-order-hold period (default: the system's ``dt``).
-    stop_outside : bool, default True
-        Stop states that leave X (see :class:`rl_roa.closed_loop.ClosedLoopMap`); False
-        follows them outside, e.g. to test a controller's physics.
+    stop_outside : bool, optional
+        Stop states that leave X (see :class:`rl_roa.closed_loop.ClosedLoopMap`; default:
+        the system's ``stop_outside``, else True); False follows them outside, e.g. to test
+        a controller's physics.
 
     Examples
     --------

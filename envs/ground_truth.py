@@ -193,7 +193,7 @@ def ground_truth_roa(
     chunk_size: int = 2**16,
     progress: bool = True,
     cells=None,
-    exits_fail: bool = True,
+    exits_fail: bool | None = None,
     ray_address: str | None = None,
     num_cpus: int | None = None,
 ) -> GroundTruth:
@@ -223,10 +223,11 @@ def ground_truth_roa(
     cells : array_like of int, optional
         Simulate only these cells (e.g. a random subset of a large 4-D grid); see
         :attr:`GroundTruth.cells` and :meth:`GroundTruth.scores`.
-    exits_fail : bool, default True
+    exits_fail : bool, optional
         A trajectory that leaves X (along a non-periodic dimension) fails — the reading that
         matches the engine, which sends such images to its sink. False follows trajectories
-        outside X (only non-finite states fail): the physical basin.
+        outside X (only non-finite states fail): the physical basin. Default: the system's
+        ``stop_outside``, else True.
     ray_address : str, optional
         Simulate the chunks as Ray tasks (:func:`rl_roa.parallel.parallel_map`): ``"local"``
         (a local instance of ``num_cpus`` workers, or this process when Ray is not
@@ -241,6 +242,8 @@ def ground_truth_roa(
     GroundTruth
     """
     sysobj = as_system(system)
+    if exits_fail is None:
+        exits_fail = bool(getattr(sysobj, "stop_outside", True))
     if isinstance(controller, str):
         from rl_roa.envs.controllers import get_controller
 

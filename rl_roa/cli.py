@@ -228,9 +228,9 @@ def _analyze(args: argparse.Namespace) -> int:
     pruned = grid.n_cells > PRUNE_AUTO_CELLS and settings.escape != "ignore"
     check_grid_memory(grid, pruned=pruned)
     controller = load_controller(args.controller, system if found else args.env)
-    phi = closed_loop_map(
-        system, controller, tau=settings.tau, stop_outside=not settings.follow_outside
-    )
+    # None: the system decides (a box inferred from data does not stop trajectories).
+    stop = False if settings.follow_outside else None
+    phi = closed_loop_map(system, controller, tau=settings.tau, stop_outside=stop)
     settings = settings.replace(tau=float(phi.tau))
     goal = getattr(getattr(system, "goal", None), "center", None)
     halfwidth = getattr(getattr(system, "goal", None), "halfwidth", None)
@@ -254,7 +254,7 @@ def _analyze(args: argparse.Namespace) -> int:
             controller,
             grid,
             horizon=settings.truth_horizon,
-            exits_fail=not settings.follow_outside,
+            exits_fail=False if settings.follow_outside else None,
             cells=truth_subset(grid, settings.truth_cells),
             progress=True,
         )

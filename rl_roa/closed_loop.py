@@ -36,10 +36,12 @@ class ClosedLoopMap:
         Duration in seconds; a whole number of control periods.
     control_period : float, optional
         Zero-order-hold period, a whole multiple of ``sim_dt`` (default: ``system.dt``).
-    stop_outside : bool, default True
-        States that leave X along a non-periodic dimension, or become non-finite, stop there
-        and cost no further propagations: their image is outside X either way, which is all
-        the analysis uses of it (the sink; a pair dropped from the fit).
+    stop_outside : bool, optional
+        States that leave X along a non-periodic dimension stop there and cost no further
+        propagations: their image is outside X either way, which is all the analysis uses of
+        it (the sink; a pair dropped from the fit). Default: the system's ``stop_outside``,
+        else True. Non-finite states (a simulator's failure termination) always stop: the
+        controller cannot be asked about them.
 
     Attributes
     ----------
@@ -56,7 +58,7 @@ class ClosedLoopMap:
         tau: float,
         control_period: float | None = None,
         *,
-        stop_outside: bool = True,
+        stop_outside: bool | None = None,
     ) -> None:
         if not callable(controller):
             raise TypeError(f"controller must be callable, got {controller!r}")
@@ -78,6 +80,8 @@ class ClosedLoopMap:
         self.control_period = period
         self.substeps = int(round(sub))
         self.n_periods = int(round(n))
+        if stop_outside is None:
+            stop_outside = getattr(system, "stop_outside", True)
         self.stop_outside = bool(stop_outside)
         self.propagations = 0
         self._low = np.asarray(system.state_space.low, dtype=np.float64)
@@ -103,7 +107,7 @@ class ClosedLoopMap:
         m = len(self._low)
         if x.ndim != 2 or x.shape[1] != m:
             raise ValueError(f"states must have shape (N, {m}), got {x.shape}")
-        active = self._inside(x) if self.stop_outside else np.ones(len(x), dtype=bool)
+        active = self._go_on(x)
         for _ in range(self.n_periods):
             idx = np.flatnonzero(active)
             if idx.size == 0:
@@ -113,9 +117,11 @@ class ClosedLoopMap:
                 u = self.controller(xa)
             x[idx] = self.system.step_batch(xa, u, n_substeps=self.substeps)
             self.propagations += idx.size * self.substeps
-            if self.stop_outside:
-                active[idx] = self._inside(x[idx])
+            active[idx] = self._go_on(x[idx])
         return x
+
+    def _go_on(self, x: np.ndarray) -> np.ndarray:
+        return self._inside(x) if self.stop_outside else np.all(np.isfinite(x), axis=1)
 
     def __repr__(self) -> str:
         return (

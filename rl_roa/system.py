@@ -80,7 +80,10 @@ class System(Protocol):
         Integrator step: one *propagation* (DESIGN §3).
 
     Optional attributes, read with ``getattr``: ``goal`` (a :class:`BoxGoal`),
-    ``action_space`` (the units ``step_batch`` takes), ``DEFAULT_TAU``, ``state_names``.
+    ``action_space`` (the units ``step_batch`` takes), ``DEFAULT_TAU``, ``state_names``, and
+    ``stop_outside`` (default True): whether a trajectory that leaves X between two
+    τ-samples has escaped. False where X is only a window onto the state space, such as a
+    box inferred from recorded states: then only where the samples land counts.
     A step that terminates the episode as a failure returns a non-finite state: the
     analysis sends it to the sink ("escapes X").
     """
@@ -541,6 +544,11 @@ class SimulatorSystem:
             if ok:
                 self.obs_source = "simulator"
 
+    @property
+    def stop_outside(self) -> bool:
+        """False for a box inferred from recorded states: it bounds the grid, not the physics."""
+        return self.box_source != "recorded"
+
     # -- state access
     def read_state(self) -> np.ndarray:
         """The private env's state, flat float64 (M,)."""
@@ -749,6 +757,7 @@ class DataSystem:
         self.goal: BoxGoal | None = None
         self.ENV_ID = "recorded transitions"
         self.box_source = "recorded"
+        self.stop_outside = False  # the box bounds the grid, not the physics
         self.obs_source = "state" if obs_from_state is None else "learned"
 
     def obs_from_state(self, states) -> np.ndarray:

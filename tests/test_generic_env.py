@@ -133,6 +133,55 @@ def test_inverted_pendulum_v5_logs_coverage_at_every_evaluation(tmp_path, source
     assert steps == [300, 600]
 
 
+def _fell_within(env_id: str, model, states: np.ndarray, seconds: float) -> np.ndarray:
+    """Whether each MuJoCo state (qpos, qvel) ends its episode within ``seconds`` of the policy.
+
+    The independent check: one stock env per state, stepped in lockstep through
+    ``gym.make``'s own wrappers (no rl_roa code), the policy queried deterministically.
+    """
+    envs = [gym.make(env_id, max_episode_steps=10**6) for _ in states]
+    obs = []
+    for env, x in zip(envs, states, strict=True):
+        env.reset(seed=0)
+        nq = env.unwrapped.model.nq
+        env.unwrapped.set_state(x[:nq], x[nq:])
+        obs.append(env.unwrapped._get_obs())
+    fell = np.zeros(len(states), dtype=bool)
+    for _ in range(int(round(seconds / envs[0].unwrapped.dt))):
+        actions, _ = model.predict(np.array(obs), deterministic=True)
+        for i, env in enumerate(envs):
+            if not fell[i]:
+                obs[i], _, fell[i], _, _ = env.step(actions[i])
+    return fell
+
+
+def test_inverted_pendulum_v5_certificate_holds_in_the_real_simulator(tmp_path):
+    """A trained policy's certificate, found with no argument about the env, checked in MuJoCo.
+
+    The box is the recorded range (thin: the policy balances), so trajectories are followed
+    beyond it between samples; the horizon is found by running the probes on.
+    """
+    pytest.importorskip("mujoco")
+    model = SAC.load(POLICIES / "inverted_pendulum_v5_sac.zip", device="cpu")
+    model.set_env(DummyVecEnv([lambda: TransitionRecorder(gym.make("InvertedPendulum-v5"))]))
+    model.set_random_seed(0)
+    model.learning_starts, model.gradient_steps = 0, 0  # the policy's own actions, no training
+    cb = RoACallback(eval_freq=0, final_analysis=False, grid=8, max_probe=64)
+    model.learn(600, callback=cb)
+    entry = cb.analyze_policy()
+    assert cb.found["box_source"] == "recorded" and cb.found["state_access"] == "mujoco"
+    assert entry["coverage"] >= 0.1, entry
+    assert entry["goal_attractor_size"] <= 0.05  # a tight attractor, not the whole box
+    result = cb.last_result
+    cells = np.flatnonzero(result.labels == entry["goal_node"])
+    rng = np.random.default_rng(0)
+    pick = rng.choice(cells, size=200)
+    grid = result.grid
+    x = grid.cell_centers(pick) + (rng.random((200, grid.ndim)) - 0.5) * grid.width
+    fell = _fell_within("InvertedPendulum-v5", model, x, 10.0)
+    assert fell.mean() <= 0.05, f"{fell.sum()} of 200 certified states fell within 10 s"
+
+
 # ---------------------------------------------------------------------- vec envs
 def test_generic_path_through_several_dummy_and_subproc_envs(tmp_path):
     from stable_baselines3.common.vec_env import SubprocVecEnv
