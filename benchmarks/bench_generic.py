@@ -46,17 +46,22 @@ def evaluate(model, env_fn, fill: int, **kwargs) -> tuple[RoACallback, dict, flo
     return cb, entry, time.perf_counter() - t
 
 
-def stays_up(cb: RoACallback, model, n: int, seconds: float, seed: int = 0) -> float:
-    """Share of states drawn in the certified cells whose pole stays up for ``seconds``."""
+def stays_up(
+    cb: RoACallback, model, n: int, seconds: float, seed: int = 0, *, certified: bool = True
+) -> float:
+    """Share of states whose pole stays up for ``seconds``: drawn in the certified cells, or
+    (``certified=False``) uniformly in X, for the true share the coverage is a bound of."""
     result = cb.last_result
     node = result.metadata.get("goal_node")
-    if node is None:
-        return float("nan")
-    cells = np.flatnonzero(result.labels == node)
     rng = np.random.default_rng(seed)
     grid = result.grid
-    pick = rng.choice(cells, size=n, replace=True)
-    x = grid.cell_centers(pick) + (rng.random((n, grid.ndim)) - 0.5) * grid.width
+    if certified:
+        if node is None:
+            return float("nan")
+        pick = rng.choice(np.flatnonzero(result.labels == node), size=n, replace=True)
+        x = grid.cell_centers(pick) + (rng.random((n, grid.ndim)) - 0.5) * grid.width
+    else:
+        x = grid.lower + rng.random((n, grid.ndim)) * (grid.upper - grid.lower)
     # Only the env's own termination (a NaN state) is a fall, not leaving the recorded box.
     ctrl = PolicyFunction(model.policy, cb.system)
     phi = ClosedLoopMap(cb.system, ctrl, seconds, stop_outside=False)
@@ -83,6 +88,7 @@ def main() -> None:
         )
         up = stays_up(cb, ip, args.checks, 10.0) if source == "probe" else float("nan")
         rows.append(("InvertedPendulum-v5 (generic)", source, cb, entry, secs, up))
+    x_up = stays_up(rows[0][2], ip, args.checks, 10.0, certified=False)
     acro = SAC("MlpPolicy", "rl_roa/Acrobot-v0", policy_kwargs={"net_arch": [64, 64]}, seed=0)
     cb, entry, secs = evaluate(acro, lambda: gym.make("rl_roa/Acrobot-v0"), args.fill)
     rows.append(("rl_roa/Acrobot-v0 (declared, untrained SAC)", "probe", cb, entry, secs, np.nan))
@@ -101,10 +107,16 @@ def main() -> None:
         lines.append(
             f"| {name} | {source} | {'x'.join(map(str, cb.grid.shape))} | "
             f"{entry.get('tau', cb.tau):g} | {entry['coverage']:.3f} | "
-            f"{entry['goal_attractor_size']:.4f} | {entry['propagations']:,} | {secs:.1f} | "
+            f"{entry['goal_attractor_size']:.2g} | {entry['propagations']:,} | {secs:.1f} | "
             f"{'' if np.isnan(up) else f'{up:.3f}'} |"
         )
     found = rows[0][2].found
+    lines += [
+        "",
+        f"Stays up 10 s: of {args.checks:,} states drawn in the certified cells; of as many "
+        f"drawn uniformly in InvertedPendulum's X, {x_up:.3f} stay up (the true share the "
+        "coverage bounds from below).",
+    ]
     lines += ["", "Found on the generic path (probe source):", "", "```", str(found), "```", ""]
     text = "\n".join(lines)
     print(text)
