@@ -41,10 +41,10 @@ from rl_roa.callbacks.selection import package_versions, policy_sha256
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Figure, HParam, Logger
 
-from rl_roa.analysis import AnalysisResult
 from rl_roa.data import Pairs, pairs_from_images, sample_states, segment_trajectories
 from rl_roa.dynamics_model import DynamicsModel, system_outside
 from rl_roa.grid import Grid
+from rl_roa.result import AnalysisResult
 from rl_roa.rng import global_rng_kept
 from rl_roa.system import (
     BoxGoal,

@@ -4,7 +4,7 @@ The engine is framework-agnostic: it imports neither Stable-Baselines3 nor the b
 environments. Entry point: :func:`analyze`.
 """
 
-from rl_roa.analysis import AnalysisResult, ShortTauWarning, analyze
+from rl_roa.analysis import ShortTauWarning, analyze
 from rl_roa.data import (
     Pairs,
     merge_duplicates,
@@ -14,6 +14,7 @@ from rl_roa.data import (
 )
 from rl_roa.grid import Grid, GridTooLargeError
 from rl_roa.maps import BoxImages, GPMap, TrueMap, confidence_z
+from rl_roa.result import AnalysisResult
 from rl_roa.roa import false_positive, roa_ratio
 from rl_roa.settings import GPMGSettings, recommended_settings
 

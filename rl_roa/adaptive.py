@@ -32,8 +32,9 @@ import numpy as np
 import scipy.sparse as sp
 
 from rl_roa.grid import Grid, GridTooLargeError
-from rl_roa.maps import GPMap, confidence_z
+from rl_roa.maps import GPMap, as_box_map, confidence_z
 from rl_roa.morse import MAX_IMAGE_CELLS, PRUNE_SETTLE, CellGraph, morse_decomposition
+from rl_roa.result import AnalysisResult
 from rl_roa.roa import roa_labels
 
 __all__ = ["analyze_adaptive", "boundary_cells"]
@@ -323,9 +324,8 @@ def analyze_adaptive(
         Refine the cells next to RoA boundaries (False: Morse sets only, like CMGDB).
     sigma_cells : float, optional
         GP maps: also refine cells whose ±zσ box is wider than this many cells of their
-        level along some dimension. None (default): no such rule. Measured on Pendulum-LQR
-        (1,500 pairs, 2^14): with 2.0 the GP is evaluated 1.6× as often as on the uniform
-        grid for the same RoA; without, 0.84–0.90× for roa_ratio 0.938–0.940 (uniform 0.936).
+        level along some dimension. None (default): no such rule, since splitting shrinks
+        the spread of the corner means, not σ, and so mostly adds GP predictions.
     prune : bool, optional
         Sink pruning on the leaves (``escape="conservative"`` only; see
         :func:`rl_roa.morse.prune_sink`): the leaves that reach the sink get no edges. The
@@ -347,8 +347,6 @@ def analyze_adaptive(
         ``metadata["adaptive"]``: leaves per level, evaluations, and the share of the
         evaluations a uniform ``2**k_max`` grid needs (vertices + centres).
     """
-    from rl_roa.analysis import AnalysisResult, as_box_map
-
     k_min, k_max = (int(k) for k in subdivide)
     if not 0 <= k_min <= k_max:
         raise ValueError(

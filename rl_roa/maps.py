@@ -22,7 +22,7 @@ from scipy.stats import norm
 from rl_roa.grid import Grid
 from rl_roa.progress import progress
 
-__all__ = ["BoxImages", "BoxMap", "TrueMap", "GPMap", "confidence_z"]
+__all__ = ["BoxImages", "BoxMap", "TrueMap", "GPMap", "as_box_map", "confidence_z"]
 
 
 @dataclass
@@ -492,3 +492,17 @@ class GPMap:
             invalid[hit] = True
         else:
             invalid |= np.isin(ids, hit)
+
+
+def as_box_map(step, padding: float = 0.0, confidence: float = 0.95) -> BoxMap:
+    """A box map from a box map, a fitted surrogate (→ :class:`GPMap`) or a callable."""
+    if isinstance(step, BoxMap):
+        return step
+    if hasattr(step, "predict"):
+        return GPMap(step, confidence=confidence, padding=padding)
+    if callable(step):
+        return TrueMap(step, padding=padding)
+    raise TypeError(
+        "step must be a closed-loop map (N, M) -> (N, M), a fitted surrogate with predict(), "
+        f"or a box map with cell_images(); got {type(step).__name__}"
+    )

@@ -14,11 +14,12 @@ from typing import Any
 
 import numpy as np
 
-from rl_roa.analysis import AnalysisResult, analyze
+from rl_roa.analysis import analyze
 from rl_roa.data import Pairs, pairs_from_images, propagate, rollout_pairs, sample_states
 from rl_roa.grid import Grid
 from rl_roa.maps import GPMap
 from rl_roa.progress import progress
+from rl_roa.result import AnalysisResult
 from rl_roa.settings import GPMGSettings
 from rl_roa.surrogate import GPSurrogate
 

@@ -29,8 +29,8 @@ import scipy.sparse as sp
 
 import rl_roa.grid
 from rl_roa import Grid, TrueMap, analyze
-from rl_roa.analysis import AnalysisResult
 from rl_roa.morse import cell_graph, morse_decomposition
+from rl_roa.result import AnalysisResult
 
 CMGDB = pytest.importorskip("CMGDB")
 

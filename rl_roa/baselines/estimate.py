@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from rl_roa.analysis import json_default as _json_default
 from rl_roa.grid import Grid
+from rl_roa.result import json_default as _json_default
 from rl_roa.roa import false_positive, roa_ratio
 
 __all__ = ["RoAEstimate", "SolverFailure"]
