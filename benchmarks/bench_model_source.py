@@ -42,7 +42,8 @@ from rl_roa.envs.ground_truth import ground_truth_roa
 from rl_roa import analyze
 from rl_roa.cli import load_transitions
 from rl_roa.dynamics_model import DynamicsModel, system_outside
-from rl_roa.refine import goal_attractor, gpmg
+from rl_roa.goal import goal_attractor
+from rl_roa.refine import gpmg
 
 OUT = Path(__file__).resolve().parent / "results_model_source.md"
 POLICIES = Path(__file__).resolve().parents[1] / "train" / "policies"

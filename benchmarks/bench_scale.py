@@ -69,7 +69,7 @@ def main(argv=None) -> dict:
 
     from rl_roa import GPMap, GPSurrogate, TrueMap, analyze
     from rl_roa.data import rollout_pairs, sample_states
-    from rl_roa.refine import goal_attractor
+    from rl_roa.goal import goal_attractor
 
     load = os.getloadavg()
     t0 = time.perf_counter()

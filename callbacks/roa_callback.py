@@ -276,7 +276,7 @@ class RoACallback(BaseCallback):
 
     ``roa/coverage``
         vol(RoA of the goal attractor) / vol(X); 0 when no attractor holds the goal
-        (:func:`rl_roa.refine.goal_attractor`).
+        (:func:`rl_roa.goal.goal_attractor`).
     ``roa/goal_attractor_size``
         vol(goal attractor's Morse set) / vol(X): a coverage whose attractor is a large
         blob of uncertainty certifies little (early in training the GP often makes one).
@@ -422,8 +422,9 @@ class RoACallback(BaseCallback):
         flagged (``certificate_flag`` in the history, a :class:`RoAAnalysisWarning`).
     audit : int, default 0
         Probe sources: test each certificate with this many trajectories of the current
-        policy from the goal's RoA on the env itself (:func:`rl_roa.refine.search_counterexamples`,
-        any env, no ground truth needed); failures become data and the map is recomputed
+        policy from the goal's RoA on the env itself
+        (:func:`rl_roa.counterexamples.search_counterexamples`, any env, no ground truth
+        needed); failures become data and the map is recomputed
         (``gpmg(audit=...)``). Logs ``roa/precision_bound`` (the share of the certified
         region that reaches the goal's Morse set is at least this, at ``confidence``) and
         ``roa/counterexamples``; the spent propagations count. The pointwise confidence of
@@ -959,13 +960,13 @@ class RoACallback(BaseCallback):
         """The goal attractor and, when there is none, why.
 
         A goal box: the attractor inside it grown by a margin
-        (:func:`rl_roa.refine.goal_attractor`); a point goal: the same rule with a
+        (:func:`rl_roa.goal.goal_attractor`); a point goal: the same rule with a
         neighbourhood of ``max(2 cells, POINT_GOAL_FRACTION of X)``; a predicate: the
         attractor of largest coverage whose cell centres all satisfy it; no goal: the
         attractor of the highest recorded reward (ties: the largest basin), which must be as
         tight as a point goal's. Without any of these: the attractor of largest coverage.
         """
-        from rl_roa.refine import goal_attractor
+        from rl_roa.goal import goal_attractor
 
         if not result.attractors:
             return None, "no attractor"
@@ -1724,7 +1725,7 @@ class RoACallback(BaseCallback):
                 "path": None if self.best_model_path is None else str(self.best_model_path),
             },
         }
-        from rl_roa.refine import goal_reason
+        from rl_roa.goal import goal_reason
 
         node = self.last_result.metadata.get("goal_node")
         last = next((h for h in reversed(self.history) if "error" not in h), {})

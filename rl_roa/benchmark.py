@@ -236,8 +236,10 @@ def run_method(
     a ``truth`` passed in must then have been simulated on the same grid.
     """
     from rl_roa import TrueMap, analyze
+    from rl_roa.audit import audit_certificate, audit_region
     from rl_roa.envs.closed_loop import closed_loop_map, default_grid
-    from rl_roa.refine import audit_certificate, audit_region, goal_attractor, gpmg
+    from rl_roa.goal import goal_attractor
+    from rl_roa.refine import gpmg
     from rl_roa.roa import false_positive, roa_ratio
 
     settings = row.settings_for(quick=quick) if settings is None else settings

@@ -216,8 +216,9 @@ def _complete_generic(args: argparse.Namespace, system) -> dict:
 
 def _analyze(args: argparse.Namespace) -> int:
     from rl_roa.analysis import PRUNE_AUTO_CELLS
+    from rl_roa.audit import no_audit_reason
     from rl_roa.envs.closed_loop import closed_loop_map, default_grid
-    from rl_roa.refine import gpmg, no_audit_reason
+    from rl_roa.refine import gpmg
 
     check_analyze_args(args)
     system = check_env(args.env)
@@ -271,7 +272,8 @@ def _analyze(args: argparse.Namespace) -> int:
     extra: dict = {}
     if args.method == "topmg":
         from rl_roa import analyze
-        from rl_roa.refine import audit_certificate, goal_attractor
+        from rl_roa.audit import audit_certificate
+        from rl_roa.goal import goal_attractor
 
         result = analyze(
             phi,
@@ -375,8 +377,9 @@ def _analyze_model(args, settings, record, system, grid, phi, truth, t_truth, ou
     propagations are reported apart (``audit_propagations``), the model's own stay 0.
     """
     from rl_roa import analyze
+    from rl_roa.audit import audit_certificate
     from rl_roa.dynamics_model import DynamicsModel, system_outside
-    from rl_roa.refine import audit_certificate, goal_attractor
+    from rl_roa.goal import goal_attractor
 
     if args.data is None:
         raise UsageError("--source model needs --data transitions.npz")
@@ -455,10 +458,10 @@ def _report(
     """Summary table, report (figures, ``index.html``), ``analysis.json``, ``result.json``.
 
     ``goal`` is the goal point and box half-widths the goal attractor ``node`` was chosen by
-    (:func:`rl_roa.refine.goal_reason` explains the choice in the summary). With a ground
+    (:func:`rl_roa.goal.goal_reason` explains the choice in the summary). With a ground
     truth and no goal attractor, ``roa_ratio`` is 0 and ``no_goal_attractor`` says why.
     """
-    from rl_roa.refine import goal_reason
+    from rl_roa.goal import goal_reason
     from rl_roa.report import write_report
 
     grid = result.grid
@@ -560,8 +563,8 @@ def _baseline(args, settings, record, phi, grid, truth, out: Path) -> int:
     The audit draws states from the certified sublevel set, which must reach the goal box
     (its cells) on the true closed loop.
     """
+    from rl_roa.audit import audit_region
     from rl_roa.baselines import estimate_roa
-    from rl_roa.refine import audit_region
 
     estimate = estimate_roa(args.method, phi, grid)
     summary = {

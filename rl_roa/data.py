@@ -164,6 +164,11 @@ class Pairs:
         if self.propagations < 0:
             raise ValueError(f"propagations must be >= 0, got {self.propagations}")
 
+    @classmethod
+    def empty(cls, ndim: int) -> Pairs:
+        """No pairs, in ``ndim`` state dimensions."""
+        return cls(np.empty((0, ndim)), np.empty((0, ndim)))
+
     @property
     def n_pairs(self) -> int:
         """Number of pairs kept."""

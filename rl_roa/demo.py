@@ -71,7 +71,8 @@ def analyse_examples(out: Path, gpmg_rounds: int = 4) -> None:
     """
     from rl_roa.envs.closed_loop import closed_loop_map, default_grid
     from rl_roa.envs.ground_truth import ground_truth_roa
-    from rl_roa.refine import goal_attractor, gpmg
+    from rl_roa.goal import goal_attractor
+    from rl_roa.refine import gpmg
 
     res = analyze(_bistable, Grid([-2, -2], [2, 2], (64, 64)))
     _print_result("bistable x' = x - x^3, y' = -y", res)

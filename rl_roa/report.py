@@ -376,7 +376,7 @@ def write_report(
     """A report directory: ``index.html``, PNG figures and ``report.json``.
 
     The page opens with a summary line — the goal's attractor and its coverage, or why the
-    coverage is 0 (``goal_reason``, from :func:`rl_roa.refine.goal_reason`) — then lists
+    coverage is 0 (``goal_reason``, from :func:`rl_roa.goal.goal_reason`) — then lists
     each Morse set with its box in state units and its share of X. Numbers on the page are
     rounded to 4 significant digits; ``report.json`` keeps them at full precision.
 
@@ -394,7 +394,7 @@ def write_report(
     names : sequence of str, optional
         State names: axis labels and the Morse sets' boxes.
     goal_node : int, optional
-        The goal's attractor (:func:`rl_roa.refine.goal_attractor`), None when there is none.
+        The goal's attractor (:func:`rl_roa.goal.goal_attractor`), None when there is none.
     goal_reason : str, optional
         Why that attractor or none; without it the page says no goal was given.
     history_name, history_x : str

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from rl_roa import Grid, Pairs, analyze, gpmg
-from rl_roa.refine import Counterexamples, search_counterexamples
+from rl_roa.counterexamples import Counterexamples, search_counterexamples
 from tests.systems import bistable, rk4_flow
 
 GRID = Grid([-2.05, -2.05], [1.95, 1.95], (32, 32))
@@ -177,7 +177,8 @@ def test_a_recurrent_set_passed_through_by_downset_falls_back_to_strict():
     from rl_roa.envs.closed_loop import as_system, closed_loop_map, default_grid
     from rl_roa.envs.ground_truth import ground_truth_roa
 
-    from rl_roa.refine import goal_attractor, strict_fallback
+    from rl_roa.audit import strict_fallback
+    from rl_roa.goal import goal_attractor
 
     system = as_system("Pendulum-v1")
     grid = default_grid(system, subdiv=10)

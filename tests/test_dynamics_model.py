@@ -20,7 +20,7 @@ from rl_roa.dynamics_model import (
     farthest_point_subsample,
     required_samples,
 )
-from rl_roa.refine import goal_attractor
+from rl_roa.goal import goal_attractor
 
 envs = pytest.importorskip("rl_roa.envs")
 from rl_roa.envs.adapters import PendulumV1Adapter, StockPendulumLQR  # noqa: E402

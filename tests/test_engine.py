@@ -261,7 +261,7 @@ def test_padding_does_not_push_a_boundary_attractor_out_of_x():
 
 
 def test_a_cycle_through_the_goal_is_not_the_goal_attractor():
-    from rl_roa.refine import goal_attractor
+    from rl_roa.goal import goal_attractor
 
     grid = Grid([-np.pi, -1], [np.pi, 1], (32, 32), periodic=[True, False])
     res = analyze(rotation, grid)

@@ -246,7 +246,7 @@ def test_lander_v1_topmg_certifies_the_landed_attractor_soundly(subdiv):
     # state does, and every certified cell lands: 8 interior points a cell, simulated (the
     # latest landing from anywhere in X takes about 8 s).
     from rl_roa import TrueMap, analyze
-    from rl_roa.refine import goal_attractor
+    from rl_roa.goal import goal_attractor
 
     phi = closed_loop_map("rl_roa/LunarLander1D-v1", "toc")  # τ = 5 s, the env's default
     grid = default_grid("rl_roa/LunarLander1D-v1", subdiv=subdiv)

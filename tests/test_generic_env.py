@@ -218,7 +218,7 @@ def test_mountain_car_through_its_simulator_matches_the_adapter():
     from rl_roa.envs.adapters import MountainCarContinuousAdapter
 
     from rl_roa import Grid, analyze
-    from rl_roa.refine import goal_attractor
+    from rl_roa.goal import goal_attractor
     from rl_roa.system import termination_rule
 
     def pump(x):  # energy pumping: push along the velocity

@@ -169,7 +169,7 @@ def test_acrobot_swing_up_certified_when_followed_outside_x(tmp_path, capsys):
 
 def test_goal_attractor_falls_back_to_the_goal_box_not_its_centre():
     """The saturated pendulum's three attractors: upright, and tilted at θ ≈ ±2.09."""
-    from rl_roa.refine import goal_attractor
+    from rl_roa.goal import goal_attractor
     from tests._systems import pendulum_grid, pendulum_lqr_map
 
     res = analyze(pendulum_lqr_map(1.0)[0], pendulum_grid(12), padding=1.0)

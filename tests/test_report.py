@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from rl_roa import Grid, TrueMap, analyze
-from rl_roa.refine import goal_attractor, goal_reason
+from rl_roa.goal import goal_attractor, goal_reason
 from rl_roa.report import plot_roa, plot_sigma, write_report
 from tests.systems import bistable, rk4_flow
 

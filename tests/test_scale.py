@@ -345,7 +345,7 @@ def test_adaptive_subdivision_with_a_gp_map_matches_the_uniform_grid():
 
     from rl_roa import GPMap, GPSurrogate
     from rl_roa.data import rollout_pairs, sample_states
-    from rl_roa.refine import goal_attractor
+    from rl_roa.goal import goal_attractor
 
     phi = closed_loop_map("rl_roa/Pendulum-v0", "lqr", tau=1.0)
     grid = default_grid("rl_roa/Pendulum-v0", subdiv=14)

@@ -30,7 +30,7 @@ from rl_roa.envs.controllers import CorkePoseController
 from rl_roa.envs.ground_truth import ground_truth_roa
 
 from rl_roa import TrueMap, analyze
-from rl_roa.refine import goal_attractor
+from rl_roa.goal import goal_attractor
 from rl_roa.roa import roa_ratio
 
 ENV = "rl_roa/Ackermann-v0"

@@ -161,7 +161,7 @@ def score(model, env_id: str, subdiv: int) -> dict[str, float]:
     from rl_roa.envs.ground_truth import ground_truth_roa
 
     from rl_roa import TrueMap, analyze
-    from rl_roa.refine import goal_attractor
+    from rl_roa.goal import goal_attractor
     from rl_roa.roa import roa_ratio
 
     system = resolve_system(env_id)
