@@ -41,7 +41,7 @@ from rl_roa.envs.ground_truth import ground_truth_roa
 
 from rl_roa import analyze
 from rl_roa.cli import load_transitions
-from rl_roa.dynamics_model import DynamicsModel, system_outside
+from rl_roa.gp.dynamics import DynamicsModel, system_outside
 from rl_roa.refine import goal_attractor, gpmg
 
 OUT = Path(__file__).resolve().parent / "results_model_source.md"

@@ -43,7 +43,7 @@ from stable_baselines3.common.logger import Figure, HParam, Logger
 
 from rl_roa.analysis import AnalysisResult
 from rl_roa.data import Pairs, pairs_from_images, sample_states, segment_trajectories
-from rl_roa.dynamics_model import DynamicsModel, system_outside
+from rl_roa.gp.dynamics import DynamicsModel, system_outside
 from rl_roa.grid import Grid
 from rl_roa.rng import global_rng_kept
 from rl_roa.system import (
@@ -357,7 +357,7 @@ class RoACallback(BaseCallback):
         they are biased. ``"both"``: their union. ``"model"``: no env interaction at all —
         a GP of the *open-loop* one-step dynamics ``(x, u) -> x'`` fitted to the recorded
         transitions (whatever policy made them), closed with the current policy through
-        pathwise posterior samples (:class:`rl_roa.dynamics_model.DynamicsModel`); also logs
+        pathwise posterior samples (:class:`rl_roa.gp.dynamics.DynamicsModel`); also logs
         ``roa/model_rmse`` (held-out recorded transitions) and ``roa/extrapolating_share``
         (share of cells far from any recorded state). The default is ``"probe"`` (see
         ``benchmarks/results_callback.md`` for the measured hold-out errors).
@@ -397,13 +397,13 @@ class RoACallback(BaseCallback):
     memory_limit : int, optional
         Bytes; grids estimated above it raise :class:`rl_roa.GridTooLargeError`.
     gp_kwargs : dict, optional
-        Passed to :meth:`rl_roa.GPSurrogate.fit`.
+        Passed to :func:`rl_roa.gp.fit`.
     model_map_kwargs : dict, optional
-        ``source="model"``: passed to :meth:`rl_roa.dynamics_model.DynamicsModel.closed_loop_map`
+        ``source="model"``: passed to :meth:`rl_roa.gp.dynamics.DynamicsModel.closed_loop_map`
         (e.g. ``corners``, ``n_features``, ``outside``; the default ``outside`` is the
         system's ``model_outside`` — ``"clip"`` for stock Pendulum-v1 and
         MountainCarContinuous-v0 — when ``grid`` spans X, else ``"escape"``; see
-        :func:`rl_roa.dynamics_model.system_outside`).
+        :func:`rl_roa.gp.dynamics.system_outside`).
     seed : int, default 0
         Seed of the probe and hold-out states, the GP fit and the refinement.
     log_path : str or Path, optional
@@ -1262,7 +1262,7 @@ class RoACallback(BaseCallback):
         """The current policy closed through a GP of the recorded one-step dynamics.
 
         No propagation of the env: the recorder's transitions ``(x, u, x')`` of all sub-envs
-        (any behaviour policy) fit :class:`rl_roa.dynamics_model.DynamicsModel`, whose
+        (any behaviour policy) fit :class:`rl_roa.gp.dynamics.DynamicsModel`, whose
         posterior samples, closed with the policy, give the box map (its docstring states
         the assumption behind the confidence).
         """

@@ -45,8 +45,8 @@ __version__ = "0.1.0"
 
 # The GP parts import torch and gpytorch (a second or two): load them on first use.
 _LAZY = {
-    "GPSurrogate": "rl_roa.surrogate",
-    "GPFitWarning": "rl_roa.surrogate",
+    "GPSurrogate": "rl_roa.gp",
+    "GPFitWarning": "rl_roa.gp",
     "GPMGResult": "rl_roa.refine",
     "gpmg": "rl_roa.refine",
 }

@@ -375,7 +375,7 @@ def _analyze_model(args, settings, record, system, grid, phi, truth, t_truth, ou
     propagations are reported apart (``audit_propagations``), the model's own stay 0.
     """
     from rl_roa import analyze
-    from rl_roa.dynamics_model import DynamicsModel, system_outside
+    from rl_roa.gp.dynamics import DynamicsModel, system_outside
     from rl_roa.refine import audit_certificate, goal_attractor
 
     if args.data is None:

@@ -16,11 +16,12 @@ import numpy as np
 
 from rl_roa.analysis import AnalysisResult, analyze
 from rl_roa.data import Pairs, pairs_from_images, propagate, rollout_pairs, sample_states
+from rl_roa.gp import GPSurrogate
+from rl_roa.gp import fit as fit_gp
 from rl_roa.grid import Grid
 from rl_roa.maps import GPMap
 from rl_roa.progress import progress
 from rl_roa.settings import GPMGSettings
-from rl_roa.surrogate import GPSurrogate
 
 __all__ = [
     "STRATEGIES",
@@ -630,7 +631,7 @@ def gpmg(
     rule, escape : str
         Passed to :func:`rl_roa.analyze`.
     fit_kwargs : dict, optional
-        Passed to :meth:`GPSurrogate.fit`.
+        Passed to :func:`rl_roa.gp.fit`.
     refit_every : int, default 10
         Hyperparameters are re-fitted (ML-II) every this many rounds; in between the GP is
         only conditioned on the new pairs (:meth:`GPSurrogate.condition`), which costs one
@@ -790,7 +791,7 @@ def gpmg(
             tested = None  # the map changes: the last test no longer describes it
         t = time.perf_counter()
         if gp is None or r % max(1, refit_every) == 0:
-            gp = GPSurrogate.fit(pairs.X, pairs.Y, grid, **fit_kwargs)
+            gp = fit_gp(pairs.X, pairs.Y, grid, **fit_kwargs)
         else:
             gp = gp.condition(pairs.X, pairs.Y)
         t_fit = time.perf_counter() - t

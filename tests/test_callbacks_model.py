@@ -76,7 +76,7 @@ def test_model_map_kwargs_are_checked_up_front():
 
     from rl_roa.callbacks.roa_callback import MODEL_MAP_KEYS
 
-    from rl_roa.dynamics_model import DynamicsModel
+    from rl_roa.gp.dynamics import DynamicsModel
 
     params = set(inspect.signature(DynamicsModel.closed_loop_map).parameters)
     assert params - {"self", "controller", "tau", "confidence", "seed"} == MODEL_MAP_KEYS
@@ -85,7 +85,7 @@ def test_model_map_kwargs_are_checked_up_front():
 def test_model_source_never_clamps_onto_a_grid_smaller_than_x():
     # Clamping onto X is the stock step's own rule; onto a smaller grid it would keep states
     # that truly leave it.
-    from rl_roa.dynamics_model import system_outside
+    from rl_roa.gp.dynamics import system_outside
 
     system = resolve_system("Pendulum-v1")
     assert system_outside(system, system.default_grid(8)) == "clip"

@@ -11,15 +11,16 @@ import pytest
 import torch
 
 from rl_roa import GPSurrogate, Grid, analyze
-from rl_roa.dynamics_model import (
+from rl_roa.gp.dynamics import (
     DynamicsModel,
     ModelMap,
     ModelMapWarning,
-    _PathwiseSamples,
     extrapolation_mask,
     farthest_point_subsample,
     required_samples,
 )
+from rl_roa.gp.pathwise import PathwiseSamples
+from rl_roa.gp.transforms import features
 from rl_roa.refine import goal_attractor
 
 envs = pytest.importorskip("rl_roa.envs")
@@ -113,7 +114,7 @@ def test_fit_drops_nonfinite_rows_and_spreads_the_subsample():
     info = model.info
     assert info["n_nonfinite"] == 10 and info["n_fit"] == 100 and info["n_holdout"] == 1390
     # Farthest-point subsample: the largest empty gap is smaller than a random subset's.
-    feats = GPSurrogate._features(grid, x).numpy()
+    feats = features(grid, x).numpy()
     fps = farthest_point_subsample(feats, 100, seed=0)
     rnd = np.random.default_rng(0).choice(len(x), 100, replace=False)
 
@@ -134,10 +135,10 @@ def test_pathwise_samples_match_the_posterior():
     grid = default_grid(system, subdiv=8)
     x, u, y = random_transitions(system, grid, 60, -1.0, 1.0, seed=3)
     model = DynamicsModel.fit(x, u, y, grid, system.dt, max_pairs=60, seed=0)
-    smp = _PathwiseSamples(model.gp, 2000, 256, seed=1)
+    smp = PathwiseSamples(model.gp, 2000, 256, seed=1)
     rng = np.random.default_rng(5)
     pts = np.c_[rng.uniform(grid.lower, grid.upper, (6, 2)), rng.uniform(-1, 1, (6, 1))]
-    feats = GPSurrogate._features(model.gp.input_grid, pts)
+    feats = features(model.gp.input_grid, pts)
     with torch.no_grad():
         disp = smp.displacement(feats[None].expand(2000, -1, -1).contiguous()).numpy()
     mean, std = model.gp.predict(pts)
@@ -412,7 +413,7 @@ def test_mountain_car_continuous_model_source_clamps_like_the_stock_step():
     """
     from rl_roa.envs.adapters import MountainCarContinuousAdapter
 
-    from rl_roa.dynamics_model import system_outside
+    from rl_roa.gp.dynamics import system_outside
 
     ad = MountainCarContinuousAdapter()
     grid = ad.default_grid((32, 32))

@@ -6,8 +6,11 @@ import pytest
 import torch
 
 from rl_roa.data import rollout_pairs, sample_states
+from rl_roa.gp import GPFitWarning, GPSurrogate
+from rl_roa.gp import fit as fit_gp
+from rl_roa.gp.mll import MarginalLikelihood
+from rl_roa.gp.transforms import feature_groups, features
 from rl_roa.grid import Grid
-from rl_roa.surrogate import GPFitWarning, GPSurrogate, _Fitter
 from tests.numerics import (
     THREADS,
     assert_close,
@@ -92,7 +95,7 @@ def test_matches_gpytorch_exact_mll_and_posterior(fitted):
     """Our closed-form likelihood and posterior equal gpytorch's for the same hyperparameters."""
     gp = fitted
     m = gp.ndim
-    F = gp._features(gp.grid, gp.X)
+    F = features(gp.grid, gp.X)
     y = gp._targets()
     Fb = F.expand(m, *F.shape)
     batch = torch.Size([m])
@@ -131,7 +134,7 @@ def test_matches_gpytorch_exact_mll_and_posterior(fitted):
     assert_close(gp.log_marginal_likelihood(), ref, tol)
 
     # and the value inside the optimiser is the same likelihood (plus priors)
-    fitter = _Fitter(F, y, gp._groups(gp.grid, gp.tie_periodic), m, gp.nu, 1e-6)
+    fitter = MarginalLikelihood(F, y, feature_groups(gp.grid, gp.tie_periodic), m, gp.nu, 1e-6)
     theta = np.concatenate(
         [gp._log_lengthscale.numpy().ravel(), gp._log_outputscale.numpy(), gp._log_noise.numpy()]
     )
@@ -143,7 +146,7 @@ def test_matches_gpytorch_exact_mll_and_posterior(fitted):
     model.eval()
     lik.eval()
     P = np.random.default_rng(0).uniform(-2, 2, size=(50, 2))
-    Pf = gp._features(gp.grid, P)
+    Pf = features(gp.grid, P)
     exact = gpytorch.settings.max_cholesky_size(10_000)
     with torch.no_grad(), gpytorch.settings.fast_pred_var(False), exact:
         post = model(Pf.expand(m, *Pf.shape))
@@ -168,9 +171,9 @@ def test_matches_gpytorch_exact_mll_and_posterior(fitted):
 def test_gradient_matches_finite_differences(nu, tie):
     grid = Grid([-np.pi, -1.0], [np.pi, 1.0], (4, 4), periodic=[True, False])
     X = sample_states(grid, 60, seed=5)
-    F = GPSurrogate._features(grid, X)
+    F = features(grid, X)
     y = torch.as_tensor(np.random.default_rng(0).normal(size=(2, 60)))
-    f = _Fitter(F, y, GPSurrogate._groups(grid, tie), 2, nu, 1e-6)
+    f = MarginalLikelihood(F, y, feature_groups(grid, tie), 2, nu, 1e-6)
     k = 2 * (2 if tie else 3) + 4
     theta = f.initial() + np.random.default_rng(1).normal(0, 0.3, size=k)
     _, grad = f(theta)
@@ -309,9 +312,9 @@ def test_anchored_save_load_and_errors(circle, tmp_path):
     with pytest.raises(ValueError, match="anchor must be a finite state"):
         GPSurrogate.fit(X, _gather_at_top(X), circle, anchor=[np.nan, 0.0])
     with pytest.raises(ValueError, match="needs the exact GP"):
-        GPSurrogate.fit(X, _gather_at_top(X), circle, anchor=[np.pi, 0.0], method="svgp")
+        fit_gp(X, _gather_at_top(X), circle, anchor=[np.pi, 0.0], method="svgp")
     # "auto" stays exact with an anchor, above svgp_above too
-    many = GPSurrogate.fit(X, _gather_at_top(X), circle, anchor=[np.pi, 0.0], svgp_above=20)
+    many = fit_gp(X, _gather_at_top(X), circle, anchor=[np.pi, 0.0], svgp_above=20)
     assert many.info["model"] == "exact" and "anchor" in many.info["selected_by"]
     # a file written before anchors existed (no "anchor" key, format 1) still loads
     plain = GPSurrogate.fit(X, _gather_at_top(X), circle)
@@ -358,12 +361,12 @@ def test_anchored_targets_with_exogenous_inputs(circle):
 def test_subsample_above_threshold(square):
     X = sample_states(square, 150, seed=0)
     with pytest.warns(GPFitWarning, match="subsample"):
-        gp = GPSurrogate.fit(X, smooth_map(X), square, inducing_threshold=100, inducing=80)
+        gp = GPSurrogate.fit(X, smooth_map(X), square, subsample_above=100, subsample_size=80)
     assert gp.info["model"] == "subsample" and gp.info["n_pairs"] == 80
     assert gp.rmse(X, smooth_map(X)) < 0.05
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        gp = GPSurrogate.fit(X, smooth_map(X), square, inducing_threshold=1000)
+        gp = GPSurrogate.fit(X, smooth_map(X), square, subsample_above=1000)
     assert gp.info["model"] == "exact"
 
 

@@ -5,8 +5,10 @@ import numpy as np
 import pytest
 import torch
 
-from rl_roa import GPMap, GPSurrogate, Grid, analyze, rollout_pairs, sample_states
-from rl_roa.svgp import SVGPSurrogate, resolve_device
+from rl_roa import GPMap, Grid, analyze, rollout_pairs, sample_states
+from rl_roa.gp import SVGPSurrogate, load
+from rl_roa.gp import fit as fit_gp
+from rl_roa.gp.device import resolve_device
 from tests.numerics import THREADS, assert_close, gp_mean_atol
 from tests.systems import bistable, smooth_map
 from tests.test_gpmg import GRID as BISTABLE_GRID
@@ -25,7 +27,7 @@ SQUARE = Grid([-2.0, -2.0], [2.0, 2.0], (16, 16))
 def big():
     torch.set_num_threads(THREADS)
     X = sample_states(SQUARE, 8000, method="uniform", seed=0)
-    gp = GPSurrogate.fit(X, smooth_map(X), SQUARE, n_inducing=256, svgp_options=FAST)
+    gp = fit_gp(X, smooth_map(X), SQUARE, n_inducing=256, svgp_options=FAST)
     return X, gp
 
 
@@ -48,9 +50,7 @@ def test_svgp_is_calibrated_and_as_accurate_as_an_exact_subset(big):
     share = np.mean(np.abs(Yt - mean) <= 1.96 * std)
     assert 0.85 <= share <= 1.0, share
     rmse = gp.rmse(Xt, Yt)
-    exact = GPSurrogate.fit(
-        X[:1000], smooth_map(X[:1000]), SQUARE, method="exact", max_fit_pairs=500
-    )
+    exact = fit_gp(X[:1000], smooth_map(X[:1000]), SQUARE, method="exact", max_fit_pairs=500)
     assert exact.info["model"] == "exact" and exact.info["selected_by"] == "method='exact'"
     ref = exact.rmse(Xt, Yt)
     assert rmse < 0.01 * np.std(Yt - Xt)
@@ -63,9 +63,7 @@ def test_svgp_is_calibrated_and_as_accurate_as_an_exact_subset(big):
 
 def test_gpmg_with_svgp_finds_the_topmg_morse_graph():
     pairs = rollout_pairs(bistable, sample_states(BISTABLE_GRID, 600, seed=1), BISTABLE_GRID)
-    gp = GPSurrogate.fit(
-        pairs.X, pairs.Y, BISTABLE_GRID, method="svgp", n_inducing=200, svgp_options=FAST
-    )
+    gp = fit_gp(pairs.X, pairs.Y, BISTABLE_GRID, method="svgp", n_inducing=200, svgp_options=FAST)
     assert gp.info["model"] == "svgp" and gp.info["selected_by"] == "method='svgp'"
     top = analyze(bistable, BISTABLE_GRID)
     res = analyze(GPMap(gp, confidence=0.95), BISTABLE_GRID)
@@ -80,7 +78,7 @@ def test_save_load_round_trip_and_condition(big, tmp_path):
     gp.save(path)
     P = sample_states(SQUARE, 500, method="uniform", seed=3)
     m1, s1 = gp.predict(P)
-    for loaded in (GPSurrogate.load(path), SVGPSurrogate.load(path)):
+    for loaded in (load(path), SVGPSurrogate.load(path)):
         assert isinstance(loaded, SVGPSurrogate)
         m2, s2 = loaded.predict(P)
         np.testing.assert_array_equal(m1, m2)
@@ -122,9 +120,9 @@ def test_fit_leaves_torchs_global_generator_alone():
 def test_bad_arguments():
     X = sample_states(SQUARE, 50, seed=0)
     with pytest.raises(ValueError, match="method"):
-        GPSurrogate.fit(X, smooth_map(X), SQUARE, method="sparse")
+        fit_gp(X, smooth_map(X), SQUARE, method="sparse")
     with pytest.raises(ValueError, match="tie_periodic"):
-        GPSurrogate.fit(X, smooth_map(X), SQUARE, method="svgp", tie_periodic=True)
+        fit_gp(X, smooth_map(X), SQUARE, method="svgp", tie_periodic=True)
     with pytest.raises(ValueError, match="n_inducing"):
         SVGPSurrogate.fit(X, smooth_map(X), SQUARE, n_inducing=51)
     with pytest.raises(ValueError, match="M \\+ 1"):
@@ -144,16 +142,14 @@ def test_cpu_and_gpu_agree_to_1e_6():
     Y = smooth_map(X)
     P = sample_states(SQUARE, 700, method="uniform", seed=8)
     # Exact GP: the same fit, predicted on either device.
-    exact = GPSurrogate.fit(X, Y, SQUARE, method="exact")
+    exact = fit_gp(X, Y, SQUARE, method="exact")
     mc, sc = exact.predict(P)
     mg, sg = exact.predict(P, device="cuda")
     np.testing.assert_allclose(mg, mc, rtol=0, atol=1e-6)
     np.testing.assert_allclose(sg, sc, rtol=0, atol=1e-6)
     # SVGP: trained and predicted on each device.
-    cpu = GPSurrogate.fit(X, Y, SQUARE, method="svgp", n_inducing=128, svgp_options=FAST)
-    gpu = GPSurrogate.fit(
-        X, Y, SQUARE, method="svgp", n_inducing=128, svgp_options=FAST, device="cuda"
-    )
+    cpu = fit_gp(X, Y, SQUARE, method="svgp", n_inducing=128, svgp_options=FAST)
+    gpu = fit_gp(X, Y, SQUARE, method="svgp", n_inducing=128, svgp_options=FAST, device="cuda")
     assert gpu.info["device"].startswith("cuda")
     for a, b in zip(cpu.predict(P), gpu.predict(P), strict=True):
         np.testing.assert_allclose(b, a, rtol=0, atol=1e-6)
@@ -169,7 +165,7 @@ def test_an_overconfident_svgp_is_widened_by_gpmap_calibration():
     from rl_roa.maps import confidence_z
 
     X = sample_states(SQUARE, 6000, method="uniform", seed=0)
-    gp = GPSurrogate.fit(X, smooth_map(X), SQUARE, method="svgp", n_inducing=16, svgp_options=FAST)
+    gp = fit_gp(X, smooth_map(X), SQUARE, method="svgp", n_inducing=16, svgp_options=FAST)
     Xt = sample_states(SQUARE, 2000, method="uniform", seed=11)
     Yt = smooth_map(Xt)
     mean, std = gp.predict(Xt)

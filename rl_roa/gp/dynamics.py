@@ -3,8 +3,8 @@
 During training the replay data hold many transitions ``(x, u, x')`` of *older, noisy*
 behaviour policies; τ-segments of them do not describe the *current* policy. What they do
 describe is the open-loop one-env-step dynamics ``f(x, u) -> x'``. :class:`DynamicsModel`
-fits a GP of it (reusing :class:`rl_roa.surrogate.GPSurrogate`: independent exact GPs per
-output, Matérn-5/2 ARD, ML-II by L-BFGS-B) and closes it with any batched controller ``pi``:
+fits a GP of it (:class:`rl_roa.gp.GPSurrogate`: independent exact GPs per output,
+Matérn-5/2 ARD, ML-II by L-BFGS-B) and closes it with any batched controller ``pi``:
 
     phi(x) = (f ∘ pi)^n (x),    n = tau / dt,
 
@@ -12,7 +12,7 @@ as a box map (:class:`ModelMap`) that :func:`rl_roa.analyze` takes like
 :class:`rl_roa.maps.GPMap`. Every analysis then costs **no** propagation of the true system.
 
 - **Inputs** ``(x, u)``: the state scaled to the unit box of the grid, angles as
-  ``(cos, sin)`` (as :class:`~rl_roa.surrogate.GPSurrogate` does), and the action scaled to
+  ``(cos, sin)`` (:mod:`rl_roa.gp.transforms`), and the action scaled to
   its box (the given action bounds, else the recorded range). **Targets**: the displacement
   ``x' - x``, wrapped along periodic dimensions (one env step moves less than half a turn).
 - **Data**: non-finite rows are dropped and counted; the rest are subsampled to
@@ -20,19 +20,12 @@ as a box map (:class:`ModelMap`) that :func:`rl_roa.analyze` takes like
   over where the behaviour policy happened to spend its time); the transitions not chosen
   are the held-out set of ``info["holdout_rmse"]``.
 - **Multi-step uncertainty** (see :class:`ModelMap`): ``S`` posterior function samples
-  drawn pathwise (a prior sample, exact at a set of anchor points, plus the decoupled
-  "Matheron" update on the training data, Wilson et al. 2020), each rolled out ``n``
+  drawn pathwise (:class:`rl_roa.gp.pathwise.PathwiseSamples`), each rolled out ``n``
   steps under the controller; a cell's image box is the envelope of all samples at its
   corners and centre. ``S >= 2 M / δ - 1`` gives pointwise confidence 1 - δ if the true
   one-step map is a draw from the GP posterior (order statistics plus a union bound).
 - **Diagnostics**: held-out RMSE, and :func:`extrapolation_mask` — the cells whose centre
   lies farther than a set distance (scaled units) from every recorded state.
-
-References
-----------
-J. T. Wilson, V. Borovitskiy, A. Terenin, P. Mostowsky, M. P. Deisenroth, "Efficiently
-sampling functions from Gaussian process posteriors", ICML 2020.
-A. Rahimi, B. Recht, "Random features for large-scale kernel machines", NeurIPS 2007.
 """
 
 from __future__ import annotations
@@ -47,10 +40,13 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
+from rl_roa.gp import GPSurrogate
+from rl_roa.gp import fit as fit_gp
+from rl_roa.gp.pathwise import PathwiseSamples
+from rl_roa.gp.transforms import features
 from rl_roa.grid import Grid
 from rl_roa.maps import BoxImages
 from rl_roa.progress import progress
-from rl_roa.surrogate import GPSurrogate, _matern_cross
 
 __all__ = [
     "DynamicsModel",
@@ -62,14 +58,13 @@ __all__ = [
     "system_outside",
 ]
 
-_DTYPE = torch.float64
 #: Elements of the largest (batch, points, features) temporary of a rollout step (2 MiB:
-#: larger blocks were slower, page faults on every allocation).
+#: larger blocks page-fault on every allocation).
 _BLOCK_ELEMENTS = 2**18
-#: States (samples x start states) rolled out together, with one controller call a step:
-#: at 2^14 Pendulum-v1 cells, 2^15 states took the analysis from 141 s to 104 s, at 496 MB
-#: peak RSS against 459 MB (2^19: 112 s, 1.7 GB). SB3's actions differ in the last float32
-#: bit with the batch size, so results can differ by that much from the old layout.
+#: States (samples x start states) rolled out together, with one controller call a step: a
+#: policy call costs a fixed overhead beyond its arithmetic, and larger batches cost memory.
+#: SB3's actions differ in the last float32 bit with the batch size, so this is part of
+#: the result.
 _POLICY_STATES = 2**15
 #: Most states the controller is given in one call (bounds its temporaries).
 _POLICY_BATCH = 2**16
@@ -101,7 +96,7 @@ def required_samples(confidence: float, ndim: int) -> int:
 
 def _state_features(grid: Grid, states: np.ndarray) -> np.ndarray:
     """Scaled state features (unit box, angles on a circle of circumference 1), numpy."""
-    return GPSurrogate._features(grid, states).numpy()
+    return features(grid, states).numpy()
 
 
 def farthest_point_subsample(
@@ -115,7 +110,7 @@ def farthest_point_subsample(
     Parameters
     ----------
     points : ndarray, shape (N, D)
-        Points in scaled units (e.g. :meth:`GPSurrogate._features` of the states).
+        Points in scaled units (e.g. :func:`rl_roa.gp.transforms.features` of the states).
     k : int
         Number of points to keep; all (in order) when ``k >= N``.
     seed : int or Generator, optional
@@ -145,7 +140,7 @@ def extrapolation_mask(grid: Grid, states, distance: float = 0.1) -> np.ndarray:
     """Cells whose centre lies farther than ``distance`` from every recorded state.
 
     Distances are measured in scaled units: the unit box of ``grid``, an angle as a point on
-    a circle of circumference 1 (the features of :class:`~rl_roa.surrogate.GPSurrogate`), so
+    a circle of circumference 1 (:func:`rl_roa.gp.transforms.features`), so
     ``distance = 0.1`` is a tenth of X's extent. There the model extrapolates: its
     uncertainty, not data, decides the cell.
 
@@ -299,7 +294,7 @@ class DynamicsModel:
         seed : int, optional
             Seeds the subsample and the GP fit.
         fit_kwargs : dict, optional
-            Passed to :meth:`GPSurrogate.fit` (e.g. ``max_iter``, ``restarts``).
+            Passed to :func:`rl_roa.gp.fit` (e.g. ``max_iter``, ``restarts``).
 
         Returns
         -------
@@ -382,9 +377,7 @@ class DynamicsModel:
             np.r_[grid.periodic, np.zeros(u.shape[1], dtype=bool)],
         )
         kwargs = {"seed": seed, "periodic_targets": "wrap", **(fit_kwargs or {})}
-        gp = GPSurrogate.fit(
-            np.c_[x[chosen], u[chosen]], y[chosen], grid, input_grid=input_grid, **kwargs
-        )
+        gp = fit_gp(np.c_[x[chosen], u[chosen]], y[chosen], grid, input_grid=input_grid, **kwargs)
         model = cls(gp, grid, dt, a_lo, a_hi, x, clip_actions=clip_actions)
         info = {
             "n_input": n_input,
@@ -495,8 +488,8 @@ class DynamicsModel:
             or random Fourier features per sample and output (``prior="rff"``).
         prior : {"anchors", "rff"}, default "anchors"
             How the prior part of each posterior sample is drawn (see
-            :class:`_PathwiseSamples`): exact draws at anchor points (default), or random
-            Fourier features (measured too narrow on the pendulum).
+            :class:`rl_roa.gp.pathwise.PathwiseSamples`): exact draws at anchor points
+            (default), or random Fourier features (too narrow where the posterior is tight).
         corners : {"mean", "samples"}, default "mean"
             ``"samples"``: a cell's box is the envelope of all S samples at its corners and
             its centre. ``"mean"``: the paper's F_μ with samples instead of ±zσ — the box of
@@ -637,188 +630,12 @@ def _n_steps(tau: float, dt: float) -> int:
     return int(round(n))
 
 
-# ---------------------------------------------------------------------------- samples
-class _PathwiseSamples:
-    """S posterior function samples of a :class:`GPSurrogate`, drawn pathwise, per output.
-
-    Every sample is ``g(z) = f0(z) + k(z, Z) v`` in standardised target units: a prior
-    sample ``f0`` plus the decoupled ("Matheron") update on the training inputs Z,
-    ``v = (K + s_n^2 I)^-1 (y - f0(Z) - eps)``, ``eps ~ N(0, s_n^2 I)`` (Wilson et al.
-    2020), so that ``g`` is a posterior sample whenever ``f0`` is a prior sample. Two
-    representations of the prior sample ``f0``:
-
-    ``"anchors"`` (default)
-        Exact joint prior draws at a fixed anchor set ``U = Z ∪ A`` (the training inputs
-        plus ``n_features`` points spread over the input box by farthest-point sampling
-        from the gaps between the data), extended to any ``z`` by the prior's conditional
-        mean ``k(z, U) K_UU^-1 f0(U)``. Then ``g(z) = k(z, U) c`` with one coefficient
-        vector ``c`` per sample: one kernel row against U per evaluation. The samples are
-        exact posterior draws except for the prior variance the anchors leave,
-        ``k(z, z) - k(z, U) K_UU^-1 k(U, z)``, which they miss;
-        :meth:`variance_ratio` measures the share of the posterior variance they keep.
-    ``"rff"``
-        Random Fourier features of the Matérn prior (frequencies multivariate Student-t
-        with ``2 nu`` degrees of freedom over the lengthscales, an independent basis per
-        sample). Unbiased in the covariance, but with a tight posterior (long lengthscales,
-        dense data — the pendulum) the posterior variance is a small residual of the prior
-        one and the random-feature error dominates it: measured at 2,000 samples, 0.5-0.8
-        of the exact posterior variance with 512 features, heavy-tailed. Kept for
-        comparison.
-    """
-
-    def __init__(
-        self, gp: GPSurrogate, n_samples: int, n_features: int, seed, prior: str = "anchors"
-    ) -> None:
-        if prior not in ("anchors", "rff"):
-            raise ValueError(f"prior must be 'anchors' or 'rff', got {prior!r}")
-        rng = np.random.default_rng(seed)
-        m = gp.ndim
-        s, j = int(n_samples), int(n_features)
-        ls = gp._ls_feat  # (M, Df) lengthscales of the features
-        df = ls.shape[1]
-        self.gp = gp
-        self.m, self.s, self.j = m, s, j
-        self.nu = gp.nu
-        self.prior = prior
-        self.inv_ls = 1.0 / ls  # (M, Df)
-        self.outputscale = gp._outputscale
-        self.train = gp._train_scaled  # (M, N, Df), scaled by the lengthscales
-        Z = GPSurrogate._features(gp.input_grid, gp.X)  # (N, Df)
-        n = len(Z)
-
-        def t(a):
-            return torch.as_tensor(a, dtype=_DTYPE)
-
-        with torch.no_grad():
-            y = gp._targets()  # (M, N), standardised
-            sd = torch.sqrt(gp._noise + gp.jitter)  # (M,)
-            eps = t(rng.standard_normal((m, s, n))) * sd[:, None, None]
-            if prior == "rff":
-                g = rng.standard_normal((m, s, df, j))
-                chi2 = rng.chisquare(2.0 * self.nu, size=(m, s, 1, j))
-                omega = t(g / np.sqrt(chi2 / (2.0 * self.nu)))
-                self.freq = (omega / ls[:, None, :, None]).reshape(m * s, df, j)
-                self.phase = t(rng.uniform(0.0, 2 * math.pi, size=(m * s, 1, j)))
-                amp = torch.sqrt(2.0 * gp._outputscale / j)  # (M,)
-                w = t(rng.standard_normal((m, s, j, 1))) * amp[:, None, None, None]
-                self.weight = w.reshape(m * s, j, 1)
-                f0 = self._prior(Z[None].expand(m * s, -1, -1)).reshape(m, s, -1)  # (M,S,N)
-            else:
-                anchors = self._anchor_features(gp, Z.numpy(), j, rng)
-                U = torch.cat([Z, t(anchors)])  # (N + A, Df)
-                Us = U[None] / ls[:, None, :]  # (M, N + A, Df)
-                Kuu = _matern_cross(Us, Us, self.nu) * gp._outputscale[:, None, None]
-                Lu = _robust_cholesky(Kuu)
-                xi = t(rng.standard_normal((m, len(U), s)))
-                f0u = Lu @ xi  # (M, N + A, S): exact prior draws at U
-                a = torch.cholesky_solve(f0u, Lu)  # K_UU^-1 f0(U)
-                f0 = f0u[:, :n, :].transpose(1, 2)  # (M, S, N)
-                self.anchors = Us
-            rhs = (y[:, None, :] - f0 - eps).transpose(1, 2)  # (M, N, S)
-            v = torch.cholesky_solve(rhs, gp._L)  # (M, N, S)
-            # Coefficients times the output scale: displacement() then needs the
-            # correlation only, one pass over its (M, S P, basis) block fewer.
-            scale = gp._outputscale[:, None, None]
-            if prior == "rff":
-                self.v = (v * scale).transpose(1, 2).reshape(m * s, -1, 1)  # (M S, N, 1)
-            else:
-                a[:, :n, :] += v  # Z is the head of U: one coefficient vector per sample
-                self.coef = (a * scale).transpose(1, 2).reshape(m * s, -1, 1)  # (M S, N+A, 1)
-
-    @staticmethod
-    def _anchor_features(gp: GPSurrogate, Z: np.ndarray, k: int, rng) -> np.ndarray:
-        """``k`` feature points filling the gaps between the data, over the input box."""
-        if k < 1:
-            return np.empty((0, Z.shape[1]))
-        box = gp.input_grid
-        cand = box.lower + rng.random((max(16 * k, 2048), box.ndim)) * (box.upper - box.lower)
-        cf = GPSurrogate._features(box, cand).numpy()
-        d2 = ((cf[:, None, :] - Z[None, :, :]) ** 2).sum(-1).min(axis=1)
-        chosen = np.empty(k, dtype=np.int64)
-        for i in range(k):
-            c = int(np.argmax(d2))
-            chosen[i] = c
-            np.minimum(d2, ((cf - cf[c]) ** 2).sum(-1), out=d2)
-        return cf[chosen]
-
-    def _prior(self, feats: torch.Tensor) -> torch.Tensor:
-        """RFF prior part at features ``(M S, P, Df)`` -> ``(M S, P)``."""
-        arg = torch.baddbmm(self.phase, feats, self.freq)  # (M S, P, J)
-        return torch.bmm(arg.cos_(), self.weight)[..., 0]
-
-    def displacement(self, feats: torch.Tensor) -> torch.Tensor:
-        """Sampled displacements in state units at per-sample features ``(S, P, Df)``.
-
-        Returns ``(S, P, M)``: output l of sample s at point p of sample s's batch.
-        """
-        m, s = self.m, self.s
-        p, df = feats.shape[1], feats.shape[2]
-        scaled = (feats[None] * self.inv_ls[:, None, None, :]).reshape(m, s * p, df)
-        if self.prior == "rff":
-            fb = feats[None].expand(m, s, p, df).reshape(m * s, p, df)
-            out = self._prior(fb)
-            k = _matern_cross(scaled, self.train, self.nu, exact=False)  # (M, S P, N)
-            out += torch.bmm(k.reshape(m * s, p, -1), self.v)[..., 0]
-        else:
-            k = _matern_cross(scaled, self.anchors, self.nu, exact=False)  # (M, S P, N + A)
-            out = torch.bmm(k.reshape(m * s, p, -1), self.coef)[..., 0]
-        g = out.reshape(m, s, p).permute(1, 2, 0)  # (S, P, M)
-        y_std = torch.as_tensor(self.gp._y_std, dtype=_DTYPE)
-        y_mean = torch.as_tensor(self.gp._y_mean, dtype=_DTYPE)
-        return g * y_std + y_mean
-
-    @property
-    def basis_size(self) -> int:
-        """Kernel evaluations (or features) per sample, output and point."""
-        if self.prior == "rff":
-            return self.j + self.train.shape[1]
-        return self.anchors.shape[1]
-
-    def variance_ratio(self, inputs: np.ndarray) -> np.ndarray:
-        """Share of the exact posterior variance the anchor samples keep, per point and output.
-
-        ``1 - r_U(z) / sigma^2(z)`` with ``r_U`` the prior variance the anchors leave
-        (:class:`_PathwiseSamples` docstring); 1 for exact samples. Costs O(|U|^2) per
-        point; ``"rff"`` returns NaN.
-        """
-        pts = np.asarray(inputs, dtype=np.float64)
-        if self.prior == "rff":
-            return np.full((len(pts), self.m), np.nan)
-        _, std = self.gp.predict(pts)
-        var = (std / self.gp._y_std) ** 2  # standardised
-        with torch.no_grad():
-            f = GPSurrogate._features(self.gp.input_grid, pts)
-            fs = f[None] * self.inv_ls[:, None, :]
-            Kuu = _matern_cross(self.anchors, self.anchors, self.nu)
-            Kuu.mul_(self.outputscale[:, None, None])
-            Lu = _robust_cholesky(Kuu)
-            kzu = _matern_cross(fs, self.anchors, self.nu) * self.outputscale[:, None, None]
-            w = torch.linalg.solve_triangular(Lu, kzu.transpose(1, 2), upper=False)
-            resid = (self.outputscale[:, None] - (w * w).sum(1)).clamp_min(0.0)  # (M, P)
-        return 1.0 - resid.numpy().T / np.maximum(var, 1e-300)
-
-
-def _robust_cholesky(K: torch.Tensor) -> torch.Tensor:
-    """Cholesky factor of a batch of prior kernel matrices, with escalating relative jitter."""
-    scale = K.diagonal(dim1=-2, dim2=-1).mean(-1)  # (M,)
-    jitter = 1e-10
-    while True:
-        Kj = K.clone()
-        Kj.diagonal(dim1=-2, dim2=-1).add_((jitter * scale)[:, None])
-        L, info = torch.linalg.cholesky_ex(Kj)
-        if int(info.max()) == 0:
-            return L
-        jitter *= 10.0
-        if jitter > 1e-2:
-            raise np.linalg.LinAlgError("anchor kernel matrix not positive definite")
-
-
 # ---------------------------------------------------------------------------- box map
 class ModelMap:
     """Box map of the closed loop ``(f ∘ pi)^n`` through a :class:`DynamicsModel`.
 
     Construction (the multi-step uncertainty): S posterior function samples ``f_s`` of the
-    one-step model are drawn pathwise (see :class:`_PathwiseSamples`) and each is rolled out
+    one-step model are drawn pathwise (see :class:`PathwiseSamples`) and each is rolled out
     ``n = tau / dt`` steps under the controller (S trajectories per start state, batched,
     no Python loop over cells or samples). Image boxes, two choices (``corners``):
 
@@ -942,13 +759,13 @@ class ModelMap:
         self.propagations = 0
         self.extrapolating: np.ndarray | None = None
         self.diagnostics: dict = {}
-        self._samples: _PathwiseSamples | None = None
+        self._samples: PathwiseSamples | None = None
 
     @property
-    def samples(self) -> _PathwiseSamples:
+    def samples(self) -> PathwiseSamples:
         """The posterior function samples (drawn once, on first use)."""
         if self._samples is None:
-            self._samples = _PathwiseSamples(
+            self._samples = PathwiseSamples(
                 self.model.gp, self.n_samples, self.n_features, self.seed, self.prior
             )
         return self._samples
@@ -989,8 +806,8 @@ class ModelMap:
         self._rolled = 0
         low, up, per = grid.lower, grid.upper, grid.periodic
         in_grid = model.gp.input_grid
-        # The policy sees many blocks at once: an SB3 predict call costs ~0.7 ms beyond its
-        # arithmetic, which at one call per block and step was a third of the rollout.
+        # The policy sees many blocks at once: each call costs a fixed overhead (SB3's
+        # predict) beyond its arithmetic.
         big = chunk * max(1, _POLICY_STATES // (s * chunk))
         with torch.no_grad():
             for start in progress(
@@ -1008,7 +825,7 @@ class ModelMap:
                     flat = xl.reshape(-1, m)
                     wrapped = grid.wrap(np.where(np.isfinite(flat), flat, 0.0))
                     u = model._batched_actions(self.controller, wrapped)
-                    feats = GPSurrogate._features(in_grid, np.c_[wrapped, u]).reshape(s, nl, -1)
+                    feats = features(in_grid, np.c_[wrapped, u]).reshape(s, nl, -1)
                     disp = np.empty((s, nl, m))
                     for j in range(0, nl, chunk):
                         disp[:, j : j + chunk] = smp.displacement(feats[:, j : j + chunk]).numpy()

@@ -1,13 +1,13 @@
 """Inducing-point (SVGP) surrogate of a closed-loop time-``tau`` map, for large data sets.
 
-:class:`SVGPSurrogate` is the variational counterpart of :class:`rl_roa.surrogate.GPSurrogate`
+:class:`SVGPSurrogate` is the variational counterpart of :class:`rl_roa.gp.GPSurrogate`
 (DESIGN §1.2: "above ~5k points use an inducing-point (SVGP) model"). It models the same
 targets on the same features, so the confidence map :class:`rl_roa.maps.GPMap` uses it
 unchanged:
 
-- **Targets and inputs** exactly as the exact GP: standardised displacements ``y - x``
-  (wrapped along periodic dimensions unless the images come lifted), inputs scaled to the
-  unit box with the (cos, sin) embedding of angles, duplicates merged, float64.
+- **Targets and inputs** exactly as the exact GP (:mod:`rl_roa.gp.transforms`):
+  standardised displacements ``y - x``, unit-box features with the (cos, sin) embedding of
+  angles, duplicates merged, float64.
 - **Model**: a gpytorch ``ApproximateGP`` with ``batch_shape = [M]`` — one independent GP
   per output, each with its own ``n_inducing`` inducing points — zero mean,
   ``ScaleKernel(MaternKernel(nu, ard_num_dims=D))``, an ``UnwhitenedVariationalStrategy``
@@ -33,72 +33,45 @@ unchanged:
   ``torch.no_grad()``): ``mean = k_*^T L^-T m``, ``var = k_** - ||L^-1 k_*||^2 +
   ||S^{1/2 T} L^-1 k_*||^2`` — ``O(m^2)`` a point instead of the exact GP's ``O(N^2)``.
 - **Device**: ``device="cuda"`` (or any torch device) trains and predicts there; the default
-  is the CPU. :func:`resolve_device` validates the choice.
+  is the CPU (:func:`rl_roa.gp.device.resolve_device`).
 
-Use it through ``GPSurrogate.fit(..., method="svgp")`` or ``method="auto"`` (SVGP above
-``svgp_above`` pairs) or directly with :meth:`SVGPSurrogate.fit`.
+Use it through :func:`rl_roa.gp.fit` (``method="svgp"``, or ``"auto"`` above ``svgp_above``
+pairs) or directly with :meth:`SVGPSurrogate.fit`.
 """
 
 from __future__ import annotations
 
 import copy
-import math
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from rl_roa.gp.base import SurrogateBase
+from rl_roa.gp.device import DTYPE, resolve_device
+from rl_roa.gp.exact import GPSurrogate
+from rl_roa.gp.kernels import matern
+from rl_roa.gp.linalg import jittered_cholesky
+from rl_roa.gp.pairs import prepare_pairs
+from rl_roa.gp.transforms import (
+    feature_dims,
+    features,
+    standardisation,
+    standardised_targets,
+    state_units,
+)
 from rl_roa.grid import Grid
 from rl_roa.rng import global_rng_kept
-from rl_roa.surrogate import SurrogateBase
 
-__all__ = ["SVGPSurrogate", "resolve_device"]
+__all__ = ["SVGPSurrogate"]
 
-_DTYPE = torch.float64
 _FORMAT_VERSION = 1
 #: Diagonal jitter on K_uu (standardised units), the same in gpytorch's strategy and ours.
 _JITTER = 1e-8
 _JITTER_MAX = 1e-2
 #: Elements of one (M, m, chunk) block in prediction and in the collapsed statistics.
 _CHUNK_ELEMENTS = 2**20
-
-
-def resolve_device(device=None) -> torch.device:
-    """A torch device from ``None`` (CPU), a string or a :class:`torch.device`.
-
-    Raises
-    ------
-    ValueError
-        A CUDA device is asked for and torch sees none, or the string is no device.
-    """
-    if device is None:
-        return torch.device("cpu")
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError) as exc:
-        raise ValueError(
-            f"device must be None, 'cpu', 'cuda' or a torch.device, got {device!r}"
-        ) from exc
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {device!r} asked for, but torch sees no CUDA device")
-    return dev
-
-
-def _matern(a: torch.Tensor, b: torch.Tensor, nu: float) -> torch.Tensor:
-    """Matérn correlation of lengthscale-scaled points ``(M, N, D)`` and ``(M, P, D)``."""
-    r2 = torch.zeros((a.shape[0], a.shape[1], b.shape[1]), dtype=a.dtype, device=a.device)
-    for f in range(a.shape[-1]):
-        diff = a[:, :, None, f] - b[:, None, :, f]
-        r2.addcmul_(diff, diff)
-    s = r2.sqrt_().mul_(math.sqrt(2.0 * nu))
-    e = torch.exp(-s)
-    if nu == 2.5:
-        poly = s * s
-        poly.div_(3.0).add_(s).add_(1.0)
-    else:
-        poly = s.add_(1.0)
-    return poly.mul_(e)
 
 
 def _kmeans(F: np.ndarray, k: int, rng: np.random.Generator, iters: int = 10) -> np.ndarray:
@@ -121,13 +94,6 @@ def _kmeans(F: np.ndarray, k: int, rng: np.random.Generator, iters: int = 10) ->
         filled = counts > 0
         C[filled] = sums[filled] / counts[filled, None]
     return C
-
-
-def _prepare(X, Y, grid: Grid, nu, periodic_targets, input_grid):
-    """Validated, merged pairs: :func:`rl_roa.surrogate._prepare_pairs`."""
-    from rl_roa.surrogate import _prepare_pairs
-
-    return _prepare_pairs(X, Y, grid, nu, periodic_targets, input_grid)
 
 
 def _build_model(Z: torch.Tensor, nu: float, min_noise: float):
@@ -155,19 +121,19 @@ def _build_model(Z: torch.Tensor, nu: float, min_noise: float):
                 self.mean_module(x), self.covar_module(x)
             )
 
-    model = _BatchSVGP().to(device=Z.device, dtype=_DTYPE)
+    model = _BatchSVGP().to(device=Z.device, dtype=DTYPE)
     likelihood = gpytorch.likelihoods.GaussianLikelihood(
         batch_shape=batch, noise_constraint=gpytorch.constraints.GreaterThan(min_noise)
-    ).to(device=Z.device, dtype=_DTYPE)
+    ).to(device=Z.device, dtype=DTYPE)
     return model, likelihood
 
 
 class SVGPSurrogate(SurrogateBase):
     """Independent variational (inducing-point) GPs of the displacement, one per output.
 
-    Build one with :meth:`fit` (or :meth:`load`, or ``GPSurrogate.fit(..., method="svgp")``);
+    Build one with :meth:`fit` (or :meth:`load`, or ``rl_roa.gp.fit(..., method="svgp")``);
     the constructor is internal. The interface is that of
-    :class:`rl_roa.surrogate.GPSurrogate`: :meth:`predict`, :meth:`rmse`, :meth:`condition`,
+    :class:`rl_roa.gp.GPSurrogate`: :meth:`predict`, :meth:`rmse`, :meth:`condition`,
     :meth:`hyperparameters`, :meth:`save` / :meth:`load`, ``grid``, ``input_grid``, ``ndim``,
     ``X``, ``Y``, ``info`` and ``warnings``.
 
@@ -189,7 +155,7 @@ class SVGPSurrogate(SurrogateBase):
         grid: Grid,
         *,
         nu: float,
-        inducing: np.ndarray,
+        inducing_points: np.ndarray,
         log_lengthscale: np.ndarray,
         log_outputscale: np.ndarray,
         log_noise: np.ndarray,
@@ -212,11 +178,11 @@ class SVGPSurrogate(SurrogateBase):
         self._y_mean, self._y_std = (np.asarray(v, dtype=np.float64) for v in standardisation)
         self.device = resolve_device(device)
         dev = self.device
-        self._Z = torch.as_tensor(np.asarray(inducing), dtype=_DTYPE, device=dev).clone()
-        self._log_lengthscale = torch.as_tensor(log_lengthscale, dtype=_DTYPE).clone()
-        self._log_outputscale = torch.as_tensor(log_outputscale, dtype=_DTYPE).clone()
-        self._log_noise = torch.as_tensor(log_noise, dtype=_DTYPE).clone()
-        self._q = None if q is None else tuple(torch.as_tensor(v, dtype=_DTYPE) for v in q)
+        self._Z = torch.as_tensor(np.asarray(inducing_points), dtype=DTYPE, device=dev).clone()
+        self._log_lengthscale = torch.as_tensor(log_lengthscale, dtype=DTYPE).clone()
+        self._log_outputscale = torch.as_tensor(log_outputscale, dtype=DTYPE).clone()
+        self._log_noise = torch.as_tensor(log_noise, dtype=DTYPE).clone()
+        self._q = None if q is None else tuple(torch.as_tensor(v, dtype=DTYPE) for v in q)
         self.jitter = float(jitter)
         self.info = dict(info or {})
         self.warnings = list(warnings_ or [])
@@ -229,16 +195,10 @@ class SVGPSurrogate(SurrogateBase):
         """Inducing points per output."""
         return int(self._Z.shape[1])
 
-    def _features(self, points: np.ndarray) -> torch.Tensor:
-        from rl_roa.surrogate import GPSurrogate
-
-        return GPSurrogate._features(self.input_grid, points)
-
     def _targets(self, X: np.ndarray, Y: np.ndarray) -> torch.Tensor:
-        from rl_roa.surrogate import _displacement
-
-        disp = _displacement(self.grid, X, Y, self.lifted_targets)
-        return torch.as_tensor(((disp - self._y_mean) / self._y_std).T.copy(), dtype=_DTYPE)
+        return standardised_targets(
+            self.grid, X, Y, self.lifted_targets, None, self._y_mean, self._y_std
+        )
 
     # ------------------------------------------------------------------ cache
     def _build_cache(self) -> None:
@@ -255,32 +215,22 @@ class SVGPSurrogate(SurrogateBase):
             noise = torch.exp(self._log_noise).to(dev)  # (M,)
             Zs = self._Z / ls[:, None, :]
             m, k = Zs.shape[0], Zs.shape[1]
-            Kuu = _matern(Zs, Zs, self.nu).mul_(s2[:, None, None])
-            jitter = self.jitter
-            while True:
-                K = Kuu.clone()
-                K.diagonal(dim1=-2, dim2=-1).add_(jitter)
-                L, fail = torch.linalg.cholesky_ex(K)
-                if int(fail.max()) == 0:
-                    break
-                jitter *= 10.0
-                if jitter > _JITTER_MAX:
-                    raise np.linalg.LinAlgError(
-                        f"inducing kernel matrix not positive definite even with jitter {jitter:g}"
-                    )
-                self.warnings.append(f"K_uu Cholesky failed; jitter raised to {jitter:g}")
-            self.jitter = jitter
+            Kuu = matern(Zs, Zs, self.nu).mul_(s2[:, None, None])
+            L, self.jitter, raised = jittered_cholesky(
+                Kuu, jitter=self.jitter, max_jitter=_JITTER_MAX, what="inducing kernel matrix"
+            )
+            self.warnings += [f"K_uu Cholesky failed; jitter raised to {j:g}" for j in raised]
             if self._q is None:
                 # Optimal q(u) for Gaussian noise (Titsias), whitened: S = B^-1, m = S A y / s.
-                F = self._features(self.X).to(dev)
+                F = features(self.input_grid, self.X).to(dev)
                 y = self._targets(self.X, self.Y).to(dev)
                 sd = noise.sqrt()
-                B = torch.zeros((m, k, k), dtype=_DTYPE, device=dev)
-                Ay = torch.zeros((m, k, 1), dtype=_DTYPE, device=dev)
+                B = torch.zeros((m, k, k), dtype=DTYPE, device=dev)
+                Ay = torch.zeros((m, k, 1), dtype=DTYPE, device=dev)
                 step = max(256, _CHUNK_ELEMENTS // (m * k))
                 for i in range(0, len(F), step):
                     fs = F[None, i : i + step, :] / ls[:, None, :]
-                    A = _matern(Zs, fs, self.nu).mul_((s2 / sd)[:, None, None])
+                    A = matern(Zs, fs, self.nu).mul_((s2 / sd)[:, None, None])
                     A = torch.linalg.solve_triangular(L, A, upper=False)
                     B.baddbmm_(A, A.mT)
                     Ay.baddbmm_(A, y[:, i : i + step, None] / sd[:, None, None])
@@ -361,8 +311,7 @@ class SVGPSurrogate(SurrogateBase):
         n_inducing : int, optional
             Inducing points per output; default ``min(N // 4, 256 * M)`` but at least
             ``min(N, 64)``. Training costs ``O(m^2)`` per pair and step, prediction
-            ``O(m^2)`` per point (2-D smooth map, 8,000 pairs: m = 256 gives a held-out RMSE
-            of 4e-5, m = 512 8e-6, against 1.2e-5 for an exact GP on 2,000 of the pairs).
+            ``O(m^2)`` per point.
         batch_size : int, default 1024
             Pairs per Adam step.
         lr : float, default 1e-3
@@ -388,7 +337,7 @@ class SVGPSurrogate(SurrogateBase):
         min_noise : float, default 1e-6
             Lower bound of the noise variance (standardised units).
         periodic_targets : {"auto", "wrap", "lifted"}
-            As :meth:`GPSurrogate.fit`.
+            As :meth:`rl_roa.gp.GPSurrogate.fit`.
         input_grid : Grid, optional
             As :meth:`GPSurrogate.fit` (exogenous inputs after the state).
         device : str or torch.device, optional
@@ -406,13 +355,10 @@ class SVGPSurrogate(SurrogateBase):
         """
         import gpytorch
 
-        from rl_roa.surrogate import GPSurrogate, _displacement, _standardisation
-
         t0 = time.perf_counter()
         dev = resolve_device(device)
-        X, Y, in_grid, lifted, n_input, n_dup = _prepare(
-            X, Y, grid, nu, periodic_targets, input_grid
-        )
+        pairs = prepare_pairs(X, Y, grid, nu, periodic_targets, input_grid)
+        X, Y, in_grid, lifted = pairs.X, pairs.Y, pairs.input_grid, pairs.lifted
         m = grid.ndim
         n = len(X)
         for name, v in (("batch_size", batch_size), ("max_epochs", max_epochs)):
@@ -441,19 +387,17 @@ class SVGPSurrogate(SurrogateBase):
             min_noise=min_noise,
             periodic_targets="lifted" if lifted else "wrap",
             input_grid=input_grid,
-            method="exact",
         )
         notes += [f"init GP: {w}" for w in exact.warnings]
-        y_mean, y_std = _standardisation(grid, X, Y, lifted)
+        y_mean, y_std = standardisation(grid, X, Y, lifted)
         hp = exact.hyperparameters()
-        period = in_grid.period[GPSurrogate._feature_dims(in_grid)]
+        period = in_grid.period[feature_dims(in_grid)]
         ls0 = np.asarray(hp["lengthscale"]) / period[None, :]  # (M, D) unit-box features
         os0 = np.asarray(hp["outputscale"]) / y_std**2
         noise0 = np.maximum(np.asarray(hp["noise"]) / y_std**2, 1.01 * min_noise)
 
-        F = GPSurrogate._features(in_grid, X)  # (N, D)
-        disp = (_displacement(grid, X, Y, lifted) - y_mean) / y_std
-        y = torch.as_tensor(disp.T.copy(), dtype=_DTYPE)  # (M, N)
+        F = features(in_grid, X)  # (N, D)
+        y = standardised_targets(grid, X, Y, lifted, None, y_mean, y_std)  # (M, N)
         centres = _kmeans(F.numpy(), n_inducing, rng)
         Z0 = np.broadcast_to(centres, (m, *centres.shape)).copy()
         init = cls(
@@ -461,7 +405,7 @@ class SVGPSurrogate(SurrogateBase):
             Y,
             grid,
             nu=nu,
-            inducing=Z0,
+            inducing_points=Z0,
             log_lengthscale=np.log(ls0),
             log_outputscale=np.log(os0),
             log_noise=np.log(noise0),
@@ -474,20 +418,20 @@ class SVGPSurrogate(SurrogateBase):
 
         torch.manual_seed(0 if seed is None else int(seed))
         model, likelihood = _build_model(
-            torch.as_tensor(Z0, dtype=_DTYPE, device=dev), nu, min_noise
+            torch.as_tensor(Z0, dtype=DTYPE, device=dev), nu, min_noise
         )
         with torch.no_grad():
             model.covar_module.base_kernel.lengthscale = torch.as_tensor(
-                ls0[:, None, :], dtype=_DTYPE, device=dev
+                ls0[:, None, :], dtype=DTYPE, device=dev
             )
-            model.covar_module.outputscale = torch.as_tensor(os0, dtype=_DTYPE, device=dev)
-            likelihood.noise = torch.as_tensor(noise0[:, None], dtype=_DTYPE, device=dev)
+            model.covar_module.outputscale = torch.as_tensor(os0, dtype=DTYPE, device=dev)
+            likelihood.noise = torch.as_tensor(noise0[:, None], dtype=DTYPE, device=dev)
             # Unwhitened q(u) = N(L m, L S L^T) from the whitened optimum N(m, S).
             Lu = init._cache(dev)["L"]
             qd = model.variational_strategy._variational_distribution
-            qm = torch.as_tensor(q_mean, dtype=_DTYPE, device=dev)
+            qm = torch.as_tensor(q_mean, dtype=DTYPE, device=dev)
             qd.variational_mean.copy_((Lu @ qm[..., None])[..., 0])
-            chol = torch.linalg.cholesky(torch.as_tensor(q_cov, dtype=_DTYPE, device=dev))
+            chol = torch.linalg.cholesky(torch.as_tensor(q_cov, dtype=DTYPE, device=dev))
             qd.chol_variational_covar.copy_(Lu @ chol)
             model.variational_strategy.variational_params_initialized.fill_(1)
 
@@ -577,7 +521,7 @@ class SVGPSurrogate(SurrogateBase):
             Y,
             grid,
             nu=nu,
-            inducing=Z.cpu().numpy(),
+            inducing_points=Z.cpu().numpy(),
             log_lengthscale=torch.log(ls).cpu().numpy(),
             log_outputscale=torch.log(os_).cpu().numpy(),
             log_noise=torch.log(noise).cpu().numpy(),
@@ -590,8 +534,8 @@ class SVGPSurrogate(SurrogateBase):
         )
         gp.info = {
             "n_pairs": n,
-            "n_input": n_input,
-            "n_duplicates": n_dup,
+            "n_input": pairs.n_given,
+            "n_duplicates": pairs.n_duplicates,
             "model": "svgp",
             "selected_by": selected_by or "method='svgp'",
             "nu": float(nu),
@@ -622,7 +566,7 @@ class SVGPSurrogate(SurrogateBase):
         ``q(u)`` becomes its closed-form optimum for the new pairs: a posterior update
         without training, ``O(N m^2)``.
         """
-        X, Y, _, _, n_input, n_dup = _prepare(
+        pairs = prepare_pairs(
             X,
             Y,
             self.grid,
@@ -630,12 +574,13 @@ class SVGPSurrogate(SurrogateBase):
             "lifted" if self.lifted_targets else "wrap",
             None if self.input_grid is self.grid else self.input_grid,
         )
+        X, Y = pairs.X, pairs.Y
         return type(self)(
             X,
             Y,
             self.grid,
             nu=self.nu,
-            inducing=self._Z.cpu().numpy(),
+            inducing_points=self._Z.cpu().numpy(),
             log_lengthscale=self._log_lengthscale.numpy(),
             log_outputscale=self._log_outputscale.numpy(),
             log_noise=self._log_noise.numpy(),
@@ -646,8 +591,8 @@ class SVGPSurrogate(SurrogateBase):
             info={
                 **self.info,
                 "n_pairs": len(X),
-                "n_input": n_input,
-                "n_duplicates": n_dup,
+                "n_input": pairs.n_given,
+                "n_duplicates": pairs.n_duplicates,
                 "q_u": "optimal",
                 "refit": False,
             },
@@ -658,17 +603,13 @@ class SVGPSurrogate(SurrogateBase):
     # ------------------------------------------------------------------ hyperparameters
     def hyperparameters(self) -> dict:
         """Fitted hyperparameters in state / target units (as ``GPSurrogate.hyperparameters``)."""
-        from rl_roa.surrogate import GPSurrogate
-
-        period = self.input_grid.period[GPSurrogate._feature_dims(self.input_grid)]
-        ls = torch.exp(self._log_lengthscale).numpy() * period[None, :]
-        var = self._y_std**2
-        return {
-            "features": GPSurrogate._feature_names(self.input_grid),
-            "lengthscale": ls.tolist(),
-            "outputscale": (torch.exp(self._log_outputscale).numpy() * var).tolist(),
-            "noise": (torch.exp(self._log_noise).numpy() * var).tolist(),
-        }
+        return state_units(
+            self.input_grid,
+            torch.exp(self._log_lengthscale).numpy(),
+            torch.exp(self._log_outputscale).numpy(),
+            torch.exp(self._log_noise).numpy(),
+            self._y_std,
+        )
 
     # ------------------------------------------------------------------ prediction
     def loo_scores(self, max_points: int = 4096) -> np.ndarray:
@@ -676,8 +617,7 @@ class SVGPSurrogate(SurrogateBase):
 
         In-sample, not leave-one-out: an SVGP with m ≪ N inducing points does not interpolate
         its data, so these errors are close to held-out ones, and they show what matters —
-        its σ shrinks as N grows while the fit error does not (coverage of the 95 % band
-        0.85 at 10k pairs, 0.73 at 20k; ``benchmarks/results_svgp.md``). The name is
+        its σ shrinks as N grows while the fit error does not. The name is
         :class:`rl_roa.GPMap`'s calibration hook (``calibrate=True``), shared with the
         exact GP.
         """
@@ -704,7 +644,7 @@ class SVGPSurrogate(SurrogateBase):
     ) -> tuple[np.ndarray, np.ndarray | None]:
         """Posterior mean image and standard deviation at ``points``.
 
-        Same contract as :meth:`rl_roa.surrogate.GPSurrogate.predict`; ``device`` (default:
+        Same contract as :meth:`rl_roa.gp.GPSurrogate.predict`; ``device`` (default:
         the training device) is where the arithmetic runs. Results are returned as numpy
         arrays on the CPU.
         """
@@ -718,9 +658,9 @@ class SVGPSurrogate(SurrogateBase):
         if int(chunk_size) != chunk_size or chunk_size < 1:
             raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
         chunk_size = int(chunk_size)
-        feats = self._features(pts).to(dev)
-        disp = torch.empty((m, p), dtype=_DTYPE, device=dev)
-        var = torch.empty((m, p), dtype=_DTYPE, device=dev) if return_std else None
+        feats = features(self.input_grid, pts).to(dev)
+        disp = torch.empty((m, p), dtype=DTYPE, device=dev)
+        var = torch.empty((m, p), dtype=DTYPE, device=dev) if return_std else None
         starts = range(0, p, chunk_size)
         if progress is None:
             progress = p > 100_000
@@ -732,7 +672,7 @@ class SVGPSurrogate(SurrogateBase):
         with torch.no_grad():
             for i in starts:
                 b = feats[None, i : i + chunk_size, :] / c["ls"][:, None, :]
-                ks = _matern(c["Zs"], b, self.nu).mul_(s2[:, None, None])  # (M, k, P)
+                ks = matern(c["Zs"], b, self.nu).mul_(s2[:, None, None])  # (M, k, P)
                 disp[:, i : i + chunk_size] = (c["w"][:, None, :] @ ks)[:, 0, :]
                 if var is not None:
                     t1 = torch.linalg.solve_triangular(c["L"], ks, upper=False)
@@ -754,7 +694,7 @@ class SVGPSurrogate(SurrogateBase):
     def save(self, path: str | Path) -> None:
         """Save data, inducing points, hyperparameters, ``q(u)`` and info (``torch.save``).
 
-        ``GPSurrogate.load`` and :meth:`load` read it back; the caches are recomputed from
+        :func:`rl_roa.gp.load` and :meth:`load` read it back; the caches are recomputed from
         the saved float64 values, so predictions are identical on the same machine.
         """
         torch.save(
@@ -785,10 +725,11 @@ class SVGPSurrogate(SurrogateBase):
     def load(cls, path: str | Path, device=None) -> SVGPSurrogate:
         """Load a surrogate written by :meth:`save` (onto ``device``, default CPU)."""
         state = torch.load(Path(path), weights_only=True)
-        return cls._from_state(state, path, device)
+        return cls.from_state(state, path, device)
 
     @classmethod
-    def _from_state(cls, state: dict, path=None, device=None) -> SVGPSurrogate:
+    def from_state(cls, state: dict, path=None, device=None) -> SVGPSurrogate:
+        """The surrogate of a dictionary written by :meth:`save` (read from ``path``)."""
         if state.get("model") != "svgp" or state.get("format") != _FORMAT_VERSION:
             raise ValueError(
                 f"not an SVGPSurrogate file (format {state.get('format')!r}, "
@@ -804,7 +745,7 @@ class SVGPSurrogate(SurrogateBase):
             state["Y"].numpy(),
             grid_of(state["grid"]),
             nu=state["nu"],
-            inducing=state["inducing"].numpy(),
+            inducing_points=state["inducing"].numpy(),
             log_lengthscale=state["log_lengthscale"].numpy(),
             log_outputscale=state["log_outputscale"].numpy(),
             log_noise=state["log_noise"].numpy(),
