@@ -1,6 +1,6 @@
 """GP surrogate: fit time vs pairs and prediction time vs points, ours against plain gpytorch.
 
-Ours: :class:`rl_roa.surrogate.GPSurrogate` (closed-form ML-II gradient, L-BFGS-B, warm start
+Ours: :func:`rl_roa.gp.fit` (closed-form ML-II gradient, L-BFGS-B, warm start
 on a subset, cached Cholesky prediction). Baseline, in the same run: a gpytorch batch
 ``ExactGP`` (``ScaleKernel(MaternKernel(2.5, ARD))``, ``GaussianLikelihood(batch_shape=[M])``,
 float64), 100 Adam steps (lr 0.1), prediction under ``fast_pred_var`` in chunks of 4,096 —
@@ -31,8 +31,9 @@ import numpy as np
 import torch
 
 from rl_roa.data import sample_states
+from rl_roa.gp import fit as fit_gp
+from rl_roa.gp.transforms import features
 from rl_roa.grid import Grid
-from rl_roa.surrogate import GPSurrogate
 
 GRID = Grid([-np.pi, -2 * np.pi], [np.pi, 2 * np.pi], (256, 256), periodic=[True, False])
 
@@ -62,7 +63,7 @@ class _BatchGP(gpytorch.models.ExactGP):
 
 
 def _gpytorch_data(X, Y):
-    F = GPSurrogate._features(GRID, X)
+    F = features(GRID, X)
     disp = Y - X  # lifted angles, the same targets as ours (periodic_targets="auto")
     mu, sd = disp.mean(0), disp.std(0)
     y = torch.as_tensor(((disp - mu) / sd).T.copy())
@@ -94,7 +95,7 @@ def gpytorch_predict(model, lik, P, chunk=4096, max_chunks=None):
     """Predict mean and std; returns (mean, std, seconds per point)."""
     model.eval()
     lik.eval()
-    F = GPSurrogate._features(GRID, P)
+    F = features(GRID, P)
     m = model.train_targets.shape[0]
     means, stds = [], []
     n_chunks = 0
@@ -133,7 +134,7 @@ def bench_fit(sizes, gpy_full_max, gpy_steps, seed):
         Y = pendulum_map(X)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            gp = GPSurrogate.fit(X, Y, GRID, seed=seed)
+            gp = fit_gp(X, Y, GRID, seed=seed)
         ours = gp.info["fit_seconds"]
         ours_rmse = gp.rmse(Xt, Yt)
         mean, std = gp.predict(Xt)
@@ -162,7 +163,7 @@ def bench_fit(sizes, gpy_full_max, gpy_steps, seed):
 def bench_predict(n_pairs, sizes, gpy_full_max, seed):
     X = sample_states(GRID, n_pairs, seed=seed)
     Y = pendulum_map(X)
-    gp = GPSurrogate.fit(X, Y, GRID, seed=seed)
+    gp = fit_gp(X, Y, GRID, seed=seed)
     model, lik, _, _ = gpytorch_fit(X, Y, 5)
     rows = []
     for p in sizes:

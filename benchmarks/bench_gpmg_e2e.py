@@ -12,7 +12,8 @@ import time
 import torch
 from rl_roa.envs.closed_loop import closed_loop_map, default_grid
 
-from rl_roa import GPMap, GPSurrogate, analyze, rollout_pairs, sample_states
+from rl_roa import GPMap, analyze, rollout_pairs, sample_states
+from rl_roa.gp import fit as fit_gp
 
 
 def main() -> None:
@@ -26,7 +27,7 @@ def main() -> None:
     grid = default_grid("rl_roa/Pendulum-v0", subdiv=args.subdiv)
     pairs = rollout_pairs(phi, sample_states(grid, args.pairs, seed=0), grid)
     t = time.perf_counter()
-    gp = GPSurrogate.fit(pairs.X, pairs.Y, grid, seed=0, max_fit_pairs=args.max_fit_pairs)
+    gp = fit_gp(pairs.X, pairs.Y, grid, seed=0, max_fit_pairs=args.max_fit_pairs)
     fit = time.perf_counter() - t
     res = analyze(GPMap(gp, 0.95, escaped=pairs.escaped), grid)
     stages = {"fit": fit, **res.seconds}

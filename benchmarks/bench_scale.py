@@ -67,8 +67,9 @@ def main(argv=None) -> dict:
     warnings.simplefilter("ignore")
     from rl_roa.envs.closed_loop import closed_loop_map, default_grid
 
-    from rl_roa import GPMap, GPSurrogate, TrueMap, analyze
+    from rl_roa import GPMap, TrueMap, analyze
     from rl_roa.data import rollout_pairs, sample_states
+    from rl_roa.gp import fit as fit_gp
     from rl_roa.refine import goal_attractor
 
     load = os.getloadavg()
@@ -93,7 +94,7 @@ def main(argv=None) -> dict:
         pairs = rollout_pairs(phi, sample_states(grid, args.samples, seed=0), grid)
         seconds["data"] = time.perf_counter() - t
         t = time.perf_counter()
-        gp = GPSurrogate.fit(pairs.X, pairs.Y, grid, seed=0)
+        gp = fit_gp(pairs.X, pairs.Y, grid, seed=0)
         seconds["fit"] = time.perf_counter() - t
         box_map = GPMap(gp, confidence=0.95, padding=args.padding, escaped=pairs.escaped)
         out["pairs"] = int(pairs.n_pairs)

@@ -1,11 +1,11 @@
 """Exact GP against the inducing-point SVGP: fit time, prediction time and held-out RMSE.
 
-Both through :meth:`rl_roa.surrogate.GPSurrogate.fit` (``method="exact"`` /
+Both through :func:`rl_roa.gp.fit` (``method="exact"`` /
 ``method="svgp"``) on the damped-pendulum map of ``bench_gp.py`` (2-D, angle periodic,
 images lifted), N = 2,000 … 20,000 pairs (scrambled Sobol), held-out RMSE and the share of
 held-out truths inside mu ± 1.96 sigma on 4,000 uniform states, prediction time on 65,536
 points (a 2^16 grid's cell centres). The exact GP runs ML-II on 1,000 pairs and conditions on
-all of them (above 5,000 pairs it subsamples 5,000: ``inducing_threshold``); the exact column
+all of them (above 5,000 pairs it subsamples 5,000: ``subsample_above``); the exact column
 is skipped above ``--exact-max``. One torch thread.
 
 Usage::
@@ -27,7 +27,8 @@ import torch
 from bench_gp import GRID, pendulum_map
 
 from rl_roa.data import sample_states
-from rl_roa.surrogate import GPFitWarning, GPSurrogate
+from rl_roa.gp import GPFitWarning
+from rl_roa.gp import fit as fit_gp
 
 
 def run(method: str, n: int, Xt, Yt, P, n_inducing: int) -> dict:
@@ -36,7 +37,7 @@ def run(method: str, n: int, Xt, Yt, P, n_inducing: int) -> dict:
     t = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", GPFitWarning)
-        gp = GPSurrogate.fit(X, Y, GRID, method=method, n_inducing=n_inducing)
+        gp = fit_gp(X, Y, GRID, method=method, n_inducing=n_inducing)
     fit = time.perf_counter() - t
     mean, std = gp.predict(Xt)
     err = GRID.wrap_difference(Yt - mean)
