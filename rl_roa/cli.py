@@ -378,8 +378,8 @@ def _analyze_model(args, settings, record, system, grid, phi, truth, t_truth, ou
     """
     from rl_roa import analyze
     from rl_roa.audit import audit_certificate
-    from rl_roa.dynamics_model import DynamicsModel, system_outside
     from rl_roa.goal import goal_attractor
+    from rl_roa.gp.dynamics import DynamicsModel, system_outside
 
     if args.data is None:
         raise UsageError("--source model needs --data transitions.npz")

@@ -21,12 +21,13 @@ from rl_roa.audit import strict_fallback
 from rl_roa.counterexamples import Counterexamples, search_counterexamples
 from rl_roa.data import Pairs, rollout_pairs, sample_states
 from rl_roa.goal import goal_attractor
+from rl_roa.gp import GPSurrogate
+from rl_roa.gp import fit as fit_gp
 from rl_roa.grid import Grid
 from rl_roa.maps import GPMap
 from rl_roa.progress import progress
 from rl_roa.result import AnalysisResult
 from rl_roa.settings import GPMGSettings
-from rl_roa.surrogate import GPSurrogate
 
 __all__ = ["STRATEGIES", "GPMGResult", "gpmg", "propose_states"]
 
@@ -254,7 +255,7 @@ class _Rounds:
         s, pairs = self.settings, self.pairs
         t = time.perf_counter()
         if self.gp is None or r % s.refit_every == 0:
-            self.gp = GPSurrogate.fit(pairs.X, pairs.Y, self.grid, **self.fit_kwargs)
+            self.gp = fit_gp(pairs.X, pairs.Y, self.grid, **self.fit_kwargs)
         else:
             self.gp = self.gp.condition(pairs.X, pairs.Y)
         t_fit = time.perf_counter() - t
@@ -523,7 +524,7 @@ def gpmg(
     rule, escape : str
         Passed to :func:`rl_roa.analyze`.
     fit_kwargs : dict, optional
-        Passed to :meth:`GPSurrogate.fit`.
+        Passed to :func:`rl_roa.gp.fit`.
     refit_every : int, default 10
         Hyperparameters are re-fitted (ML-II) every this many rounds; in between the GP is
         only conditioned on the new pairs (:meth:`GPSurrogate.condition`), which costs one
