@@ -23,7 +23,8 @@ import gymnasium as gym
 import numpy as np
 import rl_roa.envs  # noqa: F401  (registers rl_roa/Acrobot-v0)
 import torch
-from rl_roa.callbacks import PolicyFunction, RoACallback, TransitionRecorder
+from rl_roa.callbacks import RoACallback, TransitionRecorder
+from rl_roa.callbacks.closed_loop import PolicyFunction
 from stable_baselines3 import SAC
 from stable_baselines3.common.vec_env import DummyVecEnv
 

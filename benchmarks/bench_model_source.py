@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from rl_roa.callbacks import policy_controller
+from rl_roa.callbacks.policy import policy_controller
 from rl_roa.envs.adapters import StockPendulumLQR
 from rl_roa.envs.closed_loop import as_system, closed_loop_map, default_grid
 from rl_roa.envs.controllers import get_controller

@@ -3,12 +3,11 @@
 Both sides get the same box map (DESIGN §5): the bounding box of the time-τ map at the
 corners and the centre of each cell, θ lifted next to the centre image, padded by one cell.
 The map is ``rl_roa.envs.closed_loop_map("rl_roa/Pendulum-v0", "lqr", tau=1.0)`` (RK4 with
-sim_dt = 0.01 s, control held for the env's 0.05 s period); ``tests/_systems.py`` falls back
-to its own copy of the dynamics if ``rl_roa.envs`` does not import. rl-roa evaluates the map
-once per grid vertex and cell centre (``TrueMap``); cmgdb gets the natural batch rect
-function (``2**M + 1`` evaluations a cell). Both drop the part of an image that leaves X
-(``escape="ignore"``), so their Morse graphs must be identical: the ``same`` column checks
-the Morse sets (as cell sets) and the transitively reduced edges.
+sim_dt = 0.01 s, control held for the env's 0.05 s period). rl-roa evaluates the map once
+per grid vertex and cell centre (``TrueMap``); cmgdb gets the natural batch rect function
+(``2**M + 1`` evaluations a cell, :mod:`rl_roa.cmgdb`). Both drop the part of an image that
+leaves X (``escape="ignore"``), so their Morse graphs must be identical: the ``same`` column
+checks the Morse sets (as cell sets) and the transitively reduced edges.
 
 Columns: ``map`` = our map stage (its share inside ``step`` in ``eval``), ``b→c`` box →
 cells (``Grid.boxes_to_cells``), ``csr`` the rest of ``cell_graph`` (index ranges, CSR build),
@@ -32,24 +31,28 @@ import functools
 import os
 import platform
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import networkx as nx
 import numpy as np
 import scipy
+from rl_roa.envs import closed_loop_map, default_grid
 
 import rl_roa
 import rl_roa.morse
 from rl_roa import TrueMap, analyze
+from rl_roa.cmgdb import corner_centre_rect_map, morse_set_cells, uniform_model
 from rl_roa.grid import Grid
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
-import _systems as S  # noqa: E402  (shared closed-form systems; swap for rl_roa.envs later)
-
 PADDING = 1.0
+PENDULUM = "rl_roa/Pendulum-v0"
+
+
+def pendulum_lqr(subdiv: int, tau: float = 1.0) -> tuple:
+    """The pendulum-LQR time-τ map and its grid of ``2**subdiv`` cells."""
+    return closed_loop_map(PENDULUM, "lqr", tau=tau), default_grid(PENDULUM, subdiv=subdiv)
 
 
 class Timers(dict):
@@ -95,23 +98,24 @@ def run_ours(step, grid: Grid) -> tuple[rl_roa.AnalysisResult, Timers]:
     timed_step = timed(step, timers, "eval")
     with stage_timers(timers):
         t, c = time.perf_counter(), time.process_time()
+        # cmgdb covers every image box in full: no cap sending wide images to the sink.
         res = analyze(
-            TrueMap(timed_step, padding=PADDING), grid, escape="ignore", **S.ANALYZE_AS_CMGDB
+            TrueMap(timed_step, padding=PADDING), grid, escape="ignore", max_image_cells=None
         )
         timers["total"] = time.perf_counter() - t
         timers["cpu"] = time.process_time() - c
     return res, timers
 
 
-def run_cmgdb(step, grid: Grid, subdiv: int, chunk: int | None):
+def run_cmgdb(step, grid: Grid, chunk: int | None):
     """cmgdb end to end; ``chunk`` rectangles per batch call (None: cmgdb's default)."""
     import CMGDB
 
     timers = Timers()
-    rect_map = timed(S.corner_centre_rects(step, grid, PADDING), timers, "eval")
+    rect_map = timed(corner_centre_rect_map(step, grid, PADDING), timers, "eval")
     kwargs = {} if chunk is None else {"batch_chunk_size": chunk}
     t, c = time.perf_counter(), time.process_time()
-    model = S.cmgdb_model(grid, subdiv, rect_map)
+    model = uniform_model(grid, rect_map)
     morse_graph, _ = CMGDB.ComputeMorseGraph(model, **kwargs)
     timers["total"] = time.perf_counter() - t
     timers["cpu"] = time.process_time() - c
@@ -123,7 +127,7 @@ def compare_morse_graphs(grid: Grid, ours: nx.DiGraph, theirs) -> str:
     """``"yes"`` if Morse sets (as cell sets) and reduced edges agree, else what differs."""
     key = lambda cells: frozenset(np.asarray(cells).tolist())  # noqa: E731
     a = nx.relabel_nodes(ours, {n: key(c) for n, c in ours.nodes(data="cells")})
-    sets = S.cmgdb_morse_sets(grid, theirs)
+    sets = morse_set_cells(grid, theirs)
     b = nx.DiGraph()
     b.add_nodes_from(key(c) for c in sets)
     b.add_edges_from((key(sets[u]), key(sets[v])) for u, v in theirs.edges())
@@ -201,7 +205,6 @@ def main(argv=None) -> int:
     import CMGDB  # noqa: F401  (fail early if missing)
 
     chunks = [None if c == "default" else int(c) for c in args.cmgdb_chunks.split(",")]
-    step, source = S.pendulum_lqr_map(tau=1.0)
     load_before = uptime()
     cm_cols = "".join(f"cmgdb[{chunk_label(c)}] s (eval) | ratio | " for c in chunks)
     header = (
@@ -213,7 +216,7 @@ def main(argv=None) -> int:
     print(header)
     print(rule)
     for subdiv in range(args.min_subdiv, args.max_subdiv + 1, args.step):
-        grid = S.pendulum_grid(subdiv)
+        step, grid = pendulum_lqr(subdiv)
         reps = args.repeat if subdiv <= 14 else 1
         best_ours = None
         best_cm: dict = {}
@@ -222,7 +225,7 @@ def main(argv=None) -> int:
             if best_ours is None or t_ours["total"] < best_ours[1]["total"]:
                 best_ours = (res, t_ours)
             for chunk in chunks:
-                mg, t_cm = run_cmgdb(step, grid, subdiv, chunk)
+                mg, t_cm = run_cmgdb(step, grid, chunk)
                 if chunk not in best_cm or t_cm["total"] < best_cm[chunk][1]["total"]:
                     best_cm[chunk] = (mg, t_cm)
         res, t_ours = best_ours
@@ -260,7 +263,7 @@ def main(argv=None) -> int:
         f"- load after: `{load_after}`",
         f"- python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__},"
         f" rl-roa {rl_roa.__version__}, cmgdb {version('cmgdb')}",
-        f"- rl-roa commit {git_state()}; dynamics from `{source}`",
+        f"- rl-roa commit {git_state()}; dynamics from `rl_roa.envs`",
         f"- best of {args.repeat} up to 2^14 cells, one run above",
         "",
         "Pendulum under saturated LQR (RK4 sim_dt 0.01 s; `rl_roa.envs` holds the control "

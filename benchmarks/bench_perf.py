@@ -81,8 +81,7 @@ def bench_engines(quick: bool, repeats: int = 3) -> list[dict]:
     for name, (step, lower, upper, full, small) in SYSTEMS.items():
         for subdiv in small if quick else full:
             if step is None:
-                step_, _ = BM.S.pendulum_lqr_map(tau=1.0)
-                grid = BM.S.pendulum_grid(subdiv)
+                step_, grid = BM.pendulum_lqr(subdiv)
             else:
                 step_ = step
                 grid = Grid.from_subdiv(lower, upper, subdiv)
@@ -92,7 +91,7 @@ def bench_engines(quick: bool, repeats: int = 3) -> list[dict]:
                 if best_ours is None or run[1]["total"] < best_ours[1]["total"]:
                     best_ours = run
                 del run
-                run = BM.run_cmgdb(step_, grid, subdiv, 2048)
+                run = BM.run_cmgdb(step_, grid, 2048)
                 if best_theirs is None or run[1]["total"] < best_theirs[1]["total"]:
                     best_theirs = run
                 del run

@@ -24,9 +24,3 @@ def pinned_threads():
     torch.set_num_threads(THREADS)
     yield
     torch.set_num_threads(threads)
-
-
-@pytest.fixture
-def one_thread(pinned_threads):
-    """Former name of :func:`pinned_threads` (kept for tests written against it)."""
-    yield

@@ -12,16 +12,9 @@ import numpy as np
 import pytest
 import rl_roa.envs  # noqa: F401  (registers rl_roa/... ids)
 import torch
-from _sb3 import state_dict_copy
-from rl_roa.callbacks import (
-    ClosedLoopMap,
-    PolicyFunction,
-    RoAAnalysisWarning,
-    RoACallback,
-    TransitionRecorder,
-    resolve_system,
-    simulated_ground_truth,
-)
+from rl_roa.callbacks import RoAAnalysisWarning, RoACallback, TransitionRecorder
+from rl_roa.callbacks.closed_loop import PolicyFunction
+from rl_roa.callbacks.roa_callback import simulated_ground_truth
 from rl_roa.callbacks.training import (
     TrainConfig,
     make_training_vec_env,
@@ -29,38 +22,17 @@ from rl_roa.callbacks.training import (
     seed_everything,
     train_sac,
 )
+from rl_roa.envs.closed_loop import resolve_system
 from stable_baselines3 import SAC
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from rl_roa import Grid, GridTooLargeError
+from rl_roa import ClosedLoopMap, Grid, GridTooLargeError
 from tests.numerics import THREADS
+from tests.sb3 import FAST, events, state_dict_copy, tiny_model
 
 torch.set_num_threads(THREADS)
 ROOT = Path(__file__).resolve().parents[1]
-# Small but real: a tiny network, a few hundred steps, a small probe set.
-FAST = {"probe_budget": 2_000, "max_probe": 48, "n_holdout": 8, "max_recorded_pairs": 64}
-
-
-def _sac(env, tmp_path, **kwargs):
-    return SAC(
-        "MlpPolicy",
-        env,
-        policy_kwargs={"net_arch": [16]},
-        learning_starts=100,
-        batch_size=64,
-        tensorboard_log=str(tmp_path / "tb"),
-        seed=0,
-        **kwargs,
-    )
-
-
-def _events(tmp_path) -> EventAccumulator:
-    (run,) = (tmp_path / "tb").iterdir()
-    ea = EventAccumulator(str(run), size_guidance={"scalars": 0, "images": 0})
-    ea.Reload()
-    return ea
 
 
 def _plugin_tags(tmp_path, plugin: str) -> list[str]:
@@ -90,9 +62,9 @@ def test_training_logs_roa_metrics_figure_and_report(env_id, tmp_path):
         grid=grid,
         **FAST,
     )
-    _sac(env, tmp_path).learn(600, callback=cb)
+    tiny_model("SAC", env, tmp_path).learn(600, callback=cb)
 
-    ea = _events(tmp_path)
+    ea = events(tmp_path)
     scalars = set(ea.Tags()["scalars"])
     for key in (
         "coverage",
@@ -149,7 +121,7 @@ def test_subproc_vec_env_callback_sees_both_envs(tmp_path):
         eval_every_timesteps=300, source="recorded", final_analysis=False, grid=grid, **FAST
     )
     try:
-        _sac(venv, tmp_path).learn(300, callback=cb)
+        tiny_model("SAC", venv, tmp_path).learn(300, callback=cb)
     finally:
         venv.close()
     (entry,) = cb.history
@@ -157,19 +129,19 @@ def test_subproc_vec_env_callback_sees_both_envs(tmp_path):
     assert entry["recorded_envs"] == 2
     # 150 transitions in each env, episodes of 200: 150 - 20 + 1 segments of tau = 1 s each.
     assert entry["recorded_pairs"] == 64  # the newest 32 of each env (max_recorded_pairs)
-    ea = _events(tmp_path)
+    ea = events(tmp_path)
     assert [e.value for e in ea.Scalars("roa/recorded_envs")] == [2.0]
 
 
 def test_failing_analysis_is_logged_and_training_completes(tmp_path):
     env = TransitionRecorder(gym.make("rl_roa/Pendulum-v0"))
     cb = RoACallback(eval_freq=150, memory_limit=1, log_path=tmp_path / "roa", **FAST)
-    model = _sac(env, tmp_path)
+    model = tiny_model("SAC", env, tmp_path)
     with pytest.warns(RoAAnalysisWarning, match="GridTooLargeError"):
         model.learn(300, callback=cb)
     assert model.num_timesteps == 300
     assert cb.failures == 2 and all("error" in h for h in cb.history)
-    ea = _events(tmp_path)
+    ea = events(tmp_path)
     assert [(e.step, e.value) for e in ea.Scalars("roa/failures")] == [(150, 1.0), (300, 2.0)]
     assert "roa/coverage" not in ea.Tags()["scalars"]
     hist = np.load(tmp_path / "roa" / "evaluations.npz")
@@ -180,7 +152,7 @@ def test_strict_reraises(tmp_path):
     env = TransitionRecorder(gym.make("rl_roa/Pendulum-v0"))
     cb = RoACallback(eval_freq=150, memory_limit=1, strict=True, **FAST)
     with pytest.raises(GridTooLargeError):
-        _sac(env, tmp_path).learn(300, callback=cb)
+        tiny_model("SAC", env, tmp_path).learn(300, callback=cb)
 
 
 def test_eval_freq_counts_calls_and_warns_with_several_envs(tmp_path):
@@ -188,17 +160,17 @@ def test_eval_freq_counts_calls_and_warns_with_several_envs(tmp_path):
     grid = resolve_system("rl_roa/Pendulum-v0").default_grid(16)
     cb = RoACallback(eval_freq=100, final_analysis=False, grid=grid, **FAST)
     with pytest.warns(UserWarning, match="eval_every_timesteps"):
-        _sac(venv, tmp_path).learn(400, callback=cb)
+        tiny_model("SAC", venv, tmp_path).learn(400, callback=cb)
     assert [h["timesteps"] for h in cb.history] == [200, 400]  # a call is 2 timesteps
     cb = RoACallback(eval_every_timesteps=150, final_analysis=False, grid=grid, **FAST)
-    _sac(venv, tmp_path).learn(400, callback=cb)
+    tiny_model("SAC", venv, tmp_path).learn(400, callback=cb)
     assert [h["timesteps"] for h in cb.history] == [150, 300]
 
 
 @pytest.mark.parametrize("env_id", ["Pendulum-v1", "rl_roa/Pendulum-v0"])
 def test_policy_function_matches_model_predict(env_id, tmp_path):
     env = gym.make(env_id)
-    model = _sac(env, tmp_path)
+    model = tiny_model("SAC", env, tmp_path)
     system = resolve_system(env)
     states = np.array([[0.3, -1.0], [-2.5, 2.0], [3.0, 0.1]])
     want, _ = model.predict(system.obs_from_state(states), deterministic=True)
@@ -246,7 +218,7 @@ def test_constructor_validation(kwargs, error):
 def test_recorded_source_needs_the_recorder(tmp_path):
     cb = RoACallback(eval_freq=100, source="recorded", **FAST)
     with pytest.raises(ValueError, match="TransitionRecorder"):
-        _sac(gym.make("rl_roa/Pendulum-v0"), tmp_path).learn(10, callback=cb)
+        tiny_model("SAC", gym.make("rl_roa/Pendulum-v0"), tmp_path).learn(10, callback=cb)
 
 
 def test_train_sac_saves_policy_and_report(tmp_path):
@@ -359,7 +331,7 @@ def test_train_script_smoke(tmp_path):
 
 
 def test_refinement_rounds_add_pairs_and_probes_are_fixed(tmp_path):
-    model = _sac(gym.make("rl_roa/Pendulum-v0"), tmp_path)
+    model = tiny_model("SAC", gym.make("rl_roa/Pendulum-v0"), tmp_path)
     grid = resolve_system("rl_roa/Pendulum-v0").default_grid(32)
     cb = RoACallback(refine_rounds=1, refine_points=8, grid=grid, **FAST)
     cb.init_callback(model)
@@ -375,7 +347,7 @@ def test_policy_is_queried_through_vec_normalize(tmp_path):
     from stable_baselines3.common.vec_env import VecNormalize
 
     venv = VecNormalize(make_vec_env("rl_roa/Pendulum-v0", n_envs=1, seed=0))
-    model = _sac(venv, tmp_path)
+    model = tiny_model("SAC", venv, tmp_path)
     model.learn(150)  # updates obs_rms
     grid = resolve_system("rl_roa/Pendulum-v0").default_grid(16)
     cb = RoACallback(grid=grid, **FAST)

@@ -10,14 +10,17 @@ import numpy as np
 import pytest
 import rl_roa.envs  # noqa: F401  (registers rl_roa/... ids)
 import torch
-from _sb3 import FAST, events, state_dict_copy, tiny_model
-from rl_roa.callbacks import PolicyFunction, RoACallback, policy_sha256, resolve_system
+from rl_roa.callbacks import RoACallback
+from rl_roa.callbacks.closed_loop import PolicyFunction
+from rl_roa.callbacks.selection import policy_sha256
+from rl_roa.envs.closed_loop import resolve_system
 from stable_baselines3 import SAC
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import VecNormalize
 
 from tests.numerics import THREADS
+from tests.sb3 import FAST, events, state_dict_copy, tiny_model
 
 torch.set_num_threads(THREADS)
 ENV_ID = "rl_roa/Pendulum-v0"

@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 import rl_roa.envs  # noqa: F401  (registers rl_roa/... ids)
 import torch
-from _sb3 import events, tiny_model
-from rl_roa.callbacks import RoACallback, TransitionRecorder, resolve_system
+from rl_roa.callbacks import RoACallback, TransitionRecorder
+from rl_roa.envs.closed_loop import resolve_system
 
 from rl_roa import Grid
 from tests.numerics import THREADS
+from tests.sb3 import events, tiny_model
 
 torch.set_num_threads(THREADS)
 ENV_ID = "rl_roa/Pendulum-v0"

@@ -9,19 +9,14 @@ import numpy as np
 import pytest
 import rl_roa.envs  # noqa: F401  (registers rl_roa/... ids)
 import torch
-from _sb3 import ALGOS, FAST, events, state_dict_copy, tiny_model
-from rl_roa.callbacks import (
-    RoAAnalysisWarning,
-    RoACallback,
-    StopTrainingOnCoverage,
-    package_versions,
-    policy_sha256,
-    resolve_system,
-)
+from rl_roa.callbacks import RoAAnalysisWarning, RoACallback, StopTrainingOnCoverage
+from rl_roa.callbacks.selection import package_versions, policy_sha256
+from rl_roa.envs.closed_loop import resolve_system
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 
 from tests.numerics import THREADS
+from tests.sb3 import ALGOS, FAST, events, state_dict_copy, tiny_model
 
 torch.set_num_threads(THREADS)
 ENV_ID = "rl_roa/Pendulum-v0"

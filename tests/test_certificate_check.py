@@ -9,8 +9,8 @@ from rl_roa.callbacks import RoACallback
 from rl_roa.callbacks.roa_callback import RoAAnalysisWarning
 from rl_roa.envs.closed_loop import default_grid
 
-from tests._sb3 import FAST, events, tiny_model
 from tests.numerics import THREADS
+from tests.sb3 import FAST, events, tiny_model
 
 ENV_ID = "rl_roa/Pendulum-v0"
 torch.set_num_threads(THREADS)

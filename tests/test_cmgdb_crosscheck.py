@@ -21,20 +21,30 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import _systems as S
 import networkx as nx
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from rl_roa.envs import closed_loop_map, default_grid
 
 import rl_roa.grid
 from rl_roa import Grid, TrueMap, analyze
 from rl_roa.analysis import AnalysisResult
+from rl_roa.cmgdb import corner_centre_rect_map, morse_set_cells, uniform_model
 from rl_roa.morse import cell_graph, morse_decomposition
+from tests.systems import (
+    BISTABLE_LOWER,
+    BISTABLE_UPPER,
+    bistable,
+    local_pendulum_lqr_map,
+    pendulum_grid,
+)
 
 CMGDB = pytest.importorskip("CMGDB")
 
 PADDING = 1.0  # cells
+# cmgdb covers every image box in full: no cap sending wide images to the sink.
+AS_CMGDB = {"max_image_cells": None}
 TIE_TOL = 1e-9  # cell widths: closer than this to touching counts as a rounding tie
 
 CASES = [
@@ -60,19 +70,18 @@ class Run:
 
 def _system(name: str, subdiv: int):
     if name == "bistable":
-        grid = Grid.from_subdiv(S.BISTABLE_LOWER, S.BISTABLE_UPPER, subdiv)
-        return S.bistable_map(tau=1.5), grid
+        return bistable, Grid.from_subdiv(BISTABLE_LOWER, BISTABLE_UPPER, subdiv)
     if name == "pendulum-local":
-        return S.local_pendulum_lqr_map(tau=1.0), S.pendulum_grid(subdiv)
-    step, _source = S.pendulum_lqr_map(tau=1.0)
-    return step, S.pendulum_grid(subdiv)
+        return local_pendulum_lqr_map(tau=1.0), pendulum_grid(subdiv)
+    step = closed_loop_map("rl_roa/Pendulum-v0", "lqr", tau=1.0)
+    return step, default_grid("rl_roa/Pendulum-v0", subdiv=subdiv)
 
 
 def _run(name: str, subdiv: int) -> Run:
     step, grid = _system(name, subdiv)
-    ours = analyze(TrueMap(step, padding=PADDING), grid, escape="ignore", **S.ANALYZE_AS_CMGDB)
+    ours = analyze(TrueMap(step, padding=PADDING), grid, escape="ignore", **AS_CMGDB)
 
-    rect_map = S.corner_centre_rects(step, grid, PADDING, snap=True)
+    rect_map = corner_centre_rect_map(step, grid, PADDING, snap=True)
     seen_rects, seen_images, memo = [], [], {}
 
     def recording(rects):
@@ -86,7 +95,7 @@ def _run(name: str, subdiv: int) -> Run:
             seen_images.append(memo[key])
         return memo[key]
 
-    model = S.cmgdb_model(grid, subdiv, recording)
+    model = uniform_model(grid, recording)
     morse_graph, map_graph = CMGDB.ComputeMorseGraph(model, cache_map_graph=True)
     return Run(
         name,
@@ -119,7 +128,7 @@ def _our_morse_graph(run: Run) -> nx.DiGraph:
 
 
 def _cmgdb_morse_graph(run: Run) -> nx.DiGraph:
-    sets = S.cmgdb_morse_sets(run.grid, run.morse_graph)
+    sets = morse_set_cells(run.grid, run.morse_graph)
     g = nx.DiGraph()
     g.add_nodes_from(_key(c) for c in sets)
     g.add_edges_from((_key(sets[u]), _key(sets[v])) for u, v in run.morse_graph.edges())
@@ -145,7 +154,7 @@ def check_same_box_map(run: Run):
 
 
 def check_same_morse_sets(run: Run):
-    theirs = S.cmgdb_morse_sets(run.grid, run.morse_graph)
+    theirs = morse_set_cells(run.grid, run.morse_graph)
     ours = [c for _, c in run.ours.morse_graph.nodes(data="cells")]
     assert len(ours) == len(theirs) == run.morse_graph.num_vertices()
     assert sorted(map(len, ours)) == sorted(map(len, theirs))
@@ -172,7 +181,7 @@ def check_attractors_are_cmgdb_minimal_nodes(run: Run):
 
 
 def check_conservative_escape_gives_the_same_morse_graph(run: Run):
-    cells = cell_graph(run.grid, run.ours.images, escape="conservative", **S.CELL_GRAPH_AS_CMGDB)
+    cells = cell_graph(run.grid, run.ours.images, escape="conservative", **AS_CMGDB)
     dec = morse_decomposition(cells, run.grid)
     a = nx.relabel_nodes(dec.graph, {n: _key(c) for n, c in dec.graph.nodes(data="cells")})
     b = _our_morse_graph(run)

@@ -18,7 +18,7 @@ def _scalars(result, tag: str) -> list:
     return ea.Scalars(tag)
 
 
-def test_demo_logs_coverage_at_each_evaluation(tmp_path, one_thread, capsys):
+def test_demo_logs_coverage_at_each_evaluation(tmp_path, pinned_threads, capsys):
     """Every evaluation's coverage lands in TensorBoard at its timestep, and files exist."""
     result = run_demo(
         tmp_path,
@@ -68,7 +68,7 @@ def test_goal_pull_adds_the_distance_in_half_widths():
 
 
 @pytest.mark.slow
-def test_demo_coverage_rises_from_zero(tmp_path, one_thread):
+def test_demo_coverage_rises_from_zero(tmp_path, pinned_threads):
     """The demo's own settings, stopped at 4,000 steps: 0 at first, then a certificate.
 
     The run is deterministic for a seed (the callback leaves SAC's random stream alone),

@@ -251,7 +251,7 @@ def test_pendulum_v1_sac_certified_from_its_own_training_transitions(monkeypatch
     pytest.importorskip("stable_baselines3")
     from pathlib import Path
 
-    from rl_roa.callbacks import policy_controller
+    from rl_roa.callbacks.policy import policy_controller
 
     from rl_roa.cli import load_transitions
 

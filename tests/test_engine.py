@@ -1,12 +1,11 @@
 """Engine on closed-form systems whose Morse graphs are known."""
 
-import sys
-
 import networkx as nx
 import numpy as np
 import pytest
 
-from rl_roa import BoxImages, Grid, GridTooLargeError, TrueMap, analyze
+from rl_roa import Grid, GridTooLargeError, TrueMap, analyze
+from rl_roa.maps import BoxImages
 from tests.systems import bistable, rotation, spiral
 
 
@@ -175,18 +174,6 @@ def test_more_than_64_morse_sets():
     assert len(res.attractors) == 64
     assert np.all(res.labels >= 0)
     assert all(res.coverage(a) == 4 / 256 for a in res.attractors)
-
-
-def test_engine_imports_without_sb3():
-    import subprocess
-
-    code = (
-        "import sys; import rl_roa, rl_roa.analysis, rl_roa.maps, rl_roa.morse, rl_roa.roa;"
-        "import rl_roa.refine, rl_roa.settings;"
-        "bad = [m for m in sys.modules if m.startswith(('stable_baselines3', 'rl_roa.envs',"
-        " 'rl_roa.callbacks'))]; assert not bad, bad"
-    )
-    subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def test_short_tau_warns_with_the_displacement():

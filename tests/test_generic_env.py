@@ -7,7 +7,6 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
-from _sb3 import events, tiny_model
 from gymnasium import spaces
 from rl_roa.callbacks import RoAAnalysisWarning, RoACallback, TransitionRecorder
 from rl_roa.callbacks.closed_loop import PolicyFunction, resolve_system
@@ -16,6 +15,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from rl_roa.closed_loop import ClosedLoopMap
 from rl_roa.system import SimulatorSystem, UnknownStateError, detect_periodic
+from tests.sb3 import events, tiny_model
 
 POLICIES = Path(__file__).resolve().parents[1] / "train" / "policies"
 

@@ -169,10 +169,12 @@ def test_acrobot_swing_up_certified_when_followed_outside_x(tmp_path, capsys):
 
 def test_goal_attractor_falls_back_to_the_goal_box_not_its_centre():
     """The saturated pendulum's three attractors: upright, and tilted at θ ≈ ±2.09."""
-    from rl_roa.refine import goal_attractor
-    from tests._systems import pendulum_grid, pendulum_lqr_map
+    from rl_roa.envs import closed_loop_map, default_grid
 
-    res = analyze(pendulum_lqr_map(1.0)[0], pendulum_grid(12), padding=1.0)
+    from rl_roa.refine import goal_attractor
+
+    pend = "rl_roa/Pendulum-v0"
+    res = analyze(closed_loop_map(pend, "lqr", tau=1.0), default_grid(pend, subdiv=12), padding=1.0)
     assert len(res.attractors) == 3
     upright = res.node_containing([0.0, 0.0])
     tilted = res.node_containing([2.09, 0.0])

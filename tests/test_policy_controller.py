@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import rl_roa.envs  # noqa: F401  (registers rl_roa/... ids)
 import torch
-from rl_roa.callbacks import policy_controller, resolve_system
-from rl_roa.callbacks.policy import load_sb3_model, saved_algorithm
+from rl_roa.callbacks.policy import load_sb3_model, policy_controller, saved_algorithm
+from rl_roa.envs.closed_loop import resolve_system
 from stable_baselines3 import SAC, TD3
 
 from rl_roa.cli import load_controller

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import rl_roa.envs  # noqa: F401  (registers rl_roa/... ids)
 from gymnasium import spaces
-from rl_roa.callbacks import TransitionRecorder, transitions_to_trajectories
+from rl_roa.callbacks import TransitionRecorder
+from rl_roa.callbacks.recorder import transitions_to_trajectories
 from stable_baselines3.common.env_checker import check_env
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv

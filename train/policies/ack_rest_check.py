@@ -24,8 +24,8 @@ from __future__ import annotations
 import numpy as np
 import rl_roa.envs  # noqa: F401
 import torch
-from rl_roa.callbacks import policy_controller, resolve_system
-from rl_roa.envs.closed_loop import closed_loop_map, default_grid
+from rl_roa.callbacks.policy import policy_controller
+from rl_roa.envs.closed_loop import closed_loop_map, default_grid, resolve_system
 from rl_roa.envs.controllers import CorkePoseController
 from rl_roa.envs.ground_truth import ground_truth_roa
 

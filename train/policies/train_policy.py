@@ -36,7 +36,7 @@ import gymnasium as gym
 import numpy as np
 import rl_roa.envs  # noqa: F401  (registers the rl_roa/... ids)
 import torch
-from rl_roa.callbacks import PolicyFunction, resolve_system
+from rl_roa.callbacks.closed_loop import PolicyFunction
 from rl_roa.callbacks.training import TerminationPenalty, seed_everything
 
 
@@ -157,7 +157,7 @@ class GoalShaping(gym.Wrapper):
 
 def score(model, env_id: str, subdiv: int) -> dict[str, float]:
     """True-RoA share of X and the TopMG roa_ratio of the deterministic policy."""
-    from rl_roa.envs.closed_loop import closed_loop_map, default_grid
+    from rl_roa.envs.closed_loop import closed_loop_map, default_grid, resolve_system
     from rl_roa.envs.ground_truth import ground_truth_roa
 
     from rl_roa import TrueMap, analyze
