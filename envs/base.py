@@ -44,15 +44,9 @@ __all__ = [
 ]
 
 
-#: Sines and cosines come from torch (vectorised SLEEF kernels, ~1 ns an element here
-#: against ~9 ns for numpy's float64 ``sin``, which made the trigonometry most of an RK4 step
-#: of the pendulum and the acrobot) whenever torch runs single-threaded
-#: (``torch.set_num_threads(1)``, as the benchmarks do). With more threads its pool, woken
-#: for every small op, made them ~10x *slower* than numpy on a shared 2-core machine, and
-#: switching the global thread count per call cost all of the gain; so then numpy is used.
-#: The choice never depends on the batch size: torch's results do not depend on it either
-#: (checked elementwise), so a state's image is the same in any chunk (the two libraries
-#: differ by an ulp on ~0.2 % of inputs).
+#: Torch's vectorised sines beat numpy's only while torch runs single-threaded (its pool wakes
+#: for every small op), so it takes the trigonometry only then; its results do not depend on
+#: the batch size, so a state's image is the same in any chunk.
 _FORCED_TRIG: str | None = None  # set by using_trig
 
 

@@ -121,8 +121,8 @@ ROWS: tuple[Row, ...] = (
     Row(
         "land-toc",
         "Land (TOC)",
-        # v1: one absorbing landed state (v0's landed continuum touches the crashes, so
-        # no outer approximation has an attractor there; RESULTS.md §4).
+        # v1 lands in one absorbing state: v0's landed continuum touches the crashes, so no
+        # outer approximation has an attractor there.
         "rl_roa/LunarLander1D-v1",
         "toc",
         ("gpmg", "topmg"),
@@ -131,9 +131,8 @@ ROWS: tuple[Row, ...] = (
     Row(
         "ack-learned",
         "Ack (Learned, v1)",
-        # v1: a standstill band and a position goal (heading free). On v0's pose goal no
-        # forward-only car has an attractor a box outer approximation accepts, and the
-        # learned v0 car creeps around the goal (train/policies/README.md).
+        # v1 (a standstill band, a position goal): at v0's pose goal no forward-only car
+        # has an attractor that a box outer approximation accepts.
         "rl_roa/Ackermann-v1",
         str(POLICIES / "ackermann_park_sac.zip"),
         ("gpmg", "topmg"),
