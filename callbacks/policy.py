@@ -119,7 +119,7 @@ def policy_controller(
     path : str or Path
         Model zip (``model.save``) of SAC, TD3, PPO, DDPG or A2C with a ``Box`` action space.
     env_id : str, gymnasium.Env or system
-        The environment the policy controls (see :func:`rl_roa.callbacks.resolve_system`);
+        The environment the policy controls (see :func:`rl_roa.envs.closed_loop.resolve_system`);
         its ``obs_from_state`` turns states into the policy's observations.
     algo : str, optional
         See :func:`load_sb3_model`.
