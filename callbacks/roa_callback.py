@@ -57,6 +57,7 @@ from rl_roa.system import (
     complete_system,
     detect_periodic,
     infer_box,
+    termination_rule,
     visited_states,
 )
 
@@ -763,7 +764,12 @@ class RoACallback(BaseCallback):
             raise _NotReady(f"source='model' needs recorded transitions, the recorders hold {n}")
         states, nxt = tr["states"], tr["next_states"]
         periodic, plo, phi_ = detect_periodic(states, nxt)
-        lo, hi = infer_box(visited_states(tr), periodic, plo, phi_)
+        rewards = tr.get("rewards", ())
+        failures = len(rewards) != len(states) or (
+            termination_rule(tr["terminated"], rewards) == "sink"
+        )
+        visited, self.found["box_rule"] = visited_states(tr, failures=failures)
+        lo, hi = infer_box(visited, periodic, plo, phi_)
         obs_model = None
         obs = tr.get("observations")
         same = obs is not None and obs.shape == states.shape and np.allclose(obs, states, 1e-5)

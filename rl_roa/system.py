@@ -52,6 +52,7 @@ __all__ = [
     "state_access",
     "state_grid",
     "termination_rule",
+    "SURVIVAL_SECONDS",
     "visited_states",
     "wrap_states",
 ]
@@ -674,13 +675,54 @@ class SimulatorSystem:
             return np.where((x < box.low) & (x >= box.low - tol), box.low, x)
 
 
-def visited_states(tr: dict) -> np.ndarray:
-    """The recorded states an episode went on from: a terminal step's next state is not."""
+#: Seconds an episode must go on from a recorded state, before a failure termination, for
+#: the state to shape the inferred box (:func:`visited_states`).
+SURVIVAL_SECONDS = 5.0
+
+
+def _steps_to_failure(term: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """Steps from each row to its episode's failure termination (inf: none follows)."""
+    n = len(ends)
+    idx = np.where(ends, np.arange(n), n)
+    nxt = np.minimum.accumulate(idx[::-1])[::-1]  # the first episode end at or after each row
+    fails = np.append(term, False)[nxt]
+    return np.where(fails, nxt - np.arange(n), np.inf)
+
+
+def visited_states(
+    tr: dict, *, failures: bool = True, survive: float = SURVIVAL_SECONDS
+) -> tuple[np.ndarray, str]:
+    """The recorded states the box is inferred from, and the rule that chose them.
+
+    States an episode went on from (a terminal step's next state is not). When terminations
+    are failures (``failures``), only states from which the episode went on for at least
+    ``survive`` seconds before one: a state the behaviour policy (exploration included)
+    failed from soon after says where episodes end, not where a policy can keep the system;
+    a box spanning them is mostly a fall, which a few hundred probes cannot map. Halved until
+    at least a tenth of the states qualify.
+    """
+    x = np.asarray(tr["states"], dtype=np.float64)
     nxt = np.asarray(tr["next_states"], dtype=np.float64)
-    term = np.asarray(tr.get("terminated", np.zeros(len(nxt), bool)), dtype=bool)
-    if term.shape != (len(nxt),):
-        term = np.zeros(len(nxt), bool)
-    return np.concatenate([np.asarray(tr["states"], dtype=np.float64), nxt[~term]])
+    n = len(x)
+    term = np.asarray(tr.get("terminated", np.zeros(n, bool)), dtype=bool)
+    if term.shape != (n,):
+        term = np.zeros(n, bool)
+    trunc = np.asarray(tr.get("truncated", np.zeros(n, bool)), dtype=bool)
+    if trunc.shape != (n,):
+        trunc = np.zeros(n, bool)
+    dt = np.asarray(tr.get("dt", ()), dtype=np.float64)
+    dt = float(np.median(dt[np.isfinite(dt)])) if np.isfinite(dt).any() else np.nan
+    if not failures or not term.any() or not np.isfinite(dt) or dt <= 0:
+        return np.concatenate([x, nxt[~term]]), "states an episode went on from"
+    left = _steps_to_failure(term, term | trunc)
+    seconds = float(survive)
+    while seconds >= dt:
+        keep = left * dt >= seconds
+        if keep.sum() >= max(4, n // 10):
+            rule = f"states an episode went on from for at least {seconds:g} s before a failure"
+            return np.concatenate([x[keep], nxt[keep & ~term]]), rule
+        seconds /= 2
+    return np.concatenate([x, nxt[~term]]), "states an episode went on from"
 
 
 def complete_system(system: SimulatorSystem, transitions: dict | None) -> dict[str, Any]:
@@ -713,11 +755,12 @@ def complete_system(system: SimulatorSystem, transitions: dict | None) -> dict[s
                 found["periodic_detected"] = periodic.tolist()
         elif box is not None:
             plo, phi = box.low, box.high
-        if box is None:
-            system.with_box(*infer_box(visited_states(tr), system.periodic, plo, phi))
-            system.box_source = "recorded"
         if len(tr.get("rewards", ())) == len(states):
             system.terminal = termination_rule(tr["terminated"], tr["rewards"])
+        if box is None:
+            visited, found["box_rule"] = visited_states(tr, failures=system.terminal == "sink")
+            system.with_box(*infer_box(visited, system.periodic, plo, phi))
+            system.box_source = "recorded"
         obs = tr.get("observations")
         if system.needs_observation_model and obs is not None and obs.size:
             if len(obs) == len(states):
