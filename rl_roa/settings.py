@@ -22,11 +22,22 @@ from typing import Any
 __all__ = [
     "GENERIC",
     "GPMGSettings",
+    "METHODS",
+    "SOURCES",
     "recommended_settings",
     "recommended_source",
 ]
 
+#: The methods :func:`rl_roa.certify.certify` runs: GPMG, TopMG and the Lyapunov baselines.
+METHODS = ("gpmg", "topmg", "llqr", "lsos", "lnn")
+#: Where the certificate's data come from: rollouts of the true closed loop, or a GP of the
+#: recorded open-loop dynamics (:class:`rl_roa.dynamics_model.DynamicsModel`).
+SOURCES = ("probe", "model")
+
 _CHOICES = {
+    "method": METHODS,
+    "source": SOURCES,
+    "corners": ("mean", "samples"),
     "strategy": ("roa", "sigma", "uniform"),
     "targets": ("displacement", "image"),
     "escape": ("conservative", "ignore"),
@@ -84,6 +95,17 @@ class GPMGSettings:
         Simulated seconds of the ground truth (None: the system's ``DEFAULT_HORIZON``).
     truth_cells : int or None, default None
         Simulate the ground truth on this many random cells only (None: every cell).
+    method : {"gpmg", "topmg", "llqr", "lsos", "lnn"}, default "gpmg"
+        What :func:`rl_roa.certify.certify` runs.
+    source : {"probe", "model"}, default "probe"
+        GPMG's data: rollouts of the true closed loop, or a GP of recorded transitions.
+    model_pairs : int, default 200
+        ``source="model"``: transitions in the dynamics GP (the rest are held out).
+    corners : {"mean", "samples"}, default "mean"
+        ``source="model"``: the model map's corner images.
+    outside : {"escape", "clip"} or None, default None
+        ``source="model"``: model states beyond X go to the sink or are clipped onto X
+        (None: the system's rule, :func:`rl_roa.dynamics_model.system_outside`).
     """
 
     samples: int = 300
@@ -107,6 +129,11 @@ class GPMGSettings:
     follow_outside: bool = False
     truth_horizon: float | None = None
     truth_cells: int | None = None
+    method: str = "gpmg"
+    source: str = "probe"
+    model_pairs: int = 200
+    corners: str = "mean"
+    outside: str | None = None
 
     def __post_init__(self) -> None:
         for name, allowed in _CHOICES.items():
@@ -117,7 +144,9 @@ class GPMGSettings:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
-        for name in ("refit_every", "check_horizon", "subdiv"):
+        if self.outside not in (None, "escape", "clip"):
+            raise ValueError(f"outside must be None, 'escape' or 'clip', got {self.outside!r}")
+        for name in ("refit_every", "check_horizon", "subdiv", "model_pairs"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
