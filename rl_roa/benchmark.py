@@ -212,14 +212,6 @@ def _controller(row: Row, env_id: str):
     return load_controller(row.controller, env_id)
 
 
-def gpmg_kwargs(settings: GPMGSettings, goal) -> dict[str, Any]:
-    """``gpmg``'s keywords of ``settings``, with the GP anchored at the goal for images."""
-    kwargs = settings.gpmg_kwargs()
-    if settings.targets == "image":
-        kwargs["fit_kwargs"] = {"anchor": goal}
-    return kwargs
-
-
 def run_method(
     row: Row,
     method: str,
@@ -233,12 +225,11 @@ def run_method(
     """Run one method on one row and score it against the ground truth.
 
     ``settings`` replaces the row's (its env's recommendation) for a trial of other values;
-    a ``truth`` passed in must then have been simulated on the same grid.
+    a ``truth`` passed in must then have been simulated on the same grid. Returns the row,
+    the seed and the :attr:`rl_roa.certify.Certificate.metrics`.
     """
-    from rl_roa import TrueMap, analyze
+    from rl_roa.certify import certify
     from rl_roa.envs.closed_loop import closed_loop_map, default_grid
-    from rl_roa.refine import audit_certificate, audit_region, goal_attractor, gpmg
-    from rl_roa.roa import false_positive, roa_ratio
 
     settings = row.settings_for(quick=quick) if settings is None else settings
     grid = default_grid(row.env_id, subdiv=settings.subdiv)
@@ -248,73 +239,17 @@ def run_method(
     phi = closed_loop_map(
         row.env_id, controller, tau=settings.tau, stop_outside=not settings.follow_outside
     )
-    goal = phi.system.goal.center
-    halfwidth = phi.system.goal.halfwidth
-    t0 = time.perf_counter()
-    out: dict[str, Any] = {
-        "row": row.key,
-        "method": method,
-        "seed": seed,
-        "cells": grid.n_cells,
-        "tau": phi.tau,
-    }
-    if method == "topmg":
-        res = analyze(
-            TrueMap(phi, padding=settings.padding),
-            grid,
-            escape=settings.escape,
-            show_progress=show_progress,
-        )
-        node = goal_attractor(res, goal, halfwidth)
-        spent = phi.propagations  # the analysis; the audit's are reported apart
-        res, audited = audit_certificate(phi, res, node, settings, seed=seed)
-        out.update(audited)
-        est = res.labels == node if node is not None else np.zeros(grid.n_cells, bool)
-        out.update(morse_nodes=res.n_morse, attractors=len(res.attractors))
-    elif method == "gpmg":
-        run = gpmg(
-            phi,
-            grid,
-            goal_point=goal,
-            goal_halfwidth=halfwidth,
-            seed=seed,
-            show_progress=show_progress,
-            **gpmg_kwargs(settings, goal),
-        )
-        node = run.goal
-        spent = phi.propagations  # GPMG's own audit is part of the method
-        if run.audit is not None:
-            out.update(run.audit.summary(settings.confidence))
-            # The test of the final certificate, inside ``propagations``.
-            out["audit_propagations"] = int(run.propagations - run.history[-1]["propagations"])
-        res = run.analysis
-        est = res.labels == node if node is not None else np.zeros(grid.n_cells, bool)
-        out.update(
-            morse_nodes=res.n_morse,
-            attractors=len(res.attractors),
-            pairs=run.pairs.n_pairs,
-            gp=run.surrogate.info.get("model"),
-        )
-    else:
-        from rl_roa.baselines import estimate_roa
-
-        kwargs = dict(row.baseline_kwargs)
-        if method in ("lnn", "lsos"):  # their training / sampling is seeded
-            kwargs.setdefault("seed", seed)
-        estimate = estimate_roa(method, phi, grid, **kwargs)
-        est = estimate.inside
-        spent = phi.propagations
-        out.update(audit_region(phi, grid, est, goal, halfwidth, settings, seed=seed))
-    out["seconds"] = time.perf_counter() - t0
-    out["propagations"] = int(spent)
-    if getattr(truth, "cells", None) is not None:  # a random cell subset (truth_cells)
-        out.update(truth.scores(est), truth_cells=len(truth.cells))
-    else:
-        out["roa_ratio"] = roa_ratio(est, truth.true_fraction)
-        out["false_positive"] = false_positive(est, truth.true_fraction)
-    out["coverage"] = float(np.count_nonzero(est) / grid.n_cells)
-    out["true_coverage"] = float(np.nanmean(truth.true_fraction))
-    return out
+    cert = certify(
+        phi,
+        grid,
+        phi.system.goal,
+        settings.replace(method=method),
+        truth=truth,
+        seed=seed,
+        progress=show_progress,
+        baseline_kwargs=row.baseline_kwargs,
+    )
+    return {"row": row.key, "method": method, "seed": seed, "tau": phi.tau, **cert.metrics}
 
 
 def _run_job(row: Row, job: tuple[str, int], **kwargs) -> dict[str, Any]:

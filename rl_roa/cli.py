@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import sys
 import time
 from pathlib import Path
@@ -132,7 +131,7 @@ def resolve_settings(args: argparse.Namespace, system):
     grid : dict
         ``parse_grid``'s answer for ``--grid`` (``{"subdiv": settings.subdiv}`` without it).
     record : dict
-        For ``result.json``: where the settings came from and the flags that overrode them.
+        For ``report.json``: where the settings came from and the flags that overrode them.
     """
     from rl_roa.settings import recommended_settings, recommended_source
 
@@ -147,7 +146,13 @@ def resolve_settings(args: argparse.Namespace, system):
     for key in ("budget", "truth_cells"):  # "none" / "all" lift the env's value
         if given.get(key) == 0:
             given[key] = None
-    settings = base.replace(**given)
+    settings = base.replace(**given).replace(
+        method=args.method,
+        source=args.source,
+        model_pairs=args.max_pairs,
+        corners=args.corners,
+        outside=args.outside,
+    )
     grid_flag = set() if args.grid is None else {"grid"}
     # Recommended values a method or source does not use are recorded as not used.
     if args.method != "gpmg" or args.source == "model":
@@ -216,8 +221,9 @@ def _complete_generic(args: argparse.Namespace, system) -> dict:
 
 def _analyze(args: argparse.Namespace) -> int:
     from rl_roa.analysis import PRUNE_AUTO_CELLS
+    from rl_roa.certify import certify
     from rl_roa.envs.closed_loop import closed_loop_map, default_grid
-    from rl_roa.refine import gpmg, no_audit_reason
+    from rl_roa.report import write_report
 
     check_analyze_args(args)
     system = check_env(args.env)
@@ -232,16 +238,18 @@ def _analyze(args: argparse.Namespace) -> int:
         system, controller, tau=settings.tau, stop_outside=not settings.follow_outside
     )
     settings = settings.replace(tau=float(phi.tau))
-    goal = getattr(getattr(system, "goal", None), "center", None)
-    halfwidth = getattr(getattr(system, "goal", None), "halfwidth", None)
-    _reject_flags_that_do_not_apply(args, goal)
+    goal = getattr(system, "goal", None)
+    _reject_flags_that_do_not_apply(args, getattr(goal, "center", None))
+    transitions = None
+    if args.source == "model":
+        if args.data is None:
+            raise UsageError("--source model needs --data transitions.npz")
+        transitions = load_transitions(args.data)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    overridden = ", ".join(record["overridden"]) or "none"
-    where = f"{record['recommended']}; overridden: {overridden}"
-    record = {"settings": settings.to_dict(), "settings_from": record}
+    provenance = {"env": args.env, "controller": args.controller, "settings_from": record}
     if found:
-        record["found"] = found
+        provenance["found"] = found
 
     truth = None
     t0 = time.perf_counter()
@@ -260,80 +268,28 @@ def _analyze(args: argparse.Namespace) -> int:
         )
     t_truth = time.perf_counter() - t0
 
-    if args.source == "model":
-        return _analyze_model(args, settings, record, system, grid, phi, truth, t_truth, out)
-    if args.method in ("llqr", "lsos", "lnn"):
-        return _baseline(args, settings, record, phi, grid, truth, out)
-
-    t0 = time.perf_counter()
-    history: list[dict] = []
-    sigma = None
-    extra: dict = {}
-    if args.method == "topmg":
-        from rl_roa import analyze
-        from rl_roa.refine import audit_certificate, goal_attractor
-
-        result = analyze(
-            phi,
-            grid,
-            padding=settings.padding,
-            rule=settings.rule,
-            escape=settings.escape,
-            show_progress=True,
-        )
-        node = goal_attractor(result, goal, halfwidth)
-        propagations = phi.propagations  # the analysis; the audit's are reported apart
-        result, audited = audit_certificate(phi, result, node, settings, seed=args.seed)
-        extra.update(audited)
-    else:
-        exact = truth is not None and truth.cells is None  # history scores need every cell
-        run = gpmg(
-            phi,
-            grid,
-            settings=settings,
-            goal_point=goal,
-            goal_halfwidth=halfwidth,
-            true_fraction=truth.true_fraction if exact else None,
-            seed=args.seed,
-            fit_kwargs={"anchor": goal} if settings.targets == "image" else None,
-            show_progress=True,
-        )
-        result, node, history, sigma = run.analysis, run.goal, run.history, run.sigma
-        propagations = run.propagations
-        if history and history[-1].get("rule_fallback"):  # as --method topmg reports it
-            last = history[-1]
-            extra.update(
-                rule_fallback=last["rule_fallback"],
-                recurrent_in_roa_downset=last["recurrent_in_roa_downset"],
-            )
-        if run.audit is not None:
-            extra.update(run.audit.summary(settings.confidence))
-            # What the test of the certificate cost, inside ``propagations``.
-            extra["audit_propagations"] = int(run.propagations - history[-1]["propagations"])
-        else:
-            extra.update(no_audit_reason(settings, node))
-    seconds = time.perf_counter() - t0
-
-    head = {"env": args.env, "controller": args.controller, "method": args.method, "tau": phi.tau}
-    if settings.follow_outside:
-        head["follow_outside"] = True
-    if args.method == "gpmg" and settings.targets != "displacement":
-        head["targets"] = settings.targets
-    return _report(
-        result,
-        node,
-        truth,
-        out,
-        head,
-        {"propagations": int(propagations), **extra, "settings": where},
-        seconds,
-        t_truth,
-        sigma=sigma,
-        history=history,
-        extra=record,
-        names=getattr(system, "state_names", None),
-        goal=(goal, halfwidth),
+    cert = certify(
+        phi,
+        grid,
+        goal,
+        settings,
+        truth=truth,
+        transitions=transitions,
+        seed=args.seed,
+        progress=True,
+        provenance=provenance,
     )
+    cert.metrics["seconds_ground_truth"] = round(t_truth, 3)
+    write_report(
+        out,
+        cert,
+        title=f"rl-roa analyze: {args.env} / {args.controller}",
+        names=getattr(system, "state_names", None),
+        true_fraction=None if truth is None else truth.true_fraction,
+        history_name="coverage.png",
+    )
+    _print_summary(cert, out)
+    return 0
 
 
 def load_transitions(path) -> dict:
@@ -368,228 +324,36 @@ def load_transitions(path) -> dict:
     return data
 
 
-def _analyze_model(args, settings, record, system, grid, phi, truth, t_truth, out: Path) -> int:
-    """``--source model``: the RoA through a GP of the recorded open-loop dynamics.
-
-    The certificate is audited on the true closed loop ``phi`` like any other; those
-    propagations are reported apart (``audit_propagations``), the model's own stay 0.
-    """
-    from rl_roa import analyze
-    from rl_roa.dynamics_model import DynamicsModel, system_outside
-    from rl_roa.refine import audit_certificate, goal_attractor
-
-    if args.data is None:
-        raise UsageError("--source model needs --data transitions.npz")
-    data = load_transitions(args.data)
-    dt = data.get("dt", float(system.dt))
-    tau = settings.tau
-    t0 = time.perf_counter()
-    low = getattr(system, "action_space", None)
-    bounds = None if low is None else (low.low, low.high)
-    model = DynamicsModel.fit(
-        data["states"],
-        data["actions"],
-        data["next_states"],
-        grid,
-        dt,
-        dones=data.get("dones"),
-        max_pairs=args.max_pairs,
-        action_bounds=bounds,
-        seed=args.seed,
-    )
-    mmap = model.closed_loop_map(
-        phi.controller,
-        tau,
-        confidence=settings.confidence,
-        corners=args.corners,
-        outside=args.outside or system_outside(system, grid),
-        seed=args.seed,
-    )
-    result = analyze(mmap, grid, rule=settings.rule, escape=settings.escape, show_progress=True)
-    goal = getattr(getattr(system, "goal", None), "center", None)
-    halfwidth = getattr(getattr(system, "goal", None), "halfwidth", None)
-    node = goal_attractor(result, goal, halfwidth)
-    result, audited = audit_certificate(phi, result, node, settings, seed=args.seed)
-    seconds = time.perf_counter() - t0
-    head = {
-        "env": args.env,
-        "controller": args.controller,
-        "method": "gpmg",
-        "source": "model",
-        "tau": tau,
-    }
-    middle = {
-        "propagations": 0,
-        "recorded_transitions": int(model.info["n_input"]),
-        "model_pairs": int(model.info["n_fit"]),
-        "model_rmse": model.info["holdout_rmse"],
-        "extrapolating_share": mmap.diagnostics["extrapolating_share"],
-        "samples": mmap.n_samples,
-        **audited,
-    }
-    info = {"model": model.info, "map": mmap.diagnostics}
-    outputs = {
-        "extra": {"model": info, **record},
-        "names": getattr(system, "state_names", None),
-        "goal": (goal, halfwidth),
-    }
-    return _report(result, node, truth, out, head, middle, seconds, t_truth, **outputs)
-
-
-def _report(
-    result,
-    node,
-    truth,
-    out: Path,
-    head: dict,
-    middle: dict,
-    seconds: float,
-    t_truth: float,
-    *,
-    sigma=None,
-    history=(),
-    extra: dict | None = None,
-    names=None,
-    goal=(None, None),
-) -> int:
-    """Summary table, report (figures, ``index.html``), ``analysis.json``, ``result.json``.
-
-    ``goal`` is the goal point and box half-widths the goal attractor ``node`` was chosen by
-    (:func:`rl_roa.refine.goal_reason` explains the choice in the summary). With a ground
-    truth and no goal attractor, ``roa_ratio`` is 0 and ``no_goal_attractor`` says why.
-    """
-    from rl_roa.refine import goal_reason
-    from rl_roa.report import write_report
-
-    grid = result.grid
-    summary = {
-        **head,
-        "grid": list(grid.shape),
-        "cells": grid.n_cells,
-        "morse_nodes": result.n_morse,
-        "attractors": len(result.attractors),
-        "goal_node": node,
-        "goal_reason": goal_reason(result, goal[0], goal[1], names=names),
-        "coverage": 0.0 if node is None else result.coverage(node),
-        "recurrent_in_roa": 0.0 if node is None else result.recurrent_share(node),
-        **middle,
-        "seconds": round(seconds, 3),
-        "seconds_ground_truth": round(t_truth, 3),
-        "stages": {k: round(v, 4) for k, v in result.seconds.items()},
-    }
-    if node is None:
-        summary["no_goal_attractor"] = summary["goal_reason"]
-    if truth is not None:
-        summary.update(_truth_setting(truth))
-        summary.update(_scores(result, node, truth))
-    strict = result.under_strict()
-    if node is not None and strict is not None and strict is not result:  # DESIGN §1.6: both
-        summary["coverage_strict"] = strict.coverage(node)
-        if truth is not None:
-            scores = _scores(strict, node, truth)
-            summary.update({f"{k}_strict": v for k, v in scores.items()})
-    history = list(history)
-    write_report(
-        out,
-        result,
-        history=history,
-        sigma=sigma,
-        extra=summary,
-        title=f"rl-roa analyze: {head.get('env')} / {head.get('controller')}",
-        names=names,
-        goal_node=node,
-        goal_reason=summary["goal_reason"],
-        history_name="coverage.png",
-        labels=False,  # analysis.json holds them
-    )
-    result.to_json(out / "analysis.json")
-    payload = {"summary": summary, "history": history, **(extra or {})}
-    (out / "result.json").write_text(json.dumps(payload, default=str, indent=1))
-    _print_summary(summary, out)
-    return 0
-
-
 #: ``recurrent_in_roa`` above this share of X gets a note under the summary table.
 RECURRENT_NOTE = 0.01
 
 
-def _print_summary(summary: dict, out: Path) -> None:
-    reason = summary.get("goal_reason")
+def _print_summary(cert, out: Path) -> None:
+    """The head (env, controller, method, ...), the metrics and where the report went."""
+    record = cert.provenance
+    head = {k: record[k] for k in ("env", "controller", "method", "source", "tau")}
+    metrics = cert.metrics
+    reason = metrics.get("goal_reason")
     if reason:  # the sentence that says what the coverage below means
         print(f"goal: {reason}")
-    width = max(len(k) for k in summary)
-    for k, v in summary.items():
-        if k == "goal_reason":
-            continue
+    overridden = ", ".join(record["settings_from"]["overridden"]) or "none"
+    shown = {
+        **head,
+        **{k: v for k, v in metrics.items() if k != "goal_reason"},
+        "settings": f"{record['settings_from']['recommended']}; overridden: {overridden}",
+    }
+    width = max(len(k) for k in shown)
+    for k, v in shown.items():
         if isinstance(v, float):
             v = f"{v:.4f}"
         print(f"{k:<{width}}  {v}")
-    held = summary.get("recurrent_in_roa") or 0.0
+    held = metrics.get("recurrent_in_roa") or 0.0
     if held > RECURRENT_NOTE:
         print(
             f"note: {held:.1%} of X in this RoA lies in recurrent, non-attracting Morse sets "
             "(rule downset assumes they have measure zero); --rule strict certifies without them"
         )
-    print(f"wrote {out}/result.json, figures and the report {out}/index.html")
-
-
-def _scores(result, node, truth) -> dict:
-    """``roa_ratio`` and ``false_positive`` of RoA(node); both 0 without a goal attractor.
-
-    On a ground truth of a cell subset, the subset estimates (``GroundTruth.scores``).
-    """
-    if node is None:  # nothing certified: none of the true RoA is found, nothing is false
-        return {"roa_ratio": 0.0, "false_positive": 0.0}
-    scores = truth.scores(result.labels == node)
-    if truth.cells is not None:
-        scores["truth_cells"] = len(truth.cells)
-    return scores
-
-
-def _truth_setting(truth) -> dict:
-    """What the scores are measured against: the truth's horizon and its rule at X's edge."""
-    return {
-        "truth_horizon": truth.params["horizon"],
-        "truth_exits_fail": truth.params["exits_fail"],
-    }
-
-
-def _baseline(args, settings, record, phi, grid, truth, out: Path) -> int:
-    """``--method llqr|lsos|lnn``: a Lyapunov baseline, scored and audited like GPMG and TopMG.
-
-    The audit draws states from the certified sublevel set, which must reach the goal box
-    (its cells) on the true closed loop.
-    """
-    from rl_roa.baselines import estimate_roa
-    from rl_roa.refine import audit_region
-
-    estimate = estimate_roa(args.method, phi, grid)
-    summary = {
-        "env": args.env,
-        "controller": args.controller,
-        "method": args.method,
-        "grid": list(grid.shape),
-        "cells": grid.n_cells,
-        "level": estimate.level,
-        "coverage": float(estimate.inside.mean()),
-        "propagations": int(estimate.propagations),
-        "seconds": round(estimate.seconds, 3),
-    }
-    goal = phi.system.goal
-    summary.update(
-        audit_region(
-            phi, grid, estimate.inside, goal.center, goal.halfwidth, settings, seed=args.seed
-        )
-    )
-    if truth is not None:
-        inside = estimate.inside
-        summary.update(_truth_setting(truth), **truth.scores(inside))
-    estimate.plot(out / "roa.png", true_fraction=None if truth is None else truth.true_fraction)
-    estimate.to_json(out / "analysis.json")
-    payload = {"summary": summary, **record}
-    (out / "result.json").write_text(json.dumps(payload, default=str, indent=1))
-    _print_summary(summary, out)
-    return 0
+    print(f"wrote {out}/report.json, figures and the report {out}/index.html")
 
 
 def _benchmark(args: argparse.Namespace) -> int:
@@ -666,7 +430,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Morse graph and RoA of a controller on a benchmark env. Every setting "
         "without a flag takes the env's recommended value (its RECOMMENDED; the generic "
         "settings for an env without one), the values the paper rows of `rl-roa benchmark` "
-        "run; result.json records the settings used and the flags that overrode them.",
+        "run; report.json records the settings used and the flags that overrode them.",
     )
     a.add_argument("--env", default="rl_roa/Pendulum-v0", help="env id (default: %(default)s)")
     a.add_argument(

@@ -358,49 +358,60 @@ def plot_history(history: Sequence[dict], path=None, *, x: str = "propagations",
     return _finish(fig, path)
 
 
+#: ``report.json``'s ``schema`` and ``schema_version`` (docs/report_schema.md).
+SCHEMA = "rl-roa/report"
+SCHEMA_VERSION = 1
+#: The top-level keys of ``report.json``, version :data:`SCHEMA_VERSION`.
+REPORT_KEYS = (
+    "schema",
+    "schema_version",
+    "title",
+    "goal",
+    "metrics",
+    "audit",
+    "provenance",
+    "history",
+    "result",
+    "estimate",
+    "extra",
+)
+
+
 def write_report(
     out_dir,
-    result,
+    cert,
     *,
-    history: Sequence[dict] = (),
-    sigma=None,
-    extra: dict | None = None,
     title: str = "rl-roa verification report",
     names: Sequence[str] | None = None,
-    goal_node: int | None = None,
-    goal_reason: str | None = None,
+    extra: dict | None = None,
+    true_fraction=None,
     history_name: str = "history.png",
     history_x: str = "propagations",
-    labels: bool = True,
 ) -> Path:
-    """A report directory: ``index.html``, PNG figures and ``report.json``.
+    """A report directory of a certificate: ``index.html``, PNG figures and ``report.json``.
 
     The page opens with a summary line — the goal's attractor and its coverage, or why the
-    coverage is 0 (``goal_reason``, from :func:`rl_roa.refine.goal_reason`) — then lists
-    each Morse set with its box in state units and its share of X. Numbers on the page are
-    rounded to 4 significant digits; ``report.json`` keeps them at full precision.
+    coverage is 0 (``metrics["goal_reason"]``, from :func:`rl_roa.refine.goal_reason`) —
+    then lists each Morse set with its box in state units and its share of X, and the
+    metrics and provenance. Numbers on the page are rounded to 4 significant digits;
+    ``report.json`` (schema :data:`SCHEMA` version :data:`SCHEMA_VERSION`, documented in
+    ``docs/report_schema.md``) keeps them at full precision, with the per-cell labels.
 
     Parameters
     ----------
     out_dir : str or Path
-    result : AnalysisResult
-    history : sequence of dict, optional
-        Rounds or evaluations, drawn against ``history_x`` into ``history_name``.
-    sigma : ndarray, shape (n_cells, M), optional
-        GP σ at the cell centres (``sigma.png``).
-    extra : dict, optional
-        Settings and scores shown in a table (scalars) and stored in ``report.json``.
+    cert : Certificate
+        :func:`rl_roa.certify.certify`'s answer (or one a face assembled the same way).
     title : str
     names : sequence of str, optional
         State names: axis labels and the Morse sets' boxes.
-    goal_node : int, optional
-        The goal's attractor (:func:`rl_roa.refine.goal_attractor`), None when there is none.
-    goal_reason : str, optional
-        Why that attractor or none; without it the page says no goal was given.
+    extra : dict, optional
+        What the face adds (the callback's training record, ...), stored under ``extra``;
+        its scalars are shown on the page.
+    true_fraction : ndarray, shape (n_cells,), optional
+        A baseline's figure draws the true RoA's contour.
     history_name, history_x : str
-        File name of the history figure and the key on its x axis.
-    labels : bool, default True
-        Store the per-cell labels in ``report.json`` (False when another file holds them).
+        File name of the history figure (``cert.history``) and the key on its x axis.
 
     Returns
     -------
@@ -409,26 +420,43 @@ def write_report(
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    figures = {
-        "roa.png": plot_roa(result, out / "roa.png", names=names),
-        "morse_graph.png": plot_morse_graph(result, out / "morse_graph.png"),
-    }
-    if sigma is not None:
-        figures["sigma.png"] = plot_sigma(result.grid, sigma, out / "sigma.png", names=names)
-    if history:
-        figures[history_name] = plot_history(history, out / history_name, x=history_x)
+    result, estimate = cert.result, cert.estimate
+    if result is not None:
+        figures = {
+            "roa.png": plot_roa(result, out / "roa.png", names=names),
+            "morse_graph.png": plot_morse_graph(result, out / "morse_graph.png"),
+        }
+    else:
+        figures = {"roa.png": estimate.plot(out / "roa.png", true_fraction=true_fraction)}
+    if cert.sigma is not None:
+        grid = result.grid
+        figures["sigma.png"] = plot_sigma(grid, cert.sigma, out / "sigma.png", names=names)
+    if cert.history:
+        figures[history_name] = plot_history(cert.history, out / history_name, x=history_x)
     for fig in figures.values():
         plt.close(fig)
-    coverage = None if goal_node is None else float(result.coverage(goal_node))
-    goal = {"node": goal_node, "coverage": coverage, "reason": goal_reason}
+    node = cert.goal
+    coverage = None if node is None else float(result.coverage(node))
+    goal = {"node": node, "coverage": coverage, "reason": cert.metrics.get("goal_reason")}
     data = {
+        "schema": SCHEMA,
+        "schema_version": SCHEMA_VERSION,
+        "title": title,
         "goal": goal,
-        "result": json.loads(result.to_json(labels=labels)),
-        "history": list(history),
-        **(extra or {}),
+        "metrics": cert.metrics,
+        "audit": cert.audit,
+        "provenance": cert.provenance,
+        "history": list(cert.history),
+        "result": None if result is None else json.loads(result.to_json()),
+        "estimate": None if estimate is None else json.loads(estimate.to_json()),
+        "extra": extra or {},
     }
     (out / "report.json").write_text(json.dumps(data, default=str, indent=1), encoding="utf-8")
-    page = _page(result, title, names, goal, extra or {}, list(figures))
+    shown = {**cert.metrics, **cert.provenance, **(extra or {})}
+    if result is not None:
+        page = _page(result, title, names, goal, shown, list(figures))
+    else:
+        page = _estimate_page(estimate, title, shown, list(figures))
     index = out / "index.html"
     index.write_text(page, encoding="utf-8")
     return index
@@ -488,20 +516,10 @@ def _page(result, title: str, names, goal: dict, extra: dict, figures: list[str]
             f"<td>{'yes' if n['reaches_sink'] else ''}</td>"
             f"<td>{'goal' if is_goal else ''}</td></tr>"
         )
-    extra_rows = "".join(
-        f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(_num(v))}</td></tr>"
-        for k, v in extra.items()
-        if k != "goal_reason"
-        and not isinstance(v, dict)
-        and not (isinstance(v, list) and len(v) > 8)
-    )
+    extra_rows = _rows(extra)
     periodic = [names[d] for d in range(grid.ndim) if grid.periodic[d]]
     imgs = "".join(f'<figure><img src="{name}" alt="{name}"></figure>' for name in figures)
-    return f"""<!doctype html><html><head><meta charset="utf-8"><title>{html.escape(title)}</title>
-<style>body{{font-family:sans-serif;margin:2em}}td,th{{padding:2px 8px;text-align:left}}
-tr.goal{{background:#fff3c4}}p.summary{{font-size:1.1em}}
-figure{{display:inline-block;margin:0 1em 1em 0}}img{{max-width:520px}}</style></head><body>
-<h1>{html.escape(title)}</h1>
+    return f"""{_head(title)}
 <p class="summary" id="summary">{_summary_line(goal)}</p>
 <p>X = {box(grid.lower, grid.upper)}{"; periodic: " + ", ".join(periodic) if periodic else ""};
 grid {" × ".join(str(k) for k in grid.shape)} = {n_cells:,} cells; rule <b>{summary["rule"]}</b>,
@@ -513,5 +531,38 @@ the goal box grown by the margins, so a large attractor through the goal is not 
 <table><tr><th>node</th><th>cells</th><th>share of X</th><th>box</th><th>attractor</th>
 <th>RoA (share of X)</th><th>reaches sink</th><th></th></tr>{"".join(rows)}</table>
 <h2>Settings and scores</h2><table>{extra_rows}</table>
+<h2>Figures</h2>{imgs}
+<p>Full precision: <a href="report.json">report.json</a></p></body></html>"""
+
+
+def _rows(values: dict) -> str:
+    """Table rows of the scalars (and short lists) of ``values``."""
+    return "".join(
+        f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(_num(v))}</td></tr>"
+        for k, v in values.items()
+        if k != "goal_reason"
+        and not isinstance(v, dict)
+        and not (isinstance(v, list) and len(v) > 8)
+    )
+
+
+def _head(title: str) -> str:
+    return f"""<!doctype html><html><head><meta charset="utf-8"><title>{html.escape(title)}</title>
+<style>body{{font-family:sans-serif;margin:2em}}td,th{{padding:2px 8px;text-align:left}}
+tr.goal{{background:#fff3c4}}p.summary{{font-size:1.1em}}
+figure{{display:inline-block;margin:0 1em 1em 0}}img{{max-width:520px}}</style></head><body>
+<h1>{html.escape(title)}</h1>"""
+
+
+def _estimate_page(estimate, title: str, shown: dict, figures: list[str]) -> str:
+    """The page of a Lyapunov baseline: its sublevel set, no Morse graph."""
+    imgs = "".join(f'<figure><img src="{name}" alt="{name}"></figure>' for name in figures)
+    line = (
+        f"<b>{html.escape(estimate.method)}: the sublevel set V &le; {_num(estimate.level)} "
+        f"covers {estimate.coverage:.1%} of X.</b>"
+    )
+    return f"""{_head(title)}
+<p class="summary" id="summary">{line}</p>
+<h2>Settings and scores</h2><table>{_rows(shown)}</table>
 <h2>Figures</h2>{imgs}
 <p>Full precision: <a href="report.json">report.json</a></p></body></html>"""

@@ -14,8 +14,8 @@ from rl_roa.settings import recommended_settings
 torch.set_num_threads(1)
 
 
-def _summary(path):
-    return json.loads((path / "result.json").read_text())
+def _report(path):
+    return json.loads((path / "report.json").read_text())
 
 
 def test_default_flags_certify_the_lqr_pendulum_at_a_small_scale(tmp_path, capsys):
@@ -28,8 +28,8 @@ def test_default_flags_certify_the_lqr_pendulum_at_a_small_scale(tmp_path, capsy
         main([*argv, "--grid", "2^10", "--samples", "100", "--rounds", "3", "--out", str(out)]) == 0
     )
     printed = capsys.readouterr().out
-    payload = _summary(out)
-    summary, settings = payload["summary"], payload["settings"]
+    payload = _report(out)
+    summary, settings = payload["metrics"], payload["provenance"]["settings"]
     assert summary["goal_node"] is not None and summary["coverage"] > 0.1
     assert 0.3 < summary["roa_ratio"] <= 1.0 and summary["false_positive"] < 0.02
     # Audited by default: trajectories from the certified RoA on the true system.
@@ -41,8 +41,9 @@ def test_default_flags_certify_the_lqr_pendulum_at_a_small_scale(tmp_path, capsy
     expected = env.replace(subdiv=10, samples=100, rounds=3).to_dict()
     assert settings == expected
     assert (settings["checks"], settings["calibrate"], settings["per_round"]) == (4, False, 6)
-    assert payload["settings_from"]["overridden"] == ["grid", "rounds", "samples"]
-    assert "RECOMMENDED['lqr']" in payload["settings_from"]["recommended"]
+    settings_from = payload["provenance"]["settings_from"]
+    assert settings_from["overridden"] == ["grid", "rounds", "samples"]
+    assert "RECOMMENDED['lqr']" in settings_from["recommended"]
     assert "overridden: grid, rounds, samples" in printed
     assert len(payload["history"]) == 3 + 1 + 1  # rounds 0-3, then the audit's entry
 
@@ -52,7 +53,7 @@ def test_no_goal_attractor_scores_zero_and_says_why(tmp_path, capsys):
     out = tmp_path / "coarse"
     assert main(["analyze", "--method", "topmg", "--grid", "2^6", "--out", str(out)]) == 0
     capsys.readouterr()
-    summary = _summary(out)["summary"]
+    summary = _report(out)["metrics"]
     assert summary["goal_node"] is None
     assert summary["roa_ratio"] == 0.0 and summary["false_positive"] == 0.0
     assert summary["coverage"] == 0.0
@@ -64,12 +65,12 @@ def test_no_goal_attractor_scores_zero_and_says_why(tmp_path, capsys):
 def test_every_method_carries_its_audit_and_audit_0_turns_it_off(method, tmp_path, capsys):
     argv = ["analyze", "--method", method, "--grid", "2^10", "--no-ground-truth"]
     assert main([*argv, "--out", str(tmp_path / "on")]) == 0
-    on = _summary(tmp_path / "on")["summary"]
+    on = _report(tmp_path / "on")["metrics"]
     assert on["audit_checked"] == 40 and on["counterexamples"] == 0
     assert on["precision_bound"] > 0.9 and on["audit_propagations"] > 0
     assert main([*argv, "--audit", "0", "--out", str(tmp_path / "off")]) == 0
     capsys.readouterr()
-    off = _summary(tmp_path / "off")["summary"]
+    off = _report(tmp_path / "off")["metrics"]
     assert "audit_checked" not in off and off["audit_skipped"] == "--audit 0"
     assert off["coverage"] == on["coverage"]  # the test changes nothing it passes
 

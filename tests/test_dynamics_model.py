@@ -351,8 +351,9 @@ def test_cli_model_source(tmp_path, monkeypatch):
             assert main([*argv, "--audit", "0", "--out", str(out)]) == 0
     import json
 
-    summary = json.loads((out / "result.json").read_text())["summary"]
-    assert summary["source"] == "model" and summary["propagations"] == 0
+    report = json.loads((out / "report.json").read_text())
+    summary = report["metrics"]
+    assert report["provenance"]["source"] == "model" and summary["propagations"] == 0
     assert summary["recorded_transitions"] == 400 and summary["model_pairs"] == 80
     assert summary["goal_node"] is not None and summary["coverage"] > 0.1
     assert summary["audit_skipped"] == "--audit 0"
@@ -360,7 +361,7 @@ def test_cli_model_source(tmp_path, monkeypatch):
     # are the audit's alone, reported apart from the model's zero.
     with pytest.warns(ModelMapWarning, match="dropped 1 of 400"):
         assert main([*argv, "--out", str(tmp_path / "audited")]) == 0
-    audited = json.loads((tmp_path / "audited" / "result.json").read_text())["summary"]
+    audited = json.loads((tmp_path / "audited" / "report.json").read_text())["metrics"]
     assert audited["propagations"] == 0 and audited["audit_propagations"] > 0
     assert audited["audit_checked"] == 40 and "precision_bound" in audited
     assert audited["goal_node"] is not None

@@ -121,19 +121,20 @@ def test_downset_roa_holding_the_oscillating_set_is_reported(tmp_path, capsys):
     argv += ["--padding", "0"]
     assert main(argv + ["--audit", "0", "--out", str(tmp_path / "downset")]) == 0
     out = capsys.readouterr().out
-    held = json.loads((tmp_path / "downset" / "result.json").read_text())
-    assert held["summary"]["recurrent_in_roa"] > 0.2 and "non-attracting Morse sets" in out
-    assert held["summary"]["false_positive"] > 0.2  # what the note warns of
-    assert held["summary"]["truth_exits_fail"] is True and held["summary"]["truth_horizon"] > 0
+    held = json.loads((tmp_path / "downset" / "report.json").read_text())
+    assert held["metrics"]["recurrent_in_roa"] > 0.2 and "non-attracting Morse sets" in out
+    assert held["metrics"]["false_positive"] > 0.2  # what the note warns of
+    assert held["metrics"]["truth_exits_fail"] is True and held["metrics"]["truth_horizon"] > 0
     # Reported beside it, the strict RoA of the same Morse graph leaves that set out.
-    assert held["summary"]["coverage_strict"] < held["summary"]["coverage"] - 0.2
-    assert held["summary"]["false_positive_strict"] <= 0.01
+    assert held["metrics"]["coverage_strict"] < held["metrics"]["coverage"] - 0.2
+    assert held["metrics"]["false_positive_strict"] <= 0.01
     assert main(argv + ["--out", str(tmp_path / "audited")]) == 0
     out = capsys.readouterr().out
-    audited = json.loads((tmp_path / "audited" / "result.json").read_text())
-    assert audited["summary"]["rule_fallback"] == "strict"
-    assert audited["summary"]["recurrent_in_roa"] == 0.0 and "non-attracting" not in out
+    audited = json.loads((tmp_path / "audited" / "report.json").read_text())
+    assert audited["metrics"]["rule_fallback"] == "strict"
+    assert audited["metrics"]["recurrent_in_roa"] == 0.0 and "non-attracting" not in out
     # ... and says what the down-set RoA it rejected held.
-    assert audited["summary"]["recurrent_in_roa_downset"] > 0.2
-    assert "coverage_strict" not in audited["summary"]  # the result is strict already
-    assert audited["summary"]["false_positive"] <= 0.01
+    assert audited["metrics"]["recurrent_in_roa_downset"] > 0.2
+    # The result is strict already: both rules give the same coverage.
+    assert audited["metrics"]["coverage_strict"] == audited["metrics"]["coverage"]
+    assert audited["metrics"]["false_positive"] <= 0.01

@@ -272,10 +272,10 @@ def test_cli_analyzes_a_registered_env_it_never_saw(tmp_path, capsys):
     argv += ["--samples", "40", "--rounds", "0", "--audit", "4", "--out", str(tmp_path / "o")]
     argv += ["--truth-cells", "64", "--truth-horizon", "2", "--tau", "0.08"]  # untrained: it falls
     assert main(argv) == 0, capsys.readouterr().err
-    summary = json.loads((tmp_path / "o" / "result.json").read_text())
-    found = summary["found"]
+    summary = json.loads((tmp_path / "o" / "report.json").read_text())
+    found = summary["provenance"]["found"]
     assert found["box_source"] == "recorded" and found["state_access"] == "mujoco"
-    assert "roa_ratio" in summary["summary"]
+    assert "roa_ratio" in summary["metrics"]
 
 
 class HiddenState(UserPendulum):

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from rl_roa import Grid, TrueMap, analyze
+from rl_roa.certify import Certificate
 from rl_roa.refine import goal_attractor, goal_reason
 from rl_roa.report import plot_roa, plot_sigma, write_report
 from tests.systems import bistable, rk4_flow
@@ -28,7 +29,9 @@ def test_maps_name_their_axes_and_the_report_has_its_files(tmp_path):
     assert (named.get_xlabel(), named.get_ylabel()) == ("theta", "theta_dot")
     unnamed = plot_sigma(GRID, sigma).axes[0]
     assert (unnamed.get_xlabel(), unnamed.get_ylabel()) == ("x0", "x1")
-    index = write_report(tmp_path, result, sigma=sigma, names=("a", "b"))
+    index = write_report(
+        tmp_path, Certificate(result, None, {}, None, sigma=sigma), names=("a", "b")
+    )
     for name in ("index.html", "roa.png", "morse_graph.png", "sigma.png", "report.json"):
         assert (tmp_path / name).stat().st_size > 0
     assert index == tmp_path / "index.html"
@@ -68,7 +71,8 @@ def test_the_report_says_why_coverage_is_zero_for_a_too_large_attractor(tmp_path
     assert reason.startswith(f"attractor {holder} holds the goal point but is too large")
     share = result.morse_graph.nodes[holder]["size"] / HOPF.n_cells
     assert f"{share:.1%} of X" in reason and "goal neighbourhood" in reason
-    write_report(tmp_path, result, names=("p", "q"), goal_node=node, goal_reason=reason)
+    cert = Certificate(result, node, {"goal_reason": reason}, None)
+    write_report(tmp_path, cert, names=("p", "q"))
     page = (tmp_path / "index.html").read_text()
     body = _text(page.split("<h1>", 1)[1].split("</h1>", 1)[1])
     # The summary comes first and explains the 0.
@@ -94,7 +98,7 @@ def test_the_report_names_the_goal_attractor_or_the_nearest_one(tmp_path):
     assert reason == (
         f"attractor {right} holds the goal point; its RoA covers {result.coverage(right):.1%} of X"
     )
-    write_report(tmp_path, result, goal_node=right, goal_reason=reason)
+    write_report(tmp_path, Certificate(result, right, {"goal_reason": reason}, None))
     body = _text((tmp_path / "index.html").read_text().split("</h1>", 1)[1])
     assert body.lstrip().startswith(f"Attractor {right} holds the goal point")
     # Far from every attractor: the nearest one and its distance, as a share of X.
@@ -115,7 +119,7 @@ def test_the_report_figures_are_valid_pngs(tmp_path):
     result = analyze(TrueMap(bistable), GRID, show_progress=False)
     sigma = np.full((GRID.n_cells, 2), 0.1)
     history = [{"propagations": 10 * i, "coverage": 0.1 * i} for i in range(3)]
-    index = write_report(tmp_path, result, sigma=sigma, history=history)
+    index = write_report(tmp_path, Certificate(result, None, {}, None, history, sigma))
     figures = _figures(index)
     assert {f.name for f in figures} == {"roa.png", "morse_graph.png", "sigma.png", "history.png"}
     for f in figures:
@@ -137,7 +141,8 @@ CHROMIUM = next(
 @pytest.mark.skipif(CHROMIUM is None, reason="no Chromium (/usr/bin/chromium) on this machine")
 def test_the_page_loads_its_figures_in_a_headless_browser(tmp_path):
     result = analyze(TrueMap(bistable), GRID, show_progress=False)
-    index = write_report(tmp_path / "report", result, sigma=np.full((GRID.n_cells, 2), 0.1))
+    cert = Certificate(result, None, {}, None, sigma=np.full((GRID.n_cells, 2), 0.1))
+    index = write_report(tmp_path / "report", cert)
     # A probe page beside the report loads the page's own figures and writes their sizes
     # into its DOM, which --dump-dom prints once the scripts have run.
     names = [f.name for f in _figures(index)]
@@ -181,3 +186,23 @@ def test_the_page_loads_its_figures_in_a_headless_browser(tmp_path):
     loaded = re.findall(r"([\w.-]+\.png) (\d+)x(\d+)", dom)
     assert sorted(n for n, _, _ in loaded) == sorted(names), dom[-2000:]
     assert all(int(w) > 100 and int(h) > 100 for _, w, h in loaded)
+
+
+def test_report_json_carries_its_schema_and_the_documented_keys(tmp_path):
+    """Every top-level key is documented in docs/report_schema.md, and only those."""
+    from rl_roa.report import REPORT_KEYS, SCHEMA, SCHEMA_VERSION
+
+    result = analyze(TrueMap(bistable), GRID, show_progress=False)
+    node = goal_attractor(result, [1.0, 0.0], [0.2, 0.2])
+    metrics = {"coverage": result.coverage(node), "goal_reason": "test"}
+    write_report(tmp_path, Certificate(result, node, metrics, None, provenance={"seed": 0}))
+    data = json.loads((tmp_path / "report.json").read_text())
+    assert (data["schema"], data["schema_version"]) == (SCHEMA, SCHEMA_VERSION)
+    assert tuple(data) == REPORT_KEYS
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "report_schema.md").read_text()
+    assert f"schema `{SCHEMA}` version {SCHEMA_VERSION}" in doc
+    table = doc.split("## Top-level keys", 1)[1].split("##", 1)[0]
+    documented = re.findall(r"^\| `(\w+)` \|", table, flags=re.M)
+    assert tuple(documented) == REPORT_KEYS
+    assert data["goal"] == {"node": node, "coverage": result.coverage(node), "reason": "test"}
+    assert data["metrics"]["coverage"] == result.coverage(node) and data["estimate"] is None
