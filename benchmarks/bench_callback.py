@@ -124,7 +124,7 @@ def main() -> None:
 
     rows = []
     for source in ("probe", "recorded", "both"):
-        cb.source = source
+        cb.config = cb.config.replace(source=source)
         e = cb.analyze_policy()
         rows.append((source, e))
         print(

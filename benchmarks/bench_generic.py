@@ -33,13 +33,13 @@ HERE = Path(__file__).resolve().parent
 POLICY = HERE.parent / "train" / "policies" / "inverted_pendulum_v5_sac.zip"
 
 
-def evaluate(model, env_fn, fill: int, **kwargs) -> tuple[RoACallback, dict, float]:
+def evaluate(model, env_fn, fill: int, **config) -> tuple[RoACallback, dict, float]:
     """One ``analyze_policy`` of ``model`` on ``env_fn``'s env after ``fill`` policy steps."""
     model.set_env(DummyVecEnv([lambda: TransitionRecorder(env_fn())]))
     model.set_random_seed(0)
     model.learning_starts = 0  # the policy's own (stochastic) actions fill the recorder...
     model.gradient_steps = 0  # ...and it does not train
-    cb = RoACallback(eval_freq=0, final_analysis=False, **kwargs)
+    cb = RoACallback(eval_freq=0, config={"final_analysis": False, **config})
     model.learn(fill, callback=cb)
     t = time.perf_counter()
     entry = cb.analyze_policy()

@@ -163,9 +163,8 @@ def run_demo(
 
     callback = RoACallback(
         eval_every_timesteps=roa_every,
-        max_probe=max_probe,
+        config={"max_probe": max_probe, "seed": seed},
         ground_truth=truth if ground_truth else None,
-        seed=seed,
         log_path=out / "roa",
         report_dir=out / "report",
         verbose=verbose,

@@ -19,6 +19,7 @@ import copy
 import inspect
 import time
 import warnings
+from collections.abc import Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,15 +38,17 @@ from rl_roa.callbacks.recorder import (
     join_transitions,
     transitions_to_trajectories,
 )
-from rl_roa.callbacks.selection import package_versions, policy_sha256
+from rl_roa.callbacks.selection import policy_sha256
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Figure, HParam, Logger
 
 from rl_roa.analysis import AnalysisResult
+from rl_roa.certify import Certificate, certificate_metrics, package_versions
 from rl_roa.data import Pairs, pairs_from_images, sample_states, segment_trajectories
 from rl_roa.dynamics_model import DynamicsModel, system_outside
 from rl_roa.grid import Grid
 from rl_roa.rng import global_rng_kept
+from rl_roa.settings import GPMGSettings
 from rl_roa.system import (
     BoxGoal,
     DataSystem,
@@ -61,22 +64,28 @@ from rl_roa.system import (
 )
 
 __all__ = [
+    "DEFAULT_CONFIG",
     "HISTORY_KEYS",
-    "SOURCES",
     "RoAAnalysisWarning",
     "RoACallback",
     "simulated_ground_truth",
 ]
 
-SOURCES = ("probe", "recorded", "both", "model")
+#: The callback's analysis when ``config`` leaves a field open: GPMG on the probes (no
+#: samples of its own), refinement batches of 32 states, the GP refitted every round, the
+#: grid of 2**min(6 M, 16) cells over the system's box.
+DEFAULT_CONFIG = GPMGSettings(samples=0, per_round=32, refit_every=1, subdiv=None)
 #: ``model_map_kwargs`` the callback passes on: ``closed_loop_map``'s own arguments, less
-#: those the callback sets (controller, tau, confidence, seed).
+#: those the callback sets (controller, tau, confidence, seed) or the config holds as fields
+#: (corners, outside).
 MODEL_MAP_KEYS = frozenset(inspect.signature(DynamicsModel.closed_loop_map).parameters) - {
     "self",
     "controller",
     "tau",
     "confidence",
     "seed",
+    "corners",
+    "outside",
 }
 #: Per-evaluation scalars logged as ``roa/<key>`` (when known).
 LOGGED_KEYS = (
@@ -315,6 +324,9 @@ class RoACallback(BaseCallback):
         :attr:`best_coverage` (like ``EvalCallback``'s, whose reward it replaces); its
         ``parent`` is this callback, and returning ``False`` stops training (e.g.
         :class:`~rl_roa.callbacks.StopTrainingOnCoverage`).
+    callback_after_eval : BaseCallback, optional
+        Called after every evaluation (like ``EvalCallback``'s); its ``parent`` is this
+        callback, and returning ``False`` stops training.
     eval_freq : int, default 5000
         Evaluate every ``eval_freq`` calls of the callback, like ``EvalCallback``. **A call is
         one step of the vectorised env, i.e. ``n_envs`` timesteps**: with 4 envs,
@@ -323,6 +335,40 @@ class RoACallback(BaseCallback):
     eval_every_timesteps : int, optional
         Evaluate whenever ``num_timesteps`` has advanced this much since the last
         evaluation, whatever ``n_envs`` is; overrides ``eval_freq``.
+    config : GPMGSettings or dict, optional
+        The analysis (:class:`rl_roa.settings.GPMGSettings`, the config of every face). A
+        dict (YAML, an rl-zoo3 hyperparams entry) is merged over :data:`DEFAULT_CONFIG`,
+        the callback's defaults; a ``GPMGSettings`` is taken as it is. The fields the
+        callback reads: ``source`` (``"probe"``: rollouts of the current deterministic
+        policy from one fixed, seeded scrambled-Sobol set of initial states, reused at every
+        evaluation so that coverage curves compare point to point; ``"recorded"``: the
+        ``TransitionRecorder`` buffers cut into ``tau``-segments, transitions of the
+        *stochastic* behaviour policies of the past and so biased; ``"both"``: their union;
+        ``"model"``: no env interaction, a GP of the *open-loop* one-step dynamics fitted to
+        the recorded transitions and closed with the current policy, which also logs
+        ``roa/model_rmse`` and ``roa/extrapolating_share``), ``subdiv`` (the grid of the
+        env's declared box with ``2**subdiv`` cells; None: ``2**min(6 M, 16)``), ``tau``
+        (None: the env's ``DEFAULT_TAU``, else ``"auto"``; with a found ``tau`` the probes'
+        images are run on to longer horizons, at most ``horizons`` levels; ``roa/tau`` logs
+        the horizon analysed), ``confidence``, ``rule``, ``rounds`` and ``per_round`` (the
+        refinement, paper Step 4, inside and around the goal's RoA), ``strategy``,
+        ``refit_every``, ``calibrate``, ``checks``, ``budget``, ``escape``, ``audit`` (probe
+        sources: trajectories of the current policy from the goal's RoA on the env itself,
+        whose failures become data; logs ``roa/precision_bound`` and ``roa/counterexamples``),
+        ``audit_rounds``, ``check_horizon``, ``probe_budget`` and ``max_probe`` (probe
+        states: ``probe_budget // (tau / sim_dt)``, at most ``max_probe``), ``n_holdout``
+        (``roa/gp_rmse``), ``max_recorded_pairs``, ``model_pairs``,
+        ``max_model_transitions``, ``corners`` and ``outside`` (the model map; default
+        ``outside``: the system's ``model_outside`` when the grid spans X, see
+        :func:`rl_roa.dynamics_model.system_outside`), ``model_map_kwargs``, ``gp_kwargs``,
+        ``certificate_checks`` (cells certified in the goal's RoA simulated on the true env,
+        ``roa/empirical_precision``; below ``confidence`` it is flagged, a
+        :class:`RoAAnalysisWarning`), ``figure_every``, ``final_analysis`` (evaluate once
+        more at the end of training unless the last evaluation saw the final weights; an
+        evaluation due on the last call of ``learn`` always runs at the end instead, as SB3
+        calls the callback before that step's gradient update), ``memory_limit`` and
+        ``seed`` (probe and hold-out states, GP fit, refinement). ``samples`` is not read:
+        the probes are the callback's initial states.
     system : object, optional
         A :class:`rl_roa.system.System` (``step_batch``, ``obs_from_state``,
         ``state_space``, ...). Default: found from ``env`` by
@@ -331,56 +377,8 @@ class RoACallback(BaseCallback):
         ``source="model"``, the recorded transitions alone. What such a system does not
         declare (box, periodic dims, observation map, termination, ``tau``) is found from
         the recorder's transitions at the first evaluation and kept in :attr:`found`.
-    grid : Grid or int, optional
-        Default: the env's declared state box with ``2**min(6 M, 16)`` cells (64 x 64 for a
-        2-D state). An int ``k``: that box with ``2**k`` cells (handy in YAML files, e.g.
-        rl-baselines3-zoo's).
-    tau : float or "auto", optional
-        Horizon of the time-``tau`` map in seconds. Default: the env's ``DEFAULT_TAU``; for
-        an env without one (simulator-backed or data-only systems) ``"auto"``: the shortest
-        whole number of env steps that moves the median cell two cells
-        (:func:`rl_roa.system.auto_tau`). With a found ``tau`` the probes' images are run
-        on to longer horizons (see ``horizons``); a declared or given ``tau`` is analysed
-        as it is. ``roa/tau`` logs the horizon analysed.
-    horizons : int, default 8
-        With ``tau="auto"``: horizon levels ``tau * 2**k``, ``k < horizons``, the probes'
-        images may be run on to, while they gather (the goal's basin is the same at every
-        horizon; its attractor's outer approximation tightens as the images gather).
-    confidence : float, default 0.95
-        Pointwise confidence of the GP map.
-    source : {"probe", "recorded", "both", "model"}, default "probe"
-        Data of the fit. ``"probe"``: rollouts of the current deterministic policy from one
-        fixed, seeded scrambled-Sobol set of initial states (reused at every evaluation, so
-        coverage curves compare point to point). ``"recorded"``: the ``TransitionRecorder``
-        buffers of all sub-envs cut into ``tau``-segments; those are transitions of the
-        *stochastic* behaviour policies of the past, not of the policy being certified, so
-        they are biased. ``"both"``: their union. ``"model"``: no env interaction at all —
-        a GP of the *open-loop* one-step dynamics ``(x, u) -> x'`` fitted to the recorded
-        transitions (whatever policy made them), closed with the current policy through
-        pathwise posterior samples (:class:`rl_roa.dynamics_model.DynamicsModel`); also logs
-        ``roa/model_rmse`` (held-out recorded transitions) and ``roa/extrapolating_share``
-        (share of cells far from any recorded state). The default is ``"probe"`` (see
-        ``benchmarks/results_callback.md`` for the measured hold-out errors).
-    probe_budget : int, default 40_000
-        Propagations per evaluation for the probe pairs: ``probe_budget // (tau / sim_dt)``
-        initial states (400 on ``rl_roa/Pendulum-v0`` with ``tau = 1``), at most
-        ``max_probe``.
-    max_probe : int, default 256
-        Cap on the probe states (the GP fit grows as N^3; 256 pairs fit in about 2 s).
-    n_holdout : int, default 32
-        Held-out probe pairs for ``roa/gp_rmse`` (their propagations count too).
-    max_recorded_pairs : int, default 256
-        Most recent recorded pairs used (shared over the sub-envs).
-    model_pairs : int, default 200
-        ``source="model"``: transitions in the GP, spread over the state space (the rest
-        are held out for ``roa/model_rmse``).
-    max_model_transitions : int, default 20_000
-        ``source="model"``: most recent recorded transitions considered (shared over the
-        sub-envs).
-    refine_rounds : int, default 0
-        Refinement rounds (paper, Step 4) per evaluation, each adding ``refine_points``
-        states inside and around the goal's RoA.
-    refine_points : int, default 32
+    grid : Grid, optional
+        A grid of its own instead of ``config.subdiv``'s.
     goal : array_like, (low, high), BoxGoal or callable, optional
         A point (its attractor must lie within max(2 cells, 5 % of X) of it), a box (the
         attractor inside it grown by max(2 cells, 15 % of X)), or a predicate on states
@@ -391,21 +389,6 @@ class RoACallback(BaseCallback):
         The share of each grid cell in the true RoA of the goal (an array ``(n_cells,)`` or an
         object with ``true_fraction``), or a callable ``ground_truth(phi, grid)`` returning
         one for the current closed-loop map ``phi`` (the truth changes with the policy).
-    figure_every : int, default 1
-        Log the RoA figure every this many evaluations (0: never).
-    rule : {"downset", "strict"}, default "downset"
-    memory_limit : int, optional
-        Bytes; grids estimated above it raise :class:`rl_roa.GridTooLargeError`.
-    gp_kwargs : dict, optional
-        Passed to :meth:`rl_roa.GPSurrogate.fit`.
-    model_map_kwargs : dict, optional
-        ``source="model"``: passed to :meth:`rl_roa.dynamics_model.DynamicsModel.closed_loop_map`
-        (e.g. ``corners``, ``n_features``, ``outside``; the default ``outside`` is the
-        system's ``model_outside`` — ``"clip"`` for stock Pendulum-v1 and
-        MountainCarContinuous-v0 — when ``grid`` spans X, else ``"escape"``; see
-        :func:`rl_roa.dynamics_model.system_outside`).
-    seed : int, default 0
-        Seed of the probe and hold-out states, the GP fit and the refinement.
     log_path : str or Path, optional
         Folder of ``evaluations.npz`` (rewritten after each evaluation) and of the report.
     best_model_save_path : str or Path, optional
@@ -415,25 +398,6 @@ class RoACallback(BaseCallback):
     report_dir : str or Path, optional
         Where the final report goes (default ``log_path / "report"``, else, when the model
         logs to TensorBoard, its run folder ``/ "roa_report"``, else no report).
-    certificate_checks : int, default 0
-        After each analysis, simulate the true env from this many cells certified in the
-        goal's RoA and log ``roa/empirical_precision``, the share that really reach the goal
-        (their propagations count in ``roa/propagations``); below ``confidence`` it is
-        flagged (``certificate_flag`` in the history, a :class:`RoAAnalysisWarning`).
-    audit : int, default 0
-        Probe sources: test each certificate with this many trajectories of the current
-        policy from the goal's RoA on the env itself (:func:`rl_roa.refine.search_counterexamples`,
-        any env, no ground truth needed); failures become data and the map is recomputed
-        (``gpmg(audit=...)``). Logs ``roa/precision_bound`` (the share of the certified
-        region that reaches the goal's Morse set is at least this, at ``confidence``) and
-        ``roa/counterexamples``; the spent propagations count. The pointwise confidence of
-        the map alone does not bound false certificates (README, "How sound is a GPMG
-        certificate?").
-    final_analysis : bool, default True
-        Evaluate once more at the end of training unless the last evaluation saw the final
-        weights (compared by hash). An evaluation due on the last call of ``learn`` is always
-        run at the end of training instead: SB3 calls the callback before the gradient update
-        of a step, so the weights then are not yet the final ones.
     background : bool, default False
         Analyse off the training loop: at each evaluation a CPU copy of the policy (and of the
         ``VecNormalize`` statistics) is taken at step ``t_k`` and analysed by a worker thread
@@ -481,18 +445,20 @@ class RoACallback(BaseCallback):
 
     Notes
     -----
-    ``report.json`` (written at the end of training) holds what reproduces the certificate:
-    ``result`` (grid, Morse graph with ``morse_nodes``/``morse_edges``, per-cell ``labels``,
-    ``morse_cells``, and ``metadata`` with ``policy_sha256``), ``history``, and at its top
-    level ``tau``, ``confidence``, ``source``, ``probe_budget``, ``seed``, ``seeds`` (probe,
-    hold-out, GP fit, refinement, model), ``grid``, ``goal``, ``settings`` (the other
-    analysis parameters), ``versions`` (:func:`~rl_roa.callbacks.package_versions`),
-    ``policy_sha256`` (the policy certified by ``result``), ``final_policy_sha256`` (the
-    model's weights at the end of training), ``certifies_final_policy`` (whether the two
-    agree) and ``best`` (the model selected by coverage).
+    ``report.json`` (written at the end of training, schema ``rl-roa/report``,
+    ``docs/report_schema.md``) holds what reproduces the certificate: ``result`` (grid,
+    Morse graph, per-cell ``labels``, ``morse_cells``, and ``metadata`` with
+    ``policy_sha256``), ``metrics`` (the last evaluation's), ``history`` (the evaluations),
+    ``provenance`` (``tau``, ``source``, ``seed``, ``seeds`` (probe, hold-out, GP fit,
+    refinement, model), ``settings`` (the config), ``grid``, ``goal``, ``found``,
+    ``versions``, ``policy_sha256``: the policy certified by ``result``) and ``extra``
+    (the training: ``timesteps``, ``algorithm``, ``final_policy_sha256``, the model's
+    weights at the end of training, ``certifies_final_policy``, whether the two agree, and
+    ``best``, the model selected by coverage).
 
     The two hashes differ when the final analysis failed, or is off
-    (``final_analysis=False``) and the last evaluation came before the last call of ``learn``.
+    (``config.final_analysis=False``) and the last evaluation came before the last call of
+    ``learn``.
 
     Examples
     --------
@@ -508,37 +474,18 @@ class RoACallback(BaseCallback):
         self,
         env: gym.Env | str | None = None,
         callback_on_new_best: BaseCallback | None = None,
+        callback_after_eval: BaseCallback | None = None,
         eval_freq: int = 5_000,
-        eval_every_timesteps: int | None = None,
         *,
+        eval_every_timesteps: int | None = None,
+        config: GPMGSettings | Mapping[str, Any] | None = None,
         system: Any = None,
         grid: Grid | None = None,
-        tau: float | str | None = None,
-        horizons: int = 8,
-        confidence: float = 0.95,
-        source: str = "probe",
-        probe_budget: int = 40_000,
-        max_probe: int = 256,
-        n_holdout: int = 32,
-        max_recorded_pairs: int = 256,
-        model_pairs: int = 200,
-        max_model_transitions: int = 20_000,
-        refine_rounds: int = 0,
-        refine_points: int = 32,
         goal=None,
         ground_truth=None,
-        figure_every: int = 1,
-        rule: str = "downset",
-        memory_limit: int | None = None,
-        gp_kwargs: dict | None = None,
-        model_map_kwargs: dict | None = None,
-        seed: int = 0,
         log_path: str | Path | None = None,
         best_model_save_path: str | Path | None = None,
         report_dir: str | Path | None = None,
-        certificate_checks: int = 0,
-        audit: int = 0,
-        final_analysis: bool = True,
         background: bool = False,
         strict: bool = False,
         verbose: int = 0,
@@ -547,39 +494,20 @@ class RoACallback(BaseCallback):
         if isinstance(env, bool | int | float | np.number):
             raise TypeError(
                 f"env must be a gymnasium.Env, an env id or None, got {env!r}; the counts come "
-                "after the env and callback_on_new_best, as in EvalCallback: pass "
+                "after the env and the child callbacks, as in EvalCallback: pass "
                 "eval_freq=... by keyword"
             )
-        if callback_on_new_best is not None and not isinstance(callback_on_new_best, BaseCallback):
-            raise TypeError(
-                "callback_on_new_best must be a stable_baselines3 BaseCallback or None, got "
-                f"{type(callback_on_new_best).__name__}"
-            )
-        for name, value in (
-            ("eval_freq", eval_freq),
-            ("probe_budget", probe_budget),
-            ("max_probe", max_probe),
-            ("n_holdout", n_holdout),
-            ("max_recorded_pairs", max_recorded_pairs),
-            ("model_pairs", model_pairs),
-            ("max_model_transitions", max_model_transitions),
-            ("refine_rounds", refine_rounds),
-            ("refine_points", refine_points),
-            ("figure_every", figure_every),
-            ("seed", seed),
+        for name, child in (
+            ("callback_on_new_best", callback_on_new_best),
+            ("callback_after_eval", callback_after_eval),
         ):
-            if isinstance(value, bool) or not isinstance(value, int | np.integer):
-                raise TypeError(f"{name} must be an int, got {value!r}")
-        for name, value in (
-            ("probe_budget", probe_budget),
-            ("n_holdout", n_holdout),
-            ("max_recorded_pairs", max_recorded_pairs),
-            ("refine_rounds", refine_rounds),
-            ("refine_points", refine_points),
-            ("figure_every", figure_every),
-        ):
-            if value < 0:
-                raise ValueError(f"{name} must be >= 0, got {value}")
+            if child is not None and not isinstance(child, BaseCallback):
+                raise TypeError(
+                    f"{name} must be a stable_baselines3 BaseCallback or None, got "
+                    f"{type(child).__name__}"
+                )
+        if isinstance(eval_freq, bool) or not isinstance(eval_freq, int | np.integer):
+            raise TypeError(f"eval_freq must be an int, got {eval_freq!r}")
         if eval_every_timesteps is not None and (
             isinstance(eval_every_timesteps, bool)
             or not isinstance(eval_every_timesteps, int | np.integer)
@@ -588,71 +516,46 @@ class RoACallback(BaseCallback):
             raise ValueError(
                 f"eval_every_timesteps must be a positive int or None, got {eval_every_timesteps!r}"
             )
-        if source not in SOURCES:
-            raise ValueError(f"source must be one of {SOURCES}, got {source!r}")
-        unknown = set(model_map_kwargs or {}) - MODEL_MAP_KEYS
+        if config is None:
+            config = DEFAULT_CONFIG
+        elif isinstance(config, Mapping):
+            config = DEFAULT_CONFIG.replace(**dict(config))
+        elif not isinstance(config, GPMGSettings):
+            raise TypeError(
+                f"config must be an rl_roa.settings.GPMGSettings, a dict or None, got {config!r}"
+            )
+        if config.method != "gpmg":
+            raise ValueError(f"the callback runs GPMG, got method={config.method!r}")
+        unknown = set(config.model_map_kwargs or {}) - MODEL_MAP_KEYS
         if unknown:
             raise ValueError(
                 f"model_map_kwargs: unknown {sorted(unknown)}; known: {sorted(MODEL_MAP_KEYS)}"
             )
-        if not 0.0 < float(confidence) < 1.0:
-            raise ValueError(f"confidence must lie in (0, 1), got {confidence!r}")
-        if isinstance(tau, str):
-            if tau != "auto":
-                raise ValueError(f"tau must be seconds, 'auto' or None, got {tau!r}")
-        elif tau is not None and not (np.isfinite(tau) and tau > 0):
-            raise ValueError(f"tau must be a positive number of seconds, got {tau!r}")
-        if isinstance(horizons, bool) or not isinstance(horizons, int | np.integer) or horizons < 1:
-            raise ValueError(f"horizons must be an int >= 1, got {horizons!r}")
-        if isinstance(grid, int | np.integer) and not isinstance(grid, bool):
-            if grid < 1:
-                raise ValueError(f"grid as an int is log2 of the cell count, >= 1; got {grid}")
-        elif grid is not None and not isinstance(grid, Grid):
-            raise TypeError(f"grid must be an rl_roa.Grid or an int, got {type(grid).__name__}")
-        if rule not in ("downset", "strict"):
-            raise ValueError(f"rule must be 'downset' or 'strict', got {rule!r}")
+        if grid is not None and not isinstance(grid, Grid):
+            raise TypeError(
+                f"grid must be an rl_roa.Grid or None, got {type(grid).__name__}; "
+                "config={'subdiv': k} gives the env's box with 2**k cells"
+            )
+        self.config = config
         self.eval_freq = int(eval_freq)
         self.eval_every_timesteps = eval_every_timesteps
         self.system = system
         self.env = env
         self.grid = grid
-        self.tau = tau
-        self.horizons = int(horizons)
-        self.confidence = float(confidence)
-        self.source = source
-        self.probe_budget = int(probe_budget)
-        self.max_probe = int(max_probe)
-        self.n_holdout = int(n_holdout)
-        self.max_recorded_pairs = int(max_recorded_pairs)
-        self.model_pairs = int(model_pairs)
-        self.max_model_transitions = int(max_model_transitions)
-        self.refine_rounds = int(refine_rounds)
-        self.refine_points = int(refine_points)
+        self.tau = config.tau
         self.goal, self._goal_halfwidth, self._goal_predicate = _parse_goal(goal)
         self.ground_truth = ground_truth
-        self.figure_every = int(figure_every)
-        self.rule = rule
-        self.memory_limit = memory_limit
-        self.gp_kwargs = dict(gp_kwargs or {})
-        self.model_map_kwargs = dict(model_map_kwargs or {})
-        self.seed = int(seed)
-        self.final_analysis = bool(final_analysis)
         self.background = bool(background)
-        if int(certificate_checks) != certificate_checks or certificate_checks < 0:
-            raise ValueError(
-                f"certificate_checks must be an integer >= 0, got {certificate_checks!r}"
-            )
-        self.certificate_checks = int(certificate_checks)
-        if int(audit) != audit or audit < 0:
-            raise ValueError(f"audit must be an integer >= 0, got {audit!r}")
-        self.audit = int(audit)
         self.log_path = None if log_path is None else Path(log_path)
         self.best_model_save_path = (
             None if best_model_save_path is None else Path(best_model_save_path)
         )
+        # Like EvalCallback's: the children read best_* and history through their parent.
         self.callback_on_new_best = callback_on_new_best
-        if callback_on_new_best is not None:
-            callback_on_new_best.parent = self  # like EvalCallback: the child reads best_*
+        self.callback_after_eval = callback_after_eval
+        for child in (callback_on_new_best, callback_after_eval):
+            if child is not None:
+                child.parent = self
         self.report_dir = None if report_dir is None else Path(report_dir)
         self.strict = bool(strict)
 
@@ -713,15 +616,16 @@ class RoACallback(BaseCallback):
         try:
             return resolve_system(env)
         except UnknownStateError:
-            if self.source == "model":
+            if self.config.source == "model":
                 return None  # a DataSystem is made from the first recorded transitions
             raise
 
     def _init_callback(self) -> None:
         self._has_recorder = bool(all(self.training_env.env_is_wrapped(TransitionRecorder)))
-        if self.source in ("recorded", "both", "model") and not self._has_recorder:
+        if self.config.source in ("recorded", "both", "model") and not self._has_recorder:
             raise ValueError(
-                f"source={self.source!r} needs the training envs wrapped in TransitionRecorder"
+                f"source={self.config.source!r} needs the training envs wrapped in "
+                "TransitionRecorder"
             )
         self.system = self._find_system()
         n_envs = self.training_env.num_envs
@@ -740,8 +644,8 @@ class RoACallback(BaseCallback):
             self.best_model_save_path.mkdir(parents=True, exist_ok=True)
         if self.eval_every_timesteps is not None:
             self._next_eval_timestep = self.num_timesteps + int(self.eval_every_timesteps)
-        if self.callback_on_new_best is not None:
-            self.callback_on_new_best.init_callback(self.model)
+        for child in self._children():
+            child.init_callback(self.model)
         # Declared systems are known now; the others are completed from the recorded
         # transitions at the first evaluation (box, periodic dims, observation, tau).
         if self.system is not None and not isinstance(self.system, SimulatorSystem):
@@ -781,8 +685,8 @@ class RoACallback(BaseCallback):
             self.system = self._data_system(tr)
         elif isinstance(self.system, SimulatorSystem):
             self._complete_simulator(self.system, tr)
-        if not isinstance(self.grid, Grid):  # None or log2 of the cell count
-            self.grid = system_grid(self.system, self.grid, self.memory_limit)
+        if self.grid is None:  # the config's subdiv over the system's box
+            self.grid = system_grid(self.system, self.config.subdiv, self.config.memory_limit)
         if self.goal is None and self._goal_predicate is None:
             goal = getattr(self.system, "goal", None)
             centre = getattr(goal, "center", None)
@@ -822,17 +726,17 @@ class RoACallback(BaseCallback):
         # Validates tau against the env's control period.
         probe_map = ClosedLoopMap(self.system, lambda x: x, self.tau)
         per_pair = probe_map.steps_per_call
-        n_probe = min(self.probe_budget // per_pair, self.max_probe)
-        if self.source in ("probe", "both") and n_probe < self.grid.ndim + 1:
+        n_probe = min(self.config.probe_budget // per_pair, self.config.max_probe)
+        if self.config.source in ("probe", "both") and n_probe < self.grid.ndim + 1:
             raise ValueError(
-                f"probe_budget={self.probe_budget} buys {n_probe} probe rollouts of "
+                f"probe_budget={self.config.probe_budget} buys {n_probe} probe rollouts of "
                 f"{per_pair} propagations; need at least {self.grid.ndim + 1}"
             )
         self._n_probe = n_probe
-        self._probe_x = sample_states(self.grid, max(n_probe, 1), "sobol", seed=self.seed)
+        self._probe_x = sample_states(self.grid, max(n_probe, 1), "sobol", seed=self.config.seed)
         self._holdout_x = (
-            sample_states(self.grid, self.n_holdout, "sobol", seed=self.seed + 1)
-            if self.n_holdout
+            sample_states(self.grid, self.config.n_holdout, "sobol", seed=self.config.seed + 1)
+            if self.config.n_holdout
             else None
         )
         self.found.update(
@@ -853,14 +757,14 @@ class RoACallback(BaseCallback):
     def _auto_tau(self, tr: dict | None) -> float:
         """``tau="auto"`` (:func:`rl_roa.system.auto_tau`) for the current policy."""
         dt = float(self.system.dt)
-        if self.source == "model":
+        if self.config.source == "model":
             if tr is None:
                 raise _NotReady("tau='auto' with source='model' needs recorded transitions")
             tau, moved = auto_tau_from_transitions(tr["states"], tr["next_states"], self.grid, dt)
         else:
             controller = PolicyFunction(self.model.policy, self.system, self._obs_transform())
             phi = ClosedLoopMap(self.system, controller, dt)
-            x = sample_states(self.grid, 64, "sobol", seed=self.seed + 2)
+            x = sample_states(self.grid, 64, "sobol", seed=self.config.seed + 2)
             tau, moved = auto_tau(phi, self.grid, x, dt)
         self.found["tau_rule"] = f"median cell moves {moved:.2f} cells in {tau:g} s"
         return float(tau)
@@ -873,14 +777,14 @@ class RoACallback(BaseCallback):
         hparams = {
             "algorithm": type(self.model).__name__,
             "roa/tau": float(self.tau),
-            "roa/confidence": self.confidence,
-            "roa/source": self.source,
+            "roa/confidence": self.config.confidence,
+            "roa/source": self.config.source,
             "roa/grid_cells": float(self.grid.n_cells),
-            "roa/probe_budget": float(self.probe_budget),
-            "roa/refine_rounds": float(self.refine_rounds),
+            "roa/probe_budget": float(self.config.probe_budget),
+            "roa/refine_rounds": float(self.config.rounds),
             "roa/eval_freq": float(self.eval_freq),
             "roa/background": float(self.background),
-            "roa/seed": float(self.seed),
+            "roa/seed": float(self.config.seed),
         }
         for key, value in self.found.items():
             if isinstance(value, bool | int | float | str) and key not in ("tau",):
@@ -897,13 +801,17 @@ class RoACallback(BaseCallback):
     def _on_training_start(self) -> None:
         if self._ready:
             self._log_hparams()
-        if self.callback_on_new_best is not None:
-            self.callback_on_new_best.on_training_start(self.locals, self.globals)
+        for child in self._children():
+            child.on_training_start(self.locals, self.globals)
+
+    def _children(self) -> list[BaseCallback]:
+        """``callback_on_new_best`` and ``callback_after_eval``, those given."""
+        return [c for c in (self.callback_on_new_best, self.callback_after_eval) if c is not None]
 
     def update_child_locals(self, locals_: dict[str, Any]) -> None:
-        """Pass the training loop's local variables on to ``callback_on_new_best``."""
-        if self.callback_on_new_best is not None:
-            self.callback_on_new_best.update_locals(locals_)
+        """Pass the training loop's local variables on to the child callbacks."""
+        for child in self._children():
+            child.update_locals(locals_)
 
     # ------------------------------------------------------------------ data
     def _recorded_transitions(self) -> tuple[dict[str, np.ndarray] | None, int]:
@@ -912,12 +820,12 @@ class RoACallback(BaseCallback):
         The most recent of each sub-env in equal shares (:func:`join_transitions`).
         """
         buffers = self.training_env.env_method("get_transitions")
-        out = join_transitions(buffers, last=self.max_model_transitions)
+        out = join_transitions(buffers, last=self.config.max_model_transitions)
         return out, sum(len(b["states"]) > 0 for b in buffers)
 
     def _recorded_pairs(self) -> tuple[Pairs, int]:
         buffers = self.training_env.env_method("get_transitions")
-        per_env = max(1, self.max_recorded_pairs // max(1, len(buffers)))
+        per_env = max(1, self.config.max_recorded_pairs // max(1, len(buffers)))
         parts: list[Pairs] = []
         envs_seen = 0
         for tr in buffers:
@@ -1025,11 +933,11 @@ class RoACallback(BaseCallback):
         if vec_normalize is not None:
             transform = _frozen_normalizer(vec_normalize) if detach else vec_normalize.normalize_obs
         recorded, envs_seen, transitions = None, 0, None
-        if self._has_recorder and self.source in ("recorded", "both"):
+        if self._has_recorder and self.config.source in ("recorded", "both"):
             recorded, envs_seen = self._recorded_pairs()
-        if self.source == "model" or (self._goal_inferred and self._has_recorder):
+        if self.config.source == "model" or (self._goal_inferred and self._has_recorder):
             transitions, seen = self._recorded_transitions()
-            envs_seen = seen if self.source == "model" else envs_seen
+            envs_seen = seen if self.config.source == "model" else envs_seen
         self._last_policy_sha256 = policy_sha256(policy)
         return _Snapshot(
             timesteps=int(self.num_timesteps),
@@ -1064,7 +972,7 @@ class RoACallback(BaseCallback):
         """
         t0 = time.perf_counter()
         grid = self.grid
-        grid.check_memory(self.memory_limit)
+        grid.check_memory(self.config.memory_limit)
         # Under VecNormalize the policy sees normalised observations: query it the same way.
         controller = PolicyFunction(snap.policy, self.system, obs_transform=snap.obs_transform)
         phi = ClosedLoopMap(self.system, controller, self.tau)
@@ -1072,45 +980,33 @@ class RoACallback(BaseCallback):
             "timesteps": snap.timesteps,
             "policy_sha256": snap.policy_sha256,
         }
-        rng = np.random.default_rng([self.seed, snap.index])
-        if self.source == "model":
+        rng = np.random.default_rng([self.config.seed, snap.index])
+        if self.config.source == "model":
             result, sigma, info = self._model_analysis(snap, controller, entry)
         else:
             result, sigma, info = self._gpmg_analysis(snap, phi, entry, rng)
         node, reason = self._goal_node(result, snap)
-        if reason:
-            entry["goal_reason"] = reason
-        entry["coverage"] = 0.0 if node is None else float(result.coverage(node))
-        entry["goal_node"] = node
-        entry["goal_attractor_size"] = (
-            0.0 if node is None else result.morse_graph.nodes[node]["size"] / grid.n_cells
+        # The certificate's metrics under the keys every face reports (rl_roa.certify).
+        metrics = certificate_metrics(
+            result,
+            node,
+            confidence=self.config.confidence,
+            truth=self._truth(phi),
+            reason=reason,
         )
-        entry["recurrent_in_roa"] = 0.0 if node is None else result.recurrent_share(node)
-        strict = result.under_strict()
-        if strict is not None:
-            entry["coverage_strict"] = 0.0 if node is None else float(strict.coverage(node))
-        entry["morse_nodes"] = int(result.n_morse)
-        entry["attractors"] = len(result.attractors)
-        entry["confidence"] = self.confidence
+        entry.update(metrics)
         propagations = phi.propagations + entry.pop("_extra_propagations", 0)
-        truth = self._truth(phi)
-        if truth is not None:
-            if node is None:
-                entry["roa_ratio"] = 0.0
-                entry["false_positive"] = 0.0
-            else:
-                entry.update(result.compare(node, truth))
-        if self.certificate_checks and node is not None:
+        if self.config.certificate_checks and node is not None:
             precision, spent = self._check_certificate(result, node, controller, rng)
             entry["empirical_precision"] = precision
             propagations += spent
-            if precision < self.confidence:
+            if precision < self.config.confidence:
                 entry["certificate_flag"] = 1
         entry["propagations"] = int(propagations)
         result.metadata.update(
             method="gpmg",
-            confidence=self.confidence,
-            source=self.source,
+            confidence=self.config.confidence,
+            source=self.config.source,
             tau=self.tau,
             timesteps=snap.timesteps,
             goal_node=node,
@@ -1133,7 +1029,7 @@ class RoACallback(BaseCallback):
         ``entry["tau"]`` is the horizon of the reported map.
         """
         grid = self.grid
-        probe = self.source in ("probe", "both")
+        probe = self.config.source in ("probe", "both")
         x0 = self._probe_x if probe else np.empty((0, grid.ndim))
         ys = [phi(x0) if probe else x0]
         hold_x = self._holdout_x
@@ -1154,15 +1050,15 @@ class RoACallback(BaseCallback):
             # Run on until most images gather; stop where they start to scatter or escape
             # instead (a cart drifting out of the recorded box) and keep the best horizon.
             shares = [self._gather_point(ys[0])[1]]
-            while len(ys) < self.horizons and shares[-1] < 0.5 and shares[-1] >= max(shares):
+            while len(ys) < self.config.horizons and shares[-1] < 0.5 and shares[-1] >= max(shares):
                 extend()
                 shares.append(self._gather_point(ys[-1])[1])
             level = int(np.argmax(shares))
         # A declared or given tau is the user's horizon: it is analysed as it is.
-        tries = 2 if probe and self._tau_found and self.horizons > 1 else 1
+        tries = 2 if probe and self._tau_found and self.config.horizons > 1 else 1
         for attempt in range(tries):
             if attempt:
-                if level + 1 >= self.horizons:
+                if level + 1 >= self.config.horizons:
                     break
                 if level + 1 >= len(ys):
                     extend()
@@ -1177,7 +1073,7 @@ class RoACallback(BaseCallback):
         entry["_extra_propagations"] = spent
         entry["pairs"] = int(run.pairs.n_pairs)
         if run.audit is not None:
-            entry["precision_bound"] = run.audit.precision_bound(self.confidence)
+            entry["precision_bound"] = run.audit.precision_bound(self.config.confidence)
             entry["counterexamples"] = int(run.audit.failed)
         if holds[level] is not None and run.surrogate is not None:
             holdout = pairs_from_images(hold_x, holds[level], grid)
@@ -1212,7 +1108,7 @@ class RoACallback(BaseCallback):
         from rl_roa.refine import gpmg
 
         grid = self.grid
-        probe = self.source in ("probe", "both")
+        probe = self.config.source in ("probe", "both")
         x0 = self._probe_x if probe else np.empty((0, grid.ndim))
         step, anchor = phi, None
         if level > 0:
@@ -1229,29 +1125,24 @@ class RoACallback(BaseCallback):
             return _AllEscaped(grid, pairs), step  # e.g. a pole that falls from everywhere
         if pairs.n_pairs < grid.ndim + 1:
             raise ValueError(
-                f"only {pairs.n_pairs} usable pairs for the GP fit (source={self.source!r}); "
+                f"only {pairs.n_pairs} usable pairs for the GP fit "
+                f"(source={self.config.source!r}); "
                 f"need at least {grid.ndim + 1}"
             )
-        fit_kwargs = {"seed": self.seed, **self.gp_kwargs}
+        fit_kwargs = {"seed": self.config.seed, **(self.config.gp_kwargs or {})}
         if anchor is not None:
             fit_kwargs.setdefault("anchor", anchor)
         run = gpmg(
             step,
             grid,
-            samples=0,
+            settings=self.config,
+            samples=0,  # the probes (and recorded segments) are the initial data
             initial_pairs=pairs,
-            rounds=self.refine_rounds,
-            per_round=self.refine_points,
-            strategy="roa",
-            confidence=self.confidence,
             goal_point=self.goal,
             goal_halfwidth=self._goal_halfwidth,
             seed=int(rng.integers(2**31)),
-            rule=self.rule,
             fit_kwargs=fit_kwargs,
-            refit_every=1,
-            audit=self.audit,
-            memory_limit=self.memory_limit,
+            memory_limit=self.config.memory_limit,
             # A simulator that terminates (a pole that falls) leaves X over regions, not
             # cells: nearer an escaped probe than a kept one is taken to escape too.
             escape_rule="nearest" if self._generic else "cell",
@@ -1295,20 +1186,26 @@ class RoACallback(BaseCallback):
             self.grid,
             float(tr["dt"][0]),
             dones=tr["terminated"] | tr["truncated"],
-            max_pairs=self.model_pairs,
+            max_pairs=self.config.model_pairs,
             action_bounds=bounds,
-            seed=self.seed,
-            fit_kwargs=self.gp_kwargs or None,
+            seed=self.config.seed,
+            fit_kwargs=self.config.gp_kwargs or None,
         )
-        map_kwargs = {"outside": system_outside(self.system, self.grid), **self.model_map_kwargs}
+        map_kwargs = {
+            "outside": self.config.outside or system_outside(self.system, self.grid),
+            "corners": self.config.corners,
+            **(self.config.model_map_kwargs or {}),
+        }
         mmap = model.closed_loop_map(
             controller,
             self.tau,
-            confidence=self.confidence,
-            seed=self.seed + snap.index,
+            confidence=self.config.confidence,
+            seed=self.config.seed + snap.index,
             **map_kwargs,
         )
-        result = analyze(mmap, self.grid, rule=self.rule, memory_limit=self.memory_limit)
+        result = analyze(
+            mmap, self.grid, rule=self.config.rule, memory_limit=self.config.memory_limit
+        )
         diag = mmap.diagnostics
         entry["pairs"] = int(model.info["n_fit"])
         entry["model_rmse"] = float(diag["model_rmse"])
@@ -1329,7 +1226,7 @@ class RoACallback(BaseCallback):
         if certified.size == 0:
             return float("nan"), 0
         pick = rng.choice(
-            certified, size=min(self.certificate_checks, certified.size), replace=False
+            certified, size=min(self.config.certificate_checks, certified.size), replace=False
         )
         truth = ground_truth_roa(
             self.system,
@@ -1486,7 +1383,7 @@ class RoACallback(BaseCallback):
                 warnings.warn(
                     f"RoACallback: at timestep {snap.timesteps} only "
                     f"{entry['empirical_precision']:.1%} of simulated certified states reached "
-                    f"the goal, below the stated confidence {self.confidence:.0%}: the "
+                    f"the goal, below the stated confidence {self.config.confidence:.0%}: the "
                     "certificate is not trustworthy",
                     RoAAnalysisWarning,
                     stacklevel=2,
@@ -1496,7 +1393,11 @@ class RoACallback(BaseCallback):
         self.total_propagations += int(entry.get("propagations", 0))
         self.history.append(entry)
         self._log_entry(entry)
-        if "error" not in entry and self.figure_every and (snap.index - 1) % self.figure_every == 0:
+        if (
+            "error" not in entry
+            and self.config.figure_every
+            and (snap.index - 1) % self.config.figure_every == 0
+        ):
             self._log_roa_figure("roa/map", snap.timesteps)
         self._roa_logger.record("time/total_timesteps", snap.timesteps, exclude="tensorboard")
         self._roa_logger.dump(snap.timesteps)
@@ -1513,7 +1414,10 @@ class RoACallback(BaseCallback):
                     f"{entry['morse_nodes']} Morse sets, {entry['attractors']} attractors, "
                     f"{entry['propagations']} propagations, {entry['seconds']:.1f} s{late}"
                 )
-        return self._select(entry, snap.policy)
+        keep_training = self._select(entry, snap.policy)
+        if self.callback_after_eval is not None:
+            keep_training = bool(self.callback_after_eval.on_step()) and keep_training
+        return keep_training
 
     def _select(self, entry: dict[str, Any], policy) -> bool:
         """Keep the policy of the highest certified coverage so far (like ``EvalCallback``).
@@ -1623,7 +1527,7 @@ class RoACallback(BaseCallback):
                 self._executor = None
         # By weights, not timesteps: SB3 updates the model once more after the last call.
         stale = self._last_policy_sha256 != policy_sha256(self.model.policy)
-        if (self._deferred or (self.final_analysis and stale)) and (
+        if (self._deferred or (self.config.final_analysis and stale)) and (
             self._ready or self._try_setup()
         ):
             self._deferred = False
@@ -1656,78 +1560,18 @@ class RoACallback(BaseCallback):
         Path
             The ``index.html``.
         """
+        from rl_roa.refine import goal_reason
         from rl_roa.report import plot_history, plot_morse_graph, plot_roa, write_report
 
-        ok = [h for h in self.history if "error" not in h]
-        history = [
+        ok = [
             {k: (v.item() if isinstance(v, np.generic) else v) for k, v in h.items()}
             for h in self.history
+            if "error" not in h
         ]
         certified_sha = self.last_result.metadata.get("policy_sha256")
         final_sha = policy_sha256(self.model.policy)
-        extra = {
-            "timesteps": int(self.num_timesteps),
-            "algorithm": type(self.model).__name__,
-            "env": getattr(getattr(self.system, "spec", None), "id", type(self.system).__name__),
-            "tau": float(self.tau),
-            "confidence": self.confidence,
-            "source": self.source,
-            "probe_budget": self.probe_budget,
-            "evaluations": len(self.history),
-            "background": self.background,
-            "superseded_snapshots": self.superseded,
-            "failures": self.failures,
-            "skipped_evaluations": self.skipped,
-            # Defaults found from the env and the recorded transitions (DESIGN §4.1).
-            "found": self.found,
-            "final_coverage": ok[-1]["coverage"] if ok else None,
-            "total_propagations": int(self.total_propagations),
-            "seed": self.seed,
-            # Reproducibility: what the certificate in "result" was computed from.
-            "policy_sha256": certified_sha,
-            "final_policy_sha256": final_sha,
-            "certifies_final_policy": certified_sha == final_sha,
-            "versions": package_versions(),
-            "seeds": {
-                "callback": self.seed,
-                "probe_states": self.seed,
-                "holdout_states": self.seed + 1 if self.n_holdout else None,
-                "gp_fit": self.gp_kwargs.get("seed", self.seed),
-                "refinement": f"numpy.random.default_rng([{self.seed}, k]), k = 1, 2, ...",
-                "model": getattr(self.model, "seed", None),
-            },
-            "grid": self.grid.to_dict(),
-            "goal": None if self.goal is None else self.goal.tolist(),
-            "settings": {
-                "rule": self.rule,
-                "max_probe": self.max_probe,
-                "n_probe": getattr(self, "_n_probe", None),
-                "n_holdout": self.n_holdout,
-                "max_recorded_pairs": self.max_recorded_pairs,
-                "model_pairs": self.model_pairs,
-                "max_model_transitions": self.max_model_transitions,
-                "refine_rounds": self.refine_rounds,
-                "refine_points": self.refine_points,
-                "gp_kwargs": self.gp_kwargs,
-                "model_map_kwargs": self.model_map_kwargs,
-                "model_outside": self.model_map_kwargs.get(
-                    "outside", system_outside(self.system, self.grid)
-                ),
-                "eval_freq": self.eval_freq,
-                "eval_every_timesteps": self.eval_every_timesteps,
-            },
-            "best": {
-                "coverage": None if self.best_eval_index is None else self.best_coverage,
-                "evaluation": self.best_eval_index,
-                "timesteps": self.best_timesteps,
-                "policy_sha256": self.best_policy_sha256,
-                "path": None if self.best_model_path is None else str(self.best_model_path),
-            },
-        }
-        from rl_roa.refine import goal_reason
-
         node = self.last_result.metadata.get("goal_node")
-        last = next((h for h in reversed(self.history) if "error" not in h), {})
+        last = ok[-1] if ok else {}
         if self.goal is None:
             reason = last.get("goal_reason") or (
                 "the attractor near which the recorded rewards are highest"
@@ -1746,20 +1590,75 @@ class RoACallback(BaseCallback):
             reason = goal_reason(
                 self.last_result, self.goal, self._goal_halfwidth, names=self._names()
             )
+        gp_kwargs = dict(self.config.gp_kwargs or {})
+        provenance = {
+            "method": "gpmg",
+            "source": self.config.source,
+            "tau": float(self.tau),
+            "seed": self.config.seed,
+            "settings": self.config.to_dict(),
+            # Defaults found from the env and the recorded transitions (DESIGN §4.1).
+            "found": self.found,
+            "versions": package_versions(),
+            "seeds": {
+                "callback": self.config.seed,
+                "probe_states": self.config.seed,
+                "holdout_states": self.config.seed + 1 if self.config.n_holdout else None,
+                "gp_fit": gp_kwargs.get("seed", self.config.seed),
+                "refinement": f"numpy.random.default_rng([{self.config.seed}, k]), k = 1, 2, ...",
+                "model": getattr(self.model, "seed", None),
+            },
+            "grid": self.grid.to_dict(),
+            "goal": None if self.goal is None else self.goal.tolist(),
+            # What the certificate in "result" was computed from.
+            "policy_sha256": certified_sha,
+        }
+        extra = {
+            "timesteps": int(self.num_timesteps),
+            "algorithm": type(self.model).__name__,
+            "env": getattr(getattr(self.system, "spec", None), "id", type(self.system).__name__),
+            "evaluations": len(self.history),
+            "eval_freq": self.eval_freq,
+            "eval_every_timesteps": self.eval_every_timesteps,
+            "background": self.background,
+            "superseded_snapshots": self.superseded,
+            "failures": self.failures,
+            "skipped_evaluations": self.skipped,
+            "final_coverage": last.get("coverage"),
+            "total_propagations": int(self.total_propagations),
+            "n_probe": getattr(self, "_n_probe", None),
+            "model_outside": self.config.outside or system_outside(self.system, self.grid),
+            "final_policy_sha256": final_sha,
+            "certifies_final_policy": certified_sha == final_sha,
+            "best": {
+                "coverage": None if self.best_eval_index is None else self.best_coverage,
+                "evaluation": self.best_eval_index,
+                "timesteps": self.best_timesteps,
+                "policy_sha256": self.best_policy_sha256,
+                "path": None if self.best_model_path is None else str(self.best_model_path),
+            },
+        }
+        audit = {k: last[k] for k in ("precision_bound", "counterexamples") if k in last}
+        cert = Certificate(
+            self.last_result,
+            node,
+            {**last, "goal_reason": reason},
+            audit or None,
+            ok,
+            self.last_sigma,
+            provenance,
+        )
+        # Coverage over training against timesteps: the engine's rounds are drawn against
+        # propagations, about the same at every evaluation here.
         index = write_report(
             folder,
-            self.last_result,
-            history=[h for h in history if "error" not in h],
-            sigma=self.last_sigma,
-            extra=extra,
+            cert,
             title="rl-roa: regions of attraction of the policy",
             names=self._names(),
-            goal_node=node,
-            goal_reason=reason,
+            extra=extra,
+            history_x="timesteps",
         )
-        # Coverage over training against timesteps: replaces the engine's history.png, drawn
-        # against propagations (about the same at every evaluation, so meaningless here).
-        fig_hist = plot_history(ok, Path(folder) / "history.png", x="timesteps")
+        fig_hist = plot_history(ok, x="timesteps")
         title = self._figure_title(self.last_result.metadata.get("timesteps", self.num_timesteps))
         self._log_figure(
             "roa/report/roa", plot_roa(self.last_result, title=title, names=self._names())

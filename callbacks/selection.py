@@ -8,14 +8,14 @@ StopTrainingOnCoverage
     ``StopTrainingOnRewardThreshold`` under ``EvalCallback``).
 policy_sha256
     SHA-256 of a policy's weights (its ``state_dict``), in a fixed order.
-package_versions
-    Versions of the packages a certificate depends on.
+
+The versions a certificate depends on are the engine's
+(:func:`rl_roa.certify.package_versions`): every face records them.
 """
 
 from __future__ import annotations
 
 import hashlib
-import importlib.metadata
 from collections.abc import Mapping
 from numbers import Real
 from typing import TYPE_CHECKING
@@ -26,18 +26,9 @@ from stable_baselines3.common.callbacks import BaseCallback
 if TYPE_CHECKING:
     from rl_roa.callbacks.roa_callback import RoACallback
 
-__all__ = ["CERTIFICATE_PACKAGES", "StopTrainingOnCoverage", "package_versions", "policy_sha256"]
+from rl_roa.certify import package_versions
 
-#: Distributions whose versions go into the report (key: the import name).
-CERTIFICATE_PACKAGES = {
-    "rl_roa": "rl-roa",
-    "numpy": "numpy",
-    "scipy": "scipy",
-    "torch": "torch",
-    "gpytorch": "gpytorch",
-    "stable_baselines3": "stable-baselines3",
-    "gymnasium": "gymnasium",
-}
+__all__ = ["StopTrainingOnCoverage", "package_versions", "policy_sha256"]
 
 
 class StopTrainingOnCoverage(BaseCallback):
@@ -151,21 +142,3 @@ def policy_sha256(policy: torch.nn.Module | Mapping[str, torch.Tensor]) -> str:
             digest.update(part.encode("utf-8") + b"\0")
         digest.update(flat.view(torch.uint8).numpy().tobytes() + b"\0")
     return digest.hexdigest()
-
-
-def package_versions() -> dict[str, str | None]:
-    """Installed versions of the packages a certificate depends on.
-
-    Returns
-    -------
-    dict of str to str or None
-        Keys of :data:`CERTIFICATE_PACKAGES` (``rl_roa``, ``numpy``, ``scipy``, ``torch``,
-        ``gpytorch``, ``stable_baselines3``, ``gymnasium``); ``None`` when not installed.
-    """
-    versions: dict[str, str | None] = {}
-    for key, dist in CERTIFICATE_PACKAGES.items():
-        try:
-            versions[key] = importlib.metadata.version(dist)
-        except importlib.metadata.PackageNotFoundError:
-            versions[key] = None
-    return versions

@@ -214,8 +214,8 @@ class TrainConfig:
     """Verbosity of the RoA callback (1: a line per evaluation)."""
     sac_verbose: int = 0
     """Verbosity of SAC itself (1: its training tables)."""
-    callback_kwargs: dict[str, Any] = field(default_factory=dict)
-    """More :class:`RoACallback` arguments."""
+    roa_config: dict[str, Any] = field(default_factory=dict)
+    """More fields of :class:`RoACallback`'s ``config`` (:class:`rl_roa.GPMGSettings`)."""
 
 
 @dataclass
@@ -312,19 +312,22 @@ def train_sac(config: TrainConfig, *, run_dir: str | Path | None = None) -> Trai
     )
     callback = None
     if config.roa_every > 0:
-        kwargs: dict[str, Any] = {
+        analysis: dict[str, Any] = {
             "tau": config.tau,
             "confidence": config.confidence,
             "source": config.source,
             "probe_budget": config.probe_budget,
             "max_probe": config.max_probe,
-            "refine_rounds": config.refine_rounds,
+            "rounds": config.refine_rounds,
             "seed": config.seed,
-            "log_path": run_dir / "roa",
-            "verbose": config.verbose,
         }
-        kwargs.update(config.callback_kwargs)  # explicit extras win
-        callback = RoACallback(eval_every_timesteps=config.roa_every, **kwargs)
+        analysis.update(config.roa_config)  # explicit extras win
+        callback = RoACallback(
+            eval_every_timesteps=config.roa_every,
+            config=analysis,
+            log_path=run_dir / "roa",
+            verbose=config.verbose,
+        )
     t0 = time.perf_counter()
     transitions = run_dir / "transitions.npz"
     transitions.unlink(missing_ok=True)  # a reused run folder: never report an old recording

@@ -11,8 +11,9 @@ Pendulum-v1:
   callback:
     - rl_roa.callbacks.RoACallback:
         eval_freq: 5000
-        grid: 12          # 2**12 cells over the env's state box
-        source: probe
-        confidence: 0.95
-        certificate_checks: 64
+        config:           # rl_roa.GPMGSettings fields
+          subdiv: 12      # 2**12 cells over the env's state box
+          source: probe
+          confidence: 0.95
+          certificate_checks: 64
         best_model_save_path: logs/roa_best

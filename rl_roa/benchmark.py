@@ -243,9 +243,8 @@ def run_method(
         phi,
         grid,
         phi.system.goal,
-        settings.replace(method=method),
+        settings.replace(method=method, seed=seed),
         truth=truth,
-        seed=seed,
         progress=show_progress,
         baseline_kwargs=row.baseline_kwargs,
     )

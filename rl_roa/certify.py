@@ -151,7 +151,6 @@ def certify(
     *,
     truth=None,
     transitions: dict[str, np.ndarray] | None = None,
-    seed: int = 0,
     progress: bool = False,
     baseline_kwargs: dict[str, Any] | None = None,
     provenance: dict[str, Any] | None = None,
@@ -176,8 +175,7 @@ def certify(
         its ``cells`` are set.
     transitions : dict of ndarray, optional
         ``source="model"``: recorded ``states``, ``actions``, ``next_states`` (``dones``,
-        ``dt`` optional), as :func:`rl_roa.apps`' ``load_transitions`` reads them.
-    seed : int, default 0
+        ``dt`` optional), as ``rl-roa analyze --data`` reads them.
     progress : bool, default False
         Progress bars of the analysis.
     baseline_kwargs : dict, optional
@@ -191,17 +189,23 @@ def certify(
     Certificate
     """
     t0 = time.perf_counter()
+    seed = settings.seed
     center = None if goal is None else np.asarray(goal.center, dtype=np.float64)
     halfwidth = None if goal is None else np.asarray(goal.halfwidth, dtype=np.float64)
     record = {
         "method": settings.method,
         "source": settings.source,
         "tau": float(getattr(phi, "tau", settings.tau or np.nan)),
-        "seed": int(seed),
+        "seed": seed,
         "settings": settings.to_dict(),
         **(provenance or {}),
         "versions": package_versions(),
     }
+    if settings.source not in ("probe", "model"):
+        raise ValueError(
+            f"source={settings.source!r}: recorded segments are the SB3 callback's; "
+            "certify takes 'probe' or 'model'"
+        )
     if settings.method in BASELINES:
         if settings.source != "probe":
             raise ValueError(f"method {settings.method!r} runs on the true map (source='probe')")
@@ -283,8 +287,9 @@ def certificate_metrics(
         (:func:`rl_roa.refine.goal_reason`) unless ``reason`` is given.
     confidence : float
         The map's pointwise confidence.
-    truth : GroundTruth, optional
-        Adds the truth's setting and the scores, under both rules.
+    truth : GroundTruth or ndarray, optional
+        Adds the truth's setting and the scores, under both rules; an array is the share
+        of each cell in the true RoA (``GroundTruth.true_fraction``).
     names : sequence of str, optional
         State names for ``goal_reason``.
     reason : str, optional
@@ -295,6 +300,8 @@ def certificate_metrics(
     from rl_roa.refine import goal_reason
 
     grid = result.grid
+    if truth is not None and not hasattr(truth, "scores"):
+        truth = _FractionTruth(truth)
     if reason is None:
         reason = goal_reason(result, goal_point, goal_halfwidth, names=names)
     metrics: dict[str, Any] = {
@@ -341,13 +348,27 @@ def _scores(certified: np.ndarray | None, truth) -> dict[str, Any]:
 
 def _truth_setting(truth) -> dict[str, Any]:
     """What the scores are measured against: the truth's horizon, its rule at X's edge."""
-    params = getattr(truth, "params", {}) or {}
-    out = {
-        "truth_horizon": params.get("horizon"),
-        "truth_exits_fail": params.get("exits_fail"),
-        "true_coverage": float(np.nanmean(truth.true_fraction)),
-    }
+    params = getattr(truth, "params", None) or {}
+    out = {f"truth_{k}": params[k] for k in ("horizon", "exits_fail") if k in params}
+    out["true_coverage"] = float(np.nanmean(truth.true_fraction))
     return out
+
+
+class _FractionTruth:
+    """A ground truth known by its per-cell share of the true RoA alone."""
+
+    cells = None
+
+    def __init__(self, true_fraction) -> None:
+        self.true_fraction = np.asarray(true_fraction, dtype=np.float64).reshape(-1)
+
+    def scores(self, certified: np.ndarray) -> dict[str, float]:
+        from rl_roa.roa import false_positive, roa_ratio
+
+        return {
+            "roa_ratio": roa_ratio(certified, self.true_fraction),
+            "false_positive": false_positive(certified, self.true_fraction),
+        }
 
 
 def _gpmg(phi, grid, center, halfwidth, settings, truth, seed, progress):

@@ -152,6 +152,7 @@ def resolve_settings(args: argparse.Namespace, system):
         model_pairs=args.max_pairs,
         corners=args.corners,
         outside=args.outside,
+        seed=args.seed,
     )
     grid_flag = set() if args.grid is None else {"grid"}
     # Recommended values a method or source does not use are recorded as not used.
@@ -275,7 +276,6 @@ def _analyze(args: argparse.Namespace) -> int:
         settings,
         truth=truth,
         transitions=transitions,
-        seed=args.seed,
         progress=True,
         provenance=provenance,
     )

@@ -19,6 +19,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 __all__ = [
     "GENERIC",
     "GPMGSettings",
@@ -30,9 +32,10 @@ __all__ = [
 
 #: The methods :func:`rl_roa.certify.certify` runs: GPMG, TopMG and the Lyapunov baselines.
 METHODS = ("gpmg", "topmg", "llqr", "lsos", "lnn")
-#: Where the certificate's data come from: rollouts of the true closed loop, or a GP of the
-#: recorded open-loop dynamics (:class:`rl_roa.dynamics_model.DynamicsModel`).
-SOURCES = ("probe", "model")
+#: Where the certificate's data come from: rollouts of the true closed loop, a GP of the
+#: recorded open-loop dynamics (:class:`rl_roa.dynamics_model.DynamicsModel`), or (the SB3
+#: callback's) recorded segments of the behaviour policies, alone or beside the probes.
+SOURCES = ("probe", "model", "recorded", "both")
 
 _CHOICES = {
     "method": METHODS,
@@ -49,8 +52,14 @@ _CHOICES = {
 class GPMGSettings:
     """How to analyse a closed loop: the data budget, the tests on the true map, the grid.
 
-    The field defaults are the engine's neutral settings (those :func:`rl_roa.refine.gpmg`
-    has always had); :func:`recommended_settings` adds what a system recommends.
+    The one analysis config of every face: ``rl-roa analyze`` fills it from the env's
+    recommendation and its flags, the paper benchmark from its rows, the SB3 callback from
+    ``config=`` (a dict, e.g. YAML or an rl-zoo3 hyperparams entry, goes through
+    :meth:`from_dict`). The field defaults are the engine's neutral settings (those
+    :func:`rl_roa.refine.gpmg` has always had); :func:`recommended_settings` adds what a
+    system recommends. The fields from ``horizons`` on steer the callback's data gathering
+    during training; the other faces ignore them, as the callback ignores ``samples`` (its
+    data are the probes), ``padding``, ``follow_outside`` and the ground truth's.
 
     Attributes
     ----------
@@ -78,10 +87,13 @@ class GPMGSettings:
         Re-analyses a failing audit may trigger.
     check_horizon : int, default 20
         τ-steps a test trajectory may take to reach the goal's Morse set.
-    subdiv : int, default 14
-        The grid has ``2**subdiv`` cells over the system's state box (CMGDB's convention).
-    tau : float or None, default None
-        Seconds of the time-τ map (None: the system's ``DEFAULT_TAU``).
+    subdiv : int or None, default 14
+        The grid has ``2**subdiv`` cells over the system's state box (CMGDB's convention);
+        None: ``2**min(6 M, 16)`` cells (:func:`rl_roa.system.state_grid`).
+    tau : float, "auto" or None, default None
+        Seconds of the time-τ map (None: the system's ``DEFAULT_TAU``). ``"auto"`` (the
+        callback): the shortest whole number of env steps that moves the median cell two
+        cells (:func:`rl_roa.system.auto_tau`).
     rule : {"downset", "strict"}, default "downset"
         RoA rule (DESIGN §1.6).
     escape : {"conservative", "ignore"}, default "conservative"
@@ -97,8 +109,9 @@ class GPMGSettings:
         Simulate the ground truth on this many random cells only (None: every cell).
     method : {"gpmg", "topmg", "llqr", "lsos", "lnn"}, default "gpmg"
         What :func:`rl_roa.certify.certify` runs.
-    source : {"probe", "model"}, default "probe"
-        GPMG's data: rollouts of the true closed loop, or a GP of recorded transitions.
+    source : {"probe", "model", "recorded", "both"}, default "probe"
+        GPMG's data: rollouts of the true closed loop, or a GP of recorded transitions; the
+        callback also takes the recorded segments, alone or beside the probes.
     model_pairs : int, default 200
         ``source="model"``: transitions in the dynamics GP (the rest are held out).
     corners : {"mean", "samples"}, default "mean"
@@ -106,6 +119,38 @@ class GPMGSettings:
     outside : {"escape", "clip"} or None, default None
         ``source="model"``: model states beyond X go to the sink or are clipped onto X
         (None: the system's rule, :func:`rl_roa.dynamics_model.system_outside`).
+    seed : int, default 0
+        Seed of the samples, the GP fit, the refinement and the audit.
+    horizons : int, default 8
+        Callback, ``tau="auto"``: horizon levels ``tau * 2**k``, ``k < horizons``, the
+        probes' images may be run on to while they gather.
+    probe_budget : int, default 40_000
+        Callback: propagations per evaluation for the probe pairs (at most ``max_probe``
+        states).
+    max_probe : int, default 256
+        Callback: cap on the probe states (the GP fit grows as N^3).
+    n_holdout : int, default 32
+        Callback: held-out probe pairs for ``roa/gp_rmse``.
+    max_recorded_pairs : int, default 256
+        Callback: most recent recorded pairs used (shared over the sub-envs).
+    max_model_transitions : int, default 20_000
+        Callback, ``source="model"``: most recent recorded transitions considered.
+    certificate_checks : int, default 0
+        Callback: cells certified in the goal's RoA simulated on the true env after each
+        analysis (``roa/empirical_precision``).
+    figure_every : int, default 1
+        Callback: log the RoA figure every this many evaluations (0: never).
+    final_analysis : bool, default True
+        Callback: evaluate once more at the end of training unless the last evaluation saw
+        the final weights.
+    memory_limit : int or None, default None
+        Bytes; grids estimated above it raise :class:`rl_roa.GridTooLargeError`.
+    gp_kwargs : dict or None, default None
+        Callback: passed to :meth:`rl_roa.GPSurrogate.fit`.
+    model_map_kwargs : dict or None, default None
+        Callback, ``source="model"``: passed to
+        :meth:`rl_roa.dynamics_model.DynamicsModel.closed_loop_map` (``n_features``,
+        ``prior``, ...; ``corners`` and ``outside`` are fields of their own).
     """
 
     samples: int = 300
@@ -121,8 +166,8 @@ class GPMGSettings:
     audit: int = 0
     audit_rounds: int = 5
     check_horizon: int = 20
-    subdiv: int = 14
-    tau: float | None = None
+    subdiv: int | None = 14
+    tau: float | str | None = None
     rule: str = "downset"
     escape: str = "conservative"
     padding: float = 1.0
@@ -134,23 +179,46 @@ class GPMGSettings:
     model_pairs: int = 200
     corners: str = "mean"
     outside: str | None = None
+    seed: int = 0
+    horizons: int = 8
+    probe_budget: int = 40_000
+    max_probe: int = 256
+    n_holdout: int = 32
+    max_recorded_pairs: int = 256
+    max_model_transitions: int = 20_000
+    certificate_checks: int = 0
+    figure_every: int = 1
+    final_analysis: bool = True
+    memory_limit: int | None = None
+    gp_kwargs: dict[str, Any] | None = None
+    model_map_kwargs: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
         for name, allowed in _CHOICES.items():
             value = getattr(self, name)
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
-        for name in ("samples", "rounds", "per_round", "checks", "audit", "audit_rounds"):
+        nonnegative = ("samples", "rounds", "per_round", "checks", "audit", "audit_rounds")
+        nonnegative += (
+            "seed",
+            "probe_budget",
+            "n_holdout",
+            "max_recorded_pairs",
+            "certificate_checks",
+            "figure_every",
+        )
+        for name in nonnegative:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
         if self.outside not in (None, "escape", "clip"):
             raise ValueError(f"outside must be None, 'escape' or 'clip', got {self.outside!r}")
-        for name in ("refit_every", "check_horizon", "subdiv", "model_pairs"):
+        positive = ("refit_every", "check_horizon", "model_pairs", "horizons", "max_probe")
+        for name in (*positive, "max_model_transitions"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-        for name in ("budget", "truth_cells"):
+        for name in ("budget", "truth_cells", "subdiv", "memory_limit"):
             value = getattr(self, name)
             if value is not None and (
                 isinstance(value, bool) or not isinstance(value, int) or value < 1
@@ -160,10 +228,17 @@ class GPMGSettings:
             raise ValueError(f"confidence must lie in (0, 1), got {self.confidence!r}")
         for name in ("tau", "truth_horizon"):
             value = getattr(self, name)
-            if value is not None and not value > 0:
+            if name == "tau" and isinstance(value, str):
+                if value != "auto":
+                    raise ValueError(f"tau must be seconds, 'auto' or None, got {value!r}")
+            elif value is not None and not (np.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be None or > 0 seconds, got {value!r}")
         if not self.padding >= 0:
             raise ValueError(f"padding must be >= 0 cells, got {self.padding!r}")
+        for name in ("gp_kwargs", "model_map_kwargs"):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, Mapping):
+                raise TypeError(f"{name} must be a dict or None, got {value!r}")
 
     @classmethod
     def fields(cls) -> tuple[str, ...]:

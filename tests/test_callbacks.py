@@ -84,11 +84,10 @@ def test_training_logs_roa_metrics_figure_and_report(env_id, tmp_path):
     grid = None if env_id.startswith("rl_roa/") else resolve_system(env_id).default_grid(32)
     cb = RoACallback(
         eval_freq=200,
-        source="both",
+        config={"source": "both", **FAST},
         log_path=tmp_path / "roa",
         ground_truth=truth,
         grid=grid,
-        **FAST,
     )
     _sac(env, tmp_path).learn(600, callback=cb)
 
@@ -136,7 +135,9 @@ def test_training_logs_roa_metrics_figure_and_report(env_id, tmp_path):
     assert cb.report_path == report / "index.html" and cb.report_path.exists()
     assert (report / "roa.png").exists() and (report / "history.png").exists()
     data = json.loads((report / "report.json").read_text())
-    assert data["certifies_final_policy"] is True  # the evaluation at 600 came after training
+    assert data["schema"] == "rl-roa/report"
+    # The evaluation at 600 came after training.
+    assert data["extra"]["certifies_final_policy"] is True
     assert len(data["history"]) == 3 and len(data["result"]["labels"]) == cb.grid.n_cells
     assert cb.grid.n_cells == (2**12 if grid is None else 2**10)
 
@@ -146,7 +147,9 @@ def test_subproc_vec_env_callback_sees_both_envs(tmp_path):
     assert isinstance(venv, SubprocVecEnv)
     grid = Grid([-np.pi, -2 * np.pi], [np.pi, 2 * np.pi], (32, 32), [True, False])
     cb = RoACallback(
-        eval_every_timesteps=300, source="recorded", final_analysis=False, grid=grid, **FAST
+        eval_every_timesteps=300,
+        config={"source": "recorded", "final_analysis": False, **FAST},
+        grid=grid,
     )
     try:
         _sac(venv, tmp_path).learn(300, callback=cb)
@@ -163,7 +166,7 @@ def test_subproc_vec_env_callback_sees_both_envs(tmp_path):
 
 def test_failing_analysis_is_logged_and_training_completes(tmp_path):
     env = TransitionRecorder(gym.make("rl_roa/Pendulum-v0"))
-    cb = RoACallback(eval_freq=150, memory_limit=1, log_path=tmp_path / "roa", **FAST)
+    cb = RoACallback(eval_freq=150, config={"memory_limit": 1, **FAST}, log_path=tmp_path / "roa")
     model = _sac(env, tmp_path)
     with pytest.warns(RoAAnalysisWarning, match="GridTooLargeError"):
         model.learn(300, callback=cb)
@@ -178,7 +181,7 @@ def test_failing_analysis_is_logged_and_training_completes(tmp_path):
 
 def test_strict_reraises(tmp_path):
     env = TransitionRecorder(gym.make("rl_roa/Pendulum-v0"))
-    cb = RoACallback(eval_freq=150, memory_limit=1, strict=True, **FAST)
+    cb = RoACallback(eval_freq=150, config={"memory_limit": 1, **FAST}, strict=True)
     with pytest.raises(GridTooLargeError):
         _sac(env, tmp_path).learn(300, callback=cb)
 
@@ -186,11 +189,11 @@ def test_strict_reraises(tmp_path):
 def test_eval_freq_counts_calls_and_warns_with_several_envs(tmp_path):
     venv = make_vec_env("rl_roa/Pendulum-v0", n_envs=2, seed=0, vec_env_cls=DummyVecEnv)
     grid = resolve_system("rl_roa/Pendulum-v0").default_grid(16)
-    cb = RoACallback(eval_freq=100, final_analysis=False, grid=grid, **FAST)
+    cb = RoACallback(eval_freq=100, config={"final_analysis": False, **FAST}, grid=grid)
     with pytest.warns(UserWarning, match="eval_every_timesteps"):
         _sac(venv, tmp_path).learn(400, callback=cb)
     assert [h["timesteps"] for h in cb.history] == [200, 400]  # a call is 2 timesteps
-    cb = RoACallback(eval_every_timesteps=150, final_analysis=False, grid=grid, **FAST)
+    cb = RoACallback(eval_every_timesteps=150, config={"final_analysis": False, **FAST}, grid=grid)
     _sac(venv, tmp_path).learn(400, callback=cb)
     assert [h["timesteps"] for h in cb.history] == [150, 300]
 
@@ -229,13 +232,17 @@ def test_closed_loop_map_counts_and_stops_escaped_states():
 @pytest.mark.parametrize(
     ("kwargs", "error"),
     [
-        ({"source": "replay"}, ValueError),
+        ({"config": {"source": "replay"}}, ValueError),
         ({"eval_freq": 1.5}, TypeError),
-        ({"confidence": 1.0}, ValueError),
-        ({"tau": -1.0}, ValueError),
+        ({"config": {"confidence": 1.0}}, ValueError),
+        ({"config": {"tau": -1.0}}, ValueError),
         ({"eval_every_timesteps": 0}, ValueError),
         ({"grid": "64x64"}, TypeError),
-        ({"probe_budget": -1}, ValueError),
+        ({"grid": 8}, TypeError),  # the int form is config={"subdiv": 8}
+        ({"config": {"probe_budget": -1}}, ValueError),
+        ({"config": {"refine_rounds": 1}}, ValueError),  # unknown: the field is "rounds"
+        ({"config": "fast"}, TypeError),
+        ({"config": {"method": "topmg"}}, ValueError),
     ],
 )
 def test_constructor_validation(kwargs, error):
@@ -244,7 +251,7 @@ def test_constructor_validation(kwargs, error):
 
 
 def test_recorded_source_needs_the_recorder(tmp_path):
-    cb = RoACallback(eval_freq=100, source="recorded", **FAST)
+    cb = RoACallback(eval_freq=100, config={"source": "recorded", **FAST})
     with pytest.raises(ValueError, match="TransitionRecorder"):
         _sac(gym.make("rl_roa/Pendulum-v0"), tmp_path).learn(10, callback=cb)
 
@@ -256,7 +263,7 @@ def test_train_sac_saves_policy_and_report(tmp_path):
         learning_starts=100,
         net_arch=[16],
         batch_size=64,
-        callback_kwargs=FAST,
+        roa_config=FAST,
         out=str(tmp_path),
     )
     result = train_sac(config)
@@ -361,7 +368,7 @@ def test_train_script_smoke(tmp_path):
 def test_refinement_rounds_add_pairs_and_probes_are_fixed(tmp_path):
     model = _sac(gym.make("rl_roa/Pendulum-v0"), tmp_path)
     grid = resolve_system("rl_roa/Pendulum-v0").default_grid(32)
-    cb = RoACallback(refine_rounds=1, refine_points=8, grid=grid, **FAST)
+    cb = RoACallback(config={"rounds": 1, "per_round": 8, **FAST}, grid=grid)
     cb.init_callback(model)
     first = cb.analyze_policy()
     assert 0 < first["pairs"] <= 20 + 8  # 2000 // 100 probes, plus one round of 8
@@ -378,7 +385,7 @@ def test_policy_is_queried_through_vec_normalize(tmp_path):
     model = _sac(venv, tmp_path)
     model.learn(150)  # updates obs_rms
     grid = resolve_system("rl_roa/Pendulum-v0").default_grid(16)
-    cb = RoACallback(grid=grid, **FAST)
+    cb = RoACallback(config=FAST, grid=grid)
     cb.init_callback(model)
     system = cb.system
     states = np.array([[0.3, -1.0], [-2.5, 2.0]])
@@ -414,9 +421,11 @@ def test_callback_leaves_training_unchanged(tmp_path):
 
     cb = RoACallback(
         eval_freq=200,
-        final_analysis=False,
-        gp_kwargs={"method": "svgp", "svgp_options": {"max_epochs": 2}},
-        **FAST,
+        config={
+            "final_analysis": False,
+            "gp_kwargs": {"method": "svgp", "svgp_options": {"max_epochs": 2}},
+            **FAST,
+        },
     )
     with_cb, without = train(cb), train(None)
     assert len(cb.history) == 2 and not any("error" in h for h in cb.history)

@@ -45,11 +45,10 @@ def _learn(background: bool, tmp_path, steps: int = 1_500, delay: float = 1.0):
     cb = SlowRoACallback(
         delay,
         eval_freq=100,
+        config={"figure_every": 0, **FAST},
         grid=_grid(),
         background=background,
         log_path=tmp_path / "roa",
-        figure_every=0,
-        **FAST,
     )
     model = tiny_model("SAC", gym.make(ENV_ID), tmp_path)
     t0 = time.perf_counter()
@@ -112,7 +111,7 @@ class BlockedRoACallback(RoACallback):
 def test_one_analysis_in_flight_and_a_newer_snapshot_replaces_a_waiting_one(tmp_path):
     model = tiny_model("SAC", gym.make(ENV_ID), tmp_path)
     model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
-    cb = BlockedRoACallback(grid=_grid(), background=True, figure_every=0, **FAST)
+    cb = BlockedRoACallback(config={"figure_every": 0, **FAST}, grid=_grid(), background=True)
     cb.init_callback(model)
     for t in (10, 20, 30, 40):
         cb.num_timesteps = t
@@ -131,7 +130,7 @@ def test_background_snapshot_is_a_frozen_copy(tmp_path):
     venv = VecNormalize(make_vec_env(ENV_ID, n_envs=1, seed=0))
     model = tiny_model("SAC", venv, tmp_path)
     model.learn(200)  # moves obs_rms away from its initial statistics
-    cb = RoACallback(grid=_grid(), background=True, **FAST)
+    cb = RoACallback(config=FAST, grid=_grid(), background=True)
     cb.init_callback(model)
     snap = cb._snapshot(detach=True)
     states = np.array([[0.3, -1.0], [-2.5, 2.0], [3.0, 7.5]])
@@ -154,12 +153,10 @@ def test_background_best_model_holds_the_snapshot_weights(tmp_path):
     cb = SlowRoACallback(
         0.5,
         eval_freq=150,
+        config={"figure_every": 0, "final_analysis": False, **FAST},
         grid=_grid(),
         background=True,
         best_model_save_path=tmp_path / "best",
-        figure_every=0,
-        final_analysis=False,
-        **FAST,
     )
     model = tiny_model("SAC", gym.make(ENV_ID), tmp_path)
     model.learn(600, callback=cb)
@@ -172,10 +169,12 @@ def test_background_best_model_holds_the_snapshot_weights(tmp_path):
 def test_background_failure_is_counted_and_strict_raises_in_the_training_loop(tmp_path):
     grid = _grid()
     model = tiny_model("SAC", gym.make(ENV_ID), tmp_path)
-    cb = RoACallback(eval_freq=100, grid=grid, background=True, memory_limit=1, **FAST)
+    cb = RoACallback(eval_freq=100, config={"memory_limit": 1, **FAST}, grid=grid, background=True)
     with pytest.warns(UserWarning, match="training goes on"):
         model.learn(300, callback=cb)
     assert cb.failures == len(cb.history) >= 1 and all("error" in h for h in cb.history)
-    strict = RoACallback(eval_freq=100, grid=grid, background=True, memory_limit=1, strict=True)
+    strict = RoACallback(
+        eval_freq=100, config={"memory_limit": 1}, grid=grid, background=True, strict=True
+    )
     with pytest.raises(Exception, match="memory"):
         model.learn(300, callback=strict, reset_num_timesteps=False)

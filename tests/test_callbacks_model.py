@@ -21,7 +21,10 @@ def test_model_source_spends_no_propagation_and_logs_every_evaluation(tmp_path):
     env = TransitionRecorder(gym.make(ENV_ID))
     grid = resolve_system(ENV_ID).default_grid(16)
     cb = RoACallback(
-        eval_freq=200, grid=grid, source="model", model_pairs=60, figure_every=0, strict=True
+        eval_freq=200,
+        config={"source": "model", "model_pairs": 60, "figure_every": 0},
+        grid=grid,
+        strict=True,
     )
     model = tiny_model("SAC", env, tmp_path)
     model.learn(400, callback=cb)
@@ -43,7 +46,7 @@ def test_model_source_spends_no_propagation_and_logs_every_evaluation(tmp_path):
 
 def test_model_source_needs_the_recorder(tmp_path):
     model = tiny_model("SAC", gym.make(ENV_ID), tmp_path)
-    cb = RoACallback(eval_freq=100, source="model")
+    cb = RoACallback(eval_freq=100, config={"source": "model"})
     with pytest.raises(ValueError, match="TransitionRecorder"):
         model.learn(100, callback=cb)
 
@@ -56,12 +59,14 @@ def test_model_source_follows_the_systems_bounds_rule(tmp_path, override):
     grid = resolve_system("Pendulum-v1").default_grid(8)
     cb = RoACallback(
         eval_freq=200,
+        config={
+            "source": "model",
+            "model_pairs": 40,
+            "figure_every": 0,
+            "outside": override,
+        },
         grid=grid,
-        source="model",
-        model_pairs=40,
-        figure_every=0,
         strict=True,
-        model_map_kwargs=None if override is None else {"outside": override},
     )
     tiny_model("SAC", env, tmp_path).learn(200, callback=cb)
     assert cb.last_result.metadata["model"]["outside"] == (override or "clip")
@@ -70,7 +75,7 @@ def test_model_source_follows_the_systems_bounds_rule(tmp_path, override):
 
 def test_model_map_kwargs_are_checked_up_front():
     with pytest.raises(ValueError, match="unknown \\['seed'\\]"):
-        RoACallback(source="model", model_map_kwargs={"seed": 3})
+        RoACallback(config={"source": "model", "model_map_kwargs": {"seed": 3}})
     # The accepted keys are closed_loop_map's own, less what the callback sets itself.
     import inspect
 
@@ -79,7 +84,9 @@ def test_model_map_kwargs_are_checked_up_front():
     from rl_roa.dynamics_model import DynamicsModel
 
     params = set(inspect.signature(DynamicsModel.closed_loop_map).parameters)
-    assert params - {"self", "controller", "tau", "confidence", "seed"} == MODEL_MAP_KEYS
+    # corners and outside are fields of the config.
+    own = {"self", "controller", "tau", "confidence", "seed", "corners", "outside"}
+    assert params - own == MODEL_MAP_KEYS
 
 
 def test_model_source_never_clamps_onto_a_grid_smaller_than_x():

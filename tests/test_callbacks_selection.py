@@ -35,7 +35,7 @@ class ScriptedRoACallback(RoACallback):
     """Real training, scripted analyses: coverage k is ``coverages[k]`` (None: it fails)."""
 
     def __init__(self, coverages, **kwargs):
-        super().__init__(figure_every=0, final_analysis=False, **kwargs)
+        super().__init__(config={"figure_every": 0, "final_analysis": False}, **kwargs)
         self.coverages = list(coverages)
 
     def _analyze(self, snap):
@@ -104,13 +104,34 @@ def test_best_model_is_the_policy_of_the_highest_coverage(tmp_path):
 
 def test_stop_training_on_coverage_zero_stops_after_first_evaluation(tmp_path):
     stop = StopTrainingOnCoverage(0.0, verbose=1)
-    cb = RoACallback(callback_on_new_best=stop, eval_freq=100, grid=_grid(), **FAST)
+    cb = RoACallback(callback_on_new_best=stop, eval_freq=100, config=FAST, grid=_grid())
     model = tiny_model("SAC", gym.make(ENV_ID), tmp_path)
     model.learn(2_000, callback=cb)
     assert model.num_timesteps == 100
     assert len(cb.history) == 1 and "error" not in cb.history[0]
     assert cb.best_coverage >= 0.0 and cb.best_eval_index == 0
     assert [e.step for e in events(tmp_path).Scalars("roa/coverage")] == [100]
+
+
+class CountEvaluations(BaseCallback):
+    """``callback_after_eval``: counts its calls, stops training after ``stop_after``."""
+
+    def __init__(self, stop_after: int):
+        super().__init__()
+        self.calls, self.stop_after = 0, stop_after
+
+    def _on_step(self) -> bool:
+        self.calls += 1
+        return self.calls < self.stop_after
+
+
+def test_callback_after_eval_runs_after_every_evaluation_and_may_stop(tmp_path):
+    after = CountEvaluations(stop_after=3)
+    cb = ScriptedRoACallback([0.1, None, 0.3, 0.4], callback_after_eval=after, eval_freq=50)
+    assert after.parent is cb
+    model = tiny_model("SAC", gym.make(ENV_ID), tmp_path)
+    model.learn(1_000, callback=cb)
+    assert after.calls == 3 and model.num_timesteps == 150  # a failed evaluation counts too
 
 
 def test_stop_training_on_coverage_threshold(tmp_path):
@@ -126,7 +147,11 @@ def test_stop_training_on_coverage_threshold(tmp_path):
 @pytest.mark.parametrize("algo", sorted(ALGOS))
 def test_callback_works_with_continuous_action_algorithms(algo, tmp_path):
     cb = RoACallback(
-        eval_freq=128, grid=_grid(), best_model_save_path=tmp_path / "best", strict=True, **FAST
+        eval_freq=128,
+        config=FAST,
+        grid=_grid(),
+        best_model_save_path=tmp_path / "best",
+        strict=True,
     )
     model = tiny_model(algo, gym.make(ENV_ID), tmp_path)
     model.learn(256, callback=cb)
@@ -147,11 +172,10 @@ def test_report_is_reproducible_and_names_the_final_policy(eval_freq, tmp_path):
     # it is deferred to the end of training and sees the final weights.
     cb = RoACallback(
         eval_freq=eval_freq,
+        config={"seed": 3, **FAST},
         grid=_grid(),
         log_path=tmp_path / "roa",
         best_model_save_path=tmp_path / "best",
-        seed=3,
-        **FAST,
     )
     model = tiny_model("SAC", gym.make(ENV_ID), tmp_path)
     model.learn(300, callback=cb)
@@ -159,8 +183,9 @@ def test_report_is_reproducible_and_names_the_final_policy(eval_freq, tmp_path):
     final_sha = policy_sha256(SAC.load(tmp_path / "final", device="cpu").policy)
 
     data = json.loads((tmp_path / "roa" / "report" / "report.json").read_text())
-    assert data["versions"] == package_versions()
-    assert set(data["versions"]) == {
+    provenance = data["provenance"]
+    assert provenance["versions"] == package_versions()
+    assert set(data["provenance"]["versions"]) == {
         "rl_roa",
         "numpy",
         "scipy",
@@ -169,27 +194,35 @@ def test_report_is_reproducible_and_names_the_final_policy(eval_freq, tmp_path):
         "stable_baselines3",
         "gymnasium",
     }
-    assert all(isinstance(v, str) for v in data["versions"].values())
+    assert all(isinstance(v, str) for v in data["provenance"]["versions"].values())
     assert len(final_sha) == 64
-    assert data["final_policy_sha256"] == final_sha
+    assert data["extra"]["final_policy_sha256"] == final_sha
     certified = data["history"][-1]["policy_sha256"]
-    assert data["policy_sha256"] == data["result"]["metadata"]["policy_sha256"] == certified
-    assert data["certifies_final_policy"] is True
+    assert (
+        data["provenance"]["policy_sha256"]
+        == data["result"]["metadata"]["policy_sha256"]
+        == certified
+    )
+    assert data["extra"]["certifies_final_policy"] is True
     assert certified == final_sha
     steps = [h["timesteps"] for h in cb.history]
     assert steps == ([120, 240, 300] if eval_freq == 120 else [100, 200, 300])
-    assert (data["tau"], data["confidence"], data["source"]) == (cb.tau, 0.95, "probe")
-    assert data["seeds"]["callback"] == 3 and data["seeds"]["holdout_states"] == 4
-    assert data["seeds"]["model"] == 0
-    assert data["grid"] == cb.grid.to_dict() == data["result"]["grid"]
+    assert (provenance["tau"], provenance["source"]) == (cb.tau, "probe")
+    assert data["metrics"]["confidence"] == provenance["settings"]["confidence"] == 0.95
+    assert (
+        data["provenance"]["seeds"]["callback"] == 3
+        and data["provenance"]["seeds"]["holdout_states"] == 4
+    )
+    assert data["provenance"]["seeds"]["model"] == 0
+    assert data["provenance"]["grid"] == cb.grid.to_dict() == data["result"]["grid"]
     assert len(data["result"]["labels"]) == cb.grid.n_cells
     assert len(data["result"]["morse_nodes"]) >= 1 and "morse_edges" in data["result"]
 
     # Model selection on the real analyses: the first evaluation of the highest coverage.
     coverages = [h["coverage"] for h in cb.history]
     assert cb.best_eval_index == int(np.argmax(coverages))
-    assert data["best"]["evaluation"] == cb.best_eval_index
-    assert data["best"]["coverage"] == max(coverages)
+    assert data["extra"]["best"]["evaluation"] == cb.best_eval_index
+    assert data["extra"]["best"]["coverage"] == max(coverages)
     best = SAC.load(tmp_path / "best" / "best_model.zip", device="cpu")
     assert policy_sha256(best.policy) == cb.history[cb.best_eval_index]["policy_sha256"]
 

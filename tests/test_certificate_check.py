@@ -27,14 +27,16 @@ class WrongGoal(RoACallback):
 
 def test_a_wrong_certificate_is_caught_and_flagged(tmp_path):
     cb = WrongGoal(
-        eval_freq=300, grid=default_grid(ENV_ID, subdiv=10), certificate_checks=24, **FAST
+        eval_freq=300,
+        config={"certificate_checks": 24, **FAST},
+        grid=default_grid(ENV_ID, subdiv=10),
     )
     model = tiny_model("SAC", gym.make(ENV_ID), tmp_path)
     with pytest.warns(RoAAnalysisWarning, match="certificate is not trustworthy"):
         model.learn(300, callback=cb)
     (entry,) = [h for h in cb.history if "error" not in h]
     # An untrained policy reaches the upright goal from (almost) nowhere.
-    assert entry["empirical_precision"] < cb.confidence
+    assert entry["empirical_precision"] < cb.config.confidence
     assert entry["certificate_flag"] == 1
     logged = events(tmp_path).Scalars("roa/empirical_precision")
     assert [e.step for e in logged] == [300]
@@ -43,7 +45,9 @@ def test_a_wrong_certificate_is_caught_and_flagged(tmp_path):
 
 def test_precision_is_one_where_the_goal_attractor_is_certified(tmp_path):
     cb = RoACallback(
-        eval_freq=300, grid=default_grid(ENV_ID, subdiv=10), certificate_checks=24, **FAST
+        eval_freq=300,
+        config={"certificate_checks": 24, **FAST},
+        grid=default_grid(ENV_ID, subdiv=10),
     )
     model = tiny_model("SAC", gym.make(ENV_ID), tmp_path)
     model.learn(300, callback=cb)
@@ -52,7 +56,7 @@ def test_precision_is_one_where_the_goal_attractor_is_certified(tmp_path):
         # No certificate at all: nothing to check, nothing logged.
         assert "empirical_precision" not in entry
     else:
-        assert entry["empirical_precision"] >= cb.confidence
+        assert entry["empirical_precision"] >= cb.config.confidence
     assert np.isfinite(entry["propagations"])
 
 
@@ -64,9 +68,9 @@ def test_audit_logs_a_precision_bound_and_pays_for_it(tmp_path):
     # A point goal's attractor must lie within max(2 cells, 5 % of X) of it: at the env's
     # tau this coarse GP's hanging attractor is most of X, at tau="auto" (longer horizons
     # until the images gather) it is 2 cells.
-    settings = {"grid": grid, "goal": hanging, "tau": "auto", **FAST}
-    plain = RoACallback(eval_freq=300, **settings)
-    audited = RoACallback(eval_freq=300, audit=16, **settings)
+    settings = {"grid": grid, "goal": hanging}
+    plain = RoACallback(eval_freq=300, config={"tau": "auto", **FAST}, **settings)
+    audited = RoACallback(eval_freq=300, config={"tau": "auto", "audit": 16, **FAST}, **settings)
     for cb, sub in ((plain, "plain"), (audited, "audited")):
         tiny_model("SAC", gym.make(ENV_ID), tmp_path / sub).learn(300, callback=cb)
     (a,) = [h for h in audited.history if "error" not in h]

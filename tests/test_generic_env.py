@@ -59,7 +59,9 @@ def _watch(env_fn, n_envs=1, steps=600, **callback_kwargs):
     model.set_env(DummyVecEnv([lambda: TransitionRecorder(env_fn()) for _ in range(n_envs)]))
     model.learning_starts = 10**9  # collect (random actions), never train: the policy is fixed
     model.set_random_seed(0)
-    cb = RoACallback(eval_every_timesteps=steps, final_analysis=False, **callback_kwargs)
+    cb = RoACallback(
+        eval_every_timesteps=steps, config={"final_analysis": False}, **callback_kwargs
+    )
     model.learn(steps, callback=cb)
     return model, cb
 
@@ -124,7 +126,7 @@ def test_inverted_pendulum_v5_logs_coverage_at_every_evaluation(tmp_path, source
     pytest.importorskip("mujoco")
     env = TransitionRecorder(gym.make("InvertedPendulum-v5"))
     model = tiny_model("SAC", env, tmp_path, learning_starts=200)
-    cb = RoACallback(eval_freq=300, source=source, grid=8, model_pairs=60)
+    cb = RoACallback(eval_freq=300, config={"source": source, "subdiv": 8, "model_pairs": 60})
     model.learn(600, callback=cb)
     assert cb.found["system"] == "simulator" if source == "probe" else "path" in cb.found
     assert cb.found["box_source"] == "recorded"  # InvertedPendulum's observations are unbounded
@@ -140,7 +142,9 @@ def test_generic_path_through_several_dummy_and_subproc_envs(tmp_path):
     for i, cls in enumerate((DummyVecEnv, SubprocVecEnv)):
         venv = cls([lambda: TransitionRecorder(UserPendulum()) for _ in range(2)])
         model = tiny_model("SAC", venv, tmp_path / str(i), learning_starts=100)
-        cb = RoACallback(eval_every_timesteps=200, grid=8, max_probe=32, n_holdout=8)
+        cb = RoACallback(
+            eval_every_timesteps=200, config={"subdiv": 8, "max_probe": 32, "n_holdout": 8}
+        )
         model.learn(400, callback=cb)
         venv.close()
         assert cb.failures == 0, [h.get("error") for h in cb.history]
@@ -159,7 +163,7 @@ class UnboundedPendulum(UserPendulum):
 
 def test_unbounded_observations_and_no_recorded_data_skip_the_evaluation(tmp_path):
     model = tiny_model("SAC", UnboundedPendulum(), tmp_path, learning_starts=50)
-    cb = RoACallback(eval_freq=60, grid=8)
+    cb = RoACallback(eval_freq=60, config={"subdiv": 8})
     with pytest.warns(RoAAnalysisWarning, match="state box is unknown"):
         model.learn(120, callback=cb)  # training goes on
     assert cb.skipped >= 2 and cb.failures == 0 and not cb.history
@@ -206,7 +210,7 @@ def test_nan_states_are_dropped_and_counted(tmp_path):
             return obs, r, term, trunc, info
 
     model = tiny_model("SAC", TransitionRecorder(Blows()), tmp_path, learning_starts=50)
-    cb = RoACallback(eval_freq=300, source="model", grid=8, model_pairs=60)
+    cb = RoACallback(eval_freq=300, config={"source": "model", "subdiv": 8, "model_pairs": 60})
     model.learn(300, callback=cb)
     assert cb.failures == 0, [h.get("error") for h in cb.history]
     assert cb.history[-1]["dropped_states"] > 0
@@ -314,7 +318,7 @@ class HiddenState(UserPendulum):
 def test_data_only_path_when_the_state_cannot_be_read(tmp_path):
     """source='model' on an env whose state is hidden: the observation is the state."""
     model = tiny_model("SAC", TransitionRecorder(HiddenState()), tmp_path, learning_starts=50)
-    cb = RoACallback(eval_freq=300, source="model", grid=8, model_pairs=60)
+    cb = RoACallback(eval_freq=300, config={"source": "model", "subdiv": 8, "model_pairs": 60})
     model.learn(300, callback=cb)
     assert cb.failures == 0, [h.get("error") for h in cb.history]
     assert cb.found["path"] == "data" and cb.found["observation"] == "state"

@@ -25,11 +25,12 @@ Pendulum-v1:
   callback:
     - rl_roa.callbacks.RoACallback:
         eval_freq: 200
-        grid: 8
-        source: both
-        probe_budget: 2000
-        max_probe: 48
-        n_holdout: 8
+        config:
+          subdiv: 8
+          source: both
+          probe_budget: 2000
+          max_probe: 48
+          n_holdout: 8
         strict: true
 """
 
