@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python -m rl_roa.demo
+	$(BIN)/python -m rl_roa.apps.demo
 
 # Threads for torch and BLAS in the tests (tests/numerics.py); CI runs 1 and 2. Passive
 # OpenMP waits: spinning threads stall a 2-core machine shared with pytest's two workers.

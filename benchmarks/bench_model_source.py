@@ -40,7 +40,7 @@ from rl_roa.envs.controllers import get_controller
 from rl_roa.envs.ground_truth import ground_truth_roa
 
 from rl_roa import analyze
-from rl_roa.cli import load_transitions
+from rl_roa.apps.inputs import load_transitions
 from rl_roa.dynamics_model import DynamicsModel, system_outside
 from rl_roa.refine import goal_attractor, gpmg
 

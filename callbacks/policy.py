@@ -9,7 +9,7 @@ policy_controller
     deterministic, in the system's normalised action units.
 
 This is what ``rl-roa analyze --controller path.zip`` and the "Learned" rows of
-``rl-roa benchmark`` use (:func:`rl_roa.cli.load_controller`).
+``rl-roa benchmark`` use (:func:`rl_roa.apps.inputs.load_controller`).
 """
 
 from __future__ import annotations

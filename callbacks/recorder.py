@@ -315,7 +315,8 @@ def join_transitions(
     lockstep). Rows of different sub-envs are not consecutive:
     use the result for one-step models, not as trajectories (for those,
     :func:`transitions_to_trajectories` per sub-env). The dict saves with ``np.savez`` and
-    loads with :func:`rl_roa.cli.load_transitions` (``rl-roa analyze --source model --data``).
+    loads with :func:`rl_roa.apps.inputs.load_transitions` (``rl-roa analyze --source model
+    --data``).
     """
     buffers = [b for b in buffers if len(b["states"])]
     if not buffers or (last is not None and int(last) <= 0):

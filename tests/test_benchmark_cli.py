@@ -6,13 +6,13 @@ import json
 import subprocess
 import sys
 
-from rl_roa.benchmark import ROWS
+from rl_roa.apps.benchmark import ROWS
 
 
 def test_quick_paper_suite_writes_tables_beside_the_paper(tmp_path):
     out = tmp_path / "paper"
     cmd = [
-        sys.executable, "-m", "rl_roa.cli", "benchmark", "--suite", "paper", "--quick",
+        sys.executable, "-m", "rl_roa.apps.cli", "benchmark", "--suite", "paper", "--quick",
         "--rows", "pend-lqr,car-learned", "--methods", "topmg,gpmg,llqr", "--seeds", "2",
         "--out", str(out),
     ]  # fmt: skip

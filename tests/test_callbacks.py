@@ -274,7 +274,7 @@ def test_train_sac_saves_policy_and_report(tmp_path):
     assert run_name("a/b", "x", 3, when=5) == "a_b__x__3__5"
     # The recorder's buffer is saved for `rl-roa analyze --source model --data`, and holds
     # the env's own transitions.
-    from rl_roa.cli import load_transitions
+    from rl_roa.apps.inputs import load_transitions
 
     data = load_transitions(result.transitions_path)
     assert len(data["states"]) == 300 and data["dt"] == pytest.approx(0.05)
@@ -326,7 +326,7 @@ def test_train_sac_keeps_the_recording_when_training_fails(tmp_path, monkeypatch
     if save_fails:
         assert not saved.exists() and not list((tmp_path / "run").glob("*.partial*"))
         return
-    from rl_roa.cli import load_transitions
+    from rl_roa.apps.inputs import load_transitions
 
     data = load_transitions(saved)
     assert len(data["states"]) == 150 and data["dt"] == pytest.approx(0.05)

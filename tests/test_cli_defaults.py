@@ -8,7 +8,7 @@ import json
 import pytest
 import torch
 
-from rl_roa.cli import SETTING_FLAGS, build_parser, main
+from rl_roa.apps.cli import SETTING_FLAGS, build_parser, main
 from rl_roa.settings import recommended_settings
 
 torch.set_num_threads(1)

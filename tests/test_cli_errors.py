@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rl_roa.cli import main
+from rl_roa.apps.cli import main
 from rl_roa.grid import Grid, GridTooLargeError
 
 
@@ -78,7 +78,7 @@ def test_console_script_exit_status_and_debug(tmp_path):
     exe = Path(sys.executable).with_name("rl-roa")
     cmd = [str(exe) if exe.exists() else sys.executable, "analyze", "--confidence", "1.5"]
     if not exe.exists():
-        cmd[1:1] = ["-m", "rl_roa.cli"]
+        cmd[1:1] = ["-m", "rl_roa.apps.cli"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "Traceback" not in proc.stderr

@@ -253,7 +253,7 @@ def test_pendulum_v1_sac_certified_from_its_own_training_transitions(monkeypatch
 
     from rl_roa.callbacks import policy_controller
 
-    from rl_roa.cli import load_transitions
+    from rl_roa.apps.inputs import load_transitions
 
     policies = Path(__file__).resolve().parents[1] / "train" / "policies"
     ad = PendulumV1Adapter()
@@ -332,7 +332,7 @@ def test_too_little_data_certifies_nothing_false(region, monkeypatch):
 
 
 def test_cli_model_source(tmp_path, monkeypatch):
-    from rl_roa.cli import main
+    from rl_roa.apps.cli import main
 
     system = as_system(V0)
     grid = default_grid(system, subdiv=8)

@@ -182,7 +182,7 @@ def test_engine_imports_without_sb3():
 
     code = (
         "import sys; import rl_roa, rl_roa.analysis, rl_roa.maps, rl_roa.morse, rl_roa.roa;"
-        "import rl_roa.refine, rl_roa.settings;"
+        "import rl_roa.refine, rl_roa.settings, rl_roa.certify, rl_roa.report;"
         "bad = [m for m in sys.modules if m.startswith(('stable_baselines3', 'rl_roa.envs',"
         " 'rl_roa.callbacks'))]; assert not bad, bad"
     )

@@ -114,7 +114,7 @@ def test_downset_roa_holding_the_oscillating_set_is_reported(tmp_path, capsys):
     # The centres above make a recurrent, non-attracting Morse set of positive volume; the
     # down-set rule labels it into the upright RoA, and the analysis says how much. With its
     # default audit the CLI finds trajectories that never arrive and falls back to strict.
-    from rl_roa.cli import main
+    from rl_roa.apps.cli import main
 
     argv = ["analyze", "--env", "Pendulum-v1", "--controller"]
     argv += ["rl_roa.envs.adapters:StockPendulumLQR", "--method", "topmg", "--grid", "2^10"]

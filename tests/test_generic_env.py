@@ -262,7 +262,7 @@ def test_cli_analyzes_a_registered_env_it_never_saw(tmp_path, capsys):
     pytest.importorskip("mujoco")
     import json
 
-    from rl_roa.cli import main
+    from rl_roa.apps.cli import main
 
     env = TransitionRecorder(gym.make("InvertedPendulum-v5"))
     model = tiny_model("SAC", env, tmp_path, learning_starts=10**9)

@@ -134,7 +134,7 @@ def test_acrobot_swing_up_certified_when_followed_outside_x(tmp_path, capsys):
     from rl_roa.envs.controllers import get_controller
     from rl_roa.envs.ground_truth import _simulate
 
-    from rl_roa.cli import main
+    from rl_roa.apps.cli import main
 
     argv = ["analyze", "--env", "rl_roa/Acrobot-v0", "--controller", "hybrid", "--tau", "40"]
     argv += ["--follow-outside", "--targets", "image", "--samples", "292", "--budget", "1250000"]
@@ -198,7 +198,7 @@ def test_goal_attractor_falls_back_to_the_goal_box_not_its_centre():
     [["--source", "model", "--targets", "image"], ["--method", "topmg", "--targets", "image"]],
 )
 def test_cli_rejects_targets_where_no_gp_uses_them(extra, tmp_path, capsys):
-    from rl_roa.cli import main
+    from rl_roa.apps.cli import main
 
     data = tmp_path / "transitions.npz"  # only its existence is checked before --targets
     data.write_bytes(b"")
@@ -207,7 +207,7 @@ def test_cli_rejects_targets_where_no_gp_uses_them(extra, tmp_path, capsys):
 
 
 def test_benchmark_rows_check_their_targets_and_anchor_the_gp_at_the_goal():
-    from rl_roa.benchmark import ROWS
+    from rl_roa.apps.benchmark import ROWS
 
     row = next(r for r in ROWS if r.key == "acro-hybrid-outside")
     assert row.settings.follow_outside and row.settings.targets == "image"

@@ -13,7 +13,7 @@ from rl_roa.callbacks import policy_controller, resolve_system
 from rl_roa.callbacks.policy import load_sb3_model, saved_algorithm
 from stable_baselines3 import SAC, TD3
 
-from rl_roa.cli import load_controller
+from rl_roa.apps.inputs import load_controller
 from tests.numerics import THREADS
 
 torch.set_num_threads(THREADS)
@@ -126,7 +126,7 @@ def test_committed_parking_car_parks_in_the_goal():
     # outside); from most of X it drives to the goal and parks (truth: 0.90 of X).
     from rl_roa.envs import make_env
 
-    from rl_roa.benchmark import POLICIES
+    from rl_roa.apps.benchmark import POLICIES
 
     env = make_env("rl_roa/Ackermann-v1")
     pi = load_controller(str(POLICIES / "ackermann_park_sac.zip"), "rl_roa/Ackermann-v1")

@@ -96,7 +96,7 @@ def test_each_paper_row_runs_its_envs_recommended_settings_as_committed():
 
     from rl_roa.envs.controllers import make_env
 
-    from rl_roa.benchmark import ROWS, Row
+    from rl_roa.apps.benchmark import ROWS, Row
 
     for name in ("samples", "subdiv", "tau", "gpmg_kwargs", "escape", "padding", "gpmg"):
         assert name not in {f.name for f in dataclasses.fields(Row)}
@@ -139,7 +139,7 @@ def test_each_paper_row_runs_its_envs_recommended_settings_as_committed():
 
 
 def test_the_acrobot_hybrid_row_inside_x_is_the_envs_named_variant():
-    from rl_roa.benchmark import ROWS
+    from rl_roa.apps.benchmark import ROWS
 
     rows = {r.key: r for r in ROWS}
     inside, outside = rows["acro-hybrid"], rows["acro-hybrid-outside"]
@@ -148,3 +148,24 @@ def test_the_acrobot_hybrid_row_inside_x_is_the_envs_named_variant():
     quick = outside.settings_for(quick=True)
     assert quick.subdiv == 12 and quick.truth_cells is None and quick.tau == 40.0
     assert np.isclose(inside.settings.tau, 1.0)
+
+
+def test_one_config_from_a_yaml_dict_for_every_face():
+    """The callback's fields, tau='auto' and the system's grid come from a plain dict too."""
+    from rl_roa.callbacks.roa_callback import DEFAULT_CONFIG
+
+    values = {"tau": "auto", "subdiv": None, "source": "both", "max_probe": 48, "audit": 16}
+    config = DEFAULT_CONFIG.replace(**values)
+    assert (config.tau, config.subdiv, config.per_round, config.refit_every) == (
+        "auto",
+        None,
+        32,
+        1,
+    )
+    assert GPMGSettings.from_dict(config.to_dict()) == config
+    with pytest.raises(ValueError, match="tau"):
+        GPMGSettings.from_dict({"tau": "long"})
+    with pytest.raises(ValueError, match="unknown settings"):
+        GPMGSettings.from_dict({"refine_rounds": 2})
+    with pytest.raises(TypeError, match="gp_kwargs"):
+        GPMGSettings(gp_kwargs=[("method", "svgp")])

@@ -2,7 +2,7 @@
 
     python train/policies/eval_ack_row.py runs/ack_rest/log_ckpt/step50000.zip --methods topmg
 
-Runs ``rl_roa.benchmark.run_method`` on the ``ack-learned`` row with its controller replaced
+Runs ``rl_roa.apps.benchmark.run_method`` on the ``ack-learned`` row with its controller replaced
 by the given zip (same env, grid, ground truth, GPMG budget and escape rule) and prints one
 JSON line per method. The row runs ``rl_roa/Ackermann-v1`` (since session 6), so candidates
 must be policies of that env; used to pick the committed ``ackermann_park_sac.zip`` (and
@@ -27,7 +27,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--gpmg", default=None, help="override the row's GPMG budget: S,R,P")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    from rl_roa.benchmark import ROWS, run_method
+    from rl_roa.apps.benchmark import ROWS, run_method
 
     row = next(r for r in ROWS if r.key == "ack-learned")
     row = dataclasses.replace(row, controller=args.policy)

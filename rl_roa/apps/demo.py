@@ -131,7 +131,7 @@ def analyse_examples(out: Path, gpmg_rounds: int = 4) -> None:
 def main(argv: list[str] | None = None) -> int:
     """Run the demo; ``--no-sac`` skips the training part, ``--sac-only`` the rest."""
     parser = argparse.ArgumentParser(
-        prog="python -m rl_roa.demo",
+        prog="python -m rl_roa.apps.demo",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

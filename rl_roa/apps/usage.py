@@ -3,7 +3,7 @@
 Everything here runs before an analysis spends time or memory: an unknown env id, an env
 rl-roa cannot step, a confidence outside (0, 1), a missing file, a grid that will not fit.
 Each check raises :class:`UsageError` with what was wrong and what would be accepted;
-:func:`rl_roa.cli.main` prints it on one line and exits with status 2.
+:func:`rl_roa.apps.cli.main` prints it on one line and exits with status 2.
 """
 
 from __future__ import annotations

@@ -7,14 +7,14 @@ policy, Stable-Baselines3); the engine itself never does.
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from rl_roa.usage import (
+from rl_roa.apps.inputs import load_controller, load_transitions
+from rl_roa.apps.usage import (
     USER_ERRORS,
     UsageError,
     check_analyze_args,
@@ -23,7 +23,7 @@ from rl_roa.usage import (
     one_line,
 )
 
-__all__ = ["main", "parse_grid", "load_controller", "load_transitions"]
+__all__ = ["main", "parse_grid"]
 
 
 def parse_grid(text: str, ndim: int) -> dict:
@@ -43,54 +43,6 @@ def parse_grid(text: str, ndim: int) -> dict:
             f"--grid {text!r}: use 2^K (K bisections), N (N per dimension) or AxB… with {ndim} "
             "factors"
         ) from None
-
-
-def load_controller(spec: str, env_id: str):
-    """A batched controller from a built-in name, ``module:callable`` or a saved SB3 policy.
-
-    ``module:callable`` may name a controller (``(N, M) -> (N, U)``) or a factory taking no
-    arguments that returns one. A path ending in ``.zip`` is loaded with SB3's
-    ``load`` for SAC/TD3/PPO/… and queried deterministically on the env's observations.
-    """
-    if spec.endswith(".zip"):
-        from rl_roa.callbacks import policy_controller
-
-        return policy_controller(spec, env_id)
-    if ":" in spec:
-        module, _, name = spec.partition(":")
-        try:
-            obj = getattr(importlib.import_module(module), name)
-        except ImportError as e:
-            raise UsageError(f"--controller {spec}: cannot import {module!r} ({e})") from None
-        except AttributeError:
-            raise UsageError(f"--controller {spec}: module {module!r} has no {name!r}") from None
-        if isinstance(obj, type) or (callable(obj) and _takes_no_arguments(obj)):
-            obj = obj()
-        if not callable(obj):
-            raise TypeError(f"{spec} is not callable")
-        return obj
-    from rl_roa.envs.controllers import controller_names, get_controller
-
-    try:
-        return get_controller(env_id, spec)
-    except ValueError:
-        names = ", ".join(n for _, n in controller_names(env_id)) or "none"
-        raise UsageError(
-            f"--controller {spec!r}: not a built-in controller of {env_id} (built-ins: {names}), "
-            "a module:callable or a saved SB3 policy (.zip)"
-        ) from None
-
-
-def _takes_no_arguments(fn) -> bool:
-    import inspect
-
-    try:
-        params = inspect.signature(fn).parameters.values()
-    except (TypeError, ValueError):
-        return False
-    return all(
-        p.default is not p.empty or p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD) for p in params
-    )
 
 
 #: ``rl-roa analyze`` flags that set a :class:`rl_roa.settings.GPMGSettings` field (``--grid``
@@ -255,7 +207,7 @@ def _analyze(args: argparse.Namespace) -> int:
     truth = None
     t0 = time.perf_counter()
     if args.ground_truth:
-        from rl_roa.benchmark import truth_subset
+        from rl_roa.apps.benchmark import truth_subset
         from rl_roa.envs.ground_truth import ground_truth_roa
 
         truth = ground_truth_roa(
@@ -292,38 +244,6 @@ def _analyze(args: argparse.Namespace) -> int:
     return 0
 
 
-def load_transitions(path) -> dict:
-    """Recorded transitions from an ``.npz``: ``states``, ``actions``, ``next_states``.
-
-    Optional: ``dones`` (or ``terminated`` / ``truncated``, combined), ``dt`` (a scalar or
-    one value per row, which must all agree), and ``terminated``, ``rewards`` and
-    ``observations`` (kept as they are, for an env without declared dynamics), as written by
-    ``np.savez(path, **TransitionRecorder.get_transitions())``.
-    """
-    with np.load(path, allow_pickle=False) as z:
-        missing = [k for k in ("states", "actions", "next_states") if k not in z]
-        if missing:
-            raise ValueError(f"{path} lacks {missing}; it holds {sorted(z.files)}")
-        data = {k: np.asarray(z[k]) for k in ("states", "actions", "next_states")}
-        if "dones" in z:
-            data["dones"] = np.asarray(z["dones"], dtype=bool)
-        elif "terminated" in z or "truncated" in z:
-            n = len(data["states"])
-            data["dones"] = np.zeros(n, dtype=bool)
-            for k in ("terminated", "truncated"):
-                if k in z:
-                    data["dones"] |= np.asarray(z[k], dtype=bool).reshape(-1)
-        for k in ("terminated", "rewards", "observations"):  # what complete_system reads
-            if k in z:
-                data[k] = np.asarray(z[k])
-        if "dt" in z:
-            dt = np.unique(np.asarray(z["dt"], dtype=np.float64).reshape(-1))
-            if dt.size != 1:
-                raise ValueError(f"{path}: the transitions have several dt values {dt[:5]}")
-            data["dt"] = float(dt[0])
-    return data
-
-
 #: ``recurrent_in_roa`` above this share of X gets a note under the summary table.
 RECURRENT_NOTE = 0.01
 
@@ -358,7 +278,7 @@ def _print_summary(cert, out: Path) -> None:
 
 def _benchmark(args: argparse.Namespace) -> int:
     if args.suite == "paper":
-        from rl_roa.benchmark import run_paper_suite
+        from rl_roa.apps.benchmark import run_paper_suite
 
         rows = args.rows.split(",") if args.rows else None
         methods = args.methods.split(",") if args.methods else None
@@ -374,7 +294,7 @@ def _benchmark(args: argparse.Namespace) -> int:
         print((Path(args.out) / "paper_tables.md").read_text())
         print(f"wrote {args.out}/paper_tables.md and results.json")
         return 0
-    root = Path(__file__).resolve().parents[1] / "benchmarks"
+    root = Path(__file__).resolve().parents[2] / "benchmarks"
     script = root / "bench_perf.py"
     if not script.is_file():
         print(f"the perf suite needs the repository's benchmarks/ ({script})", file=sys.stderr)
@@ -604,7 +524,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``rl-roa`` console script.
 
-    A user's mistake (:data:`rl_roa.usage.USER_ERRORS`) prints one line to stderr, what was
+    A user's mistake (:data:`rl_roa.apps.usage.USER_ERRORS`) prints one line to stderr, what was
     wrong and what would be accepted, and returns 2 (argparse's status for usage errors);
     ``--debug`` raises it with its traceback instead. Anything else is a bug and raises.
     """

@@ -23,7 +23,7 @@ from rl_roa.settings import GPMGSettings, recommended_settings
 
 __all__ = ["QUICK", "Row", "ROWS", "run_method", "run_paper_suite", "format_tables"]
 
-POLICIES = Path(__file__).resolve().parents[1] / "train" / "policies"
+POLICIES = Path(__file__).resolve().parents[2] / "train" / "policies"
 
 
 #: ``--quick`` runs: small grids and budgets, the rest of each row's settings unchanged.
@@ -207,7 +207,7 @@ def truth_subset(grid, truth_cells: int | None) -> np.ndarray | None:
 
 
 def _controller(row: Row, env_id: str):
-    from rl_roa.cli import load_controller
+    from rl_roa.apps.inputs import load_controller
 
     return load_controller(row.controller, env_id)
 
