@@ -195,7 +195,7 @@ def certify(
     record = {
         "method": settings.method,
         "source": settings.source,
-        "tau": float(getattr(phi, "tau", settings.tau or np.nan)),
+        "tau": getattr(phi, "tau", settings.tau),
         "seed": seed,
         "settings": settings.to_dict(),
         **(provenance or {}),
