@@ -254,7 +254,7 @@ def test_pendulum_v1_sac_certified_from_its_own_training_transitions(monkeypatch
 
     from rl_roa.callbacks.policy import policy_controller
 
-    from rl_roa.cli import load_transitions
+    from rl_roa.apps.inputs import load_transitions
 
     policies = Path(__file__).resolve().parents[1] / "train" / "policies"
     ad = PendulumV1Adapter()
@@ -333,7 +333,7 @@ def test_too_little_data_certifies_nothing_false(region, monkeypatch):
 
 
 def test_cli_model_source(tmp_path, monkeypatch):
-    from rl_roa.cli import main
+    from rl_roa.apps.cli import main
 
     system = as_system(V0)
     grid = default_grid(system, subdiv=8)
@@ -352,8 +352,9 @@ def test_cli_model_source(tmp_path, monkeypatch):
             assert main([*argv, "--audit", "0", "--out", str(out)]) == 0
     import json
 
-    summary = json.loads((out / "result.json").read_text())["summary"]
-    assert summary["source"] == "model" and summary["propagations"] == 0
+    report = json.loads((out / "report.json").read_text())
+    summary = report["metrics"]
+    assert report["provenance"]["source"] == "model" and summary["propagations"] == 0
     assert summary["recorded_transitions"] == 400 and summary["model_pairs"] == 80
     assert summary["goal_node"] is not None and summary["coverage"] > 0.1
     assert summary["audit_skipped"] == "--audit 0"
@@ -361,7 +362,7 @@ def test_cli_model_source(tmp_path, monkeypatch):
     # are the audit's alone, reported apart from the model's zero.
     with pytest.warns(ModelMapWarning, match="dropped 1 of 400"):
         assert main([*argv, "--out", str(tmp_path / "audited")]) == 0
-    audited = json.loads((tmp_path / "audited" / "result.json").read_text())["summary"]
+    audited = json.loads((tmp_path / "audited" / "report.json").read_text())["metrics"]
     assert audited["propagations"] == 0 and audited["audit_propagations"] > 0
     assert audited["audit_checked"] == 40 and "precision_bound" in audited
     assert audited["goal_node"] is not None

@@ -7,15 +7,14 @@ policy, Stable-Baselines3); the engine itself never does.
 from __future__ import annotations
 
 import argparse
-import importlib
-import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from rl_roa.usage import (
+from rl_roa.apps.inputs import load_controller, load_transitions
+from rl_roa.apps.usage import (
     USER_ERRORS,
     UsageError,
     check_analyze_args,
@@ -24,7 +23,7 @@ from rl_roa.usage import (
     one_line,
 )
 
-__all__ = ["main", "parse_grid", "load_controller", "load_transitions"]
+__all__ = ["main", "parse_grid"]
 
 
 def parse_grid(text: str, ndim: int) -> dict:
@@ -44,54 +43,6 @@ def parse_grid(text: str, ndim: int) -> dict:
             f"--grid {text!r}: use 2^K (K bisections), N (N per dimension) or AxB… with {ndim} "
             "factors"
         ) from None
-
-
-def load_controller(spec: str, env_id: str):
-    """A batched controller from a built-in name, ``module:callable`` or a saved SB3 policy.
-
-    ``module:callable`` may name a controller (``(N, M) -> (N, U)``) or a factory taking no
-    arguments that returns one. A path ending in ``.zip`` is loaded with SB3's
-    ``load`` for SAC/TD3/PPO/… and queried deterministically on the env's observations.
-    """
-    if spec.endswith(".zip"):
-        from rl_roa.callbacks.policy import policy_controller
-
-        return policy_controller(spec, env_id)
-    if ":" in spec:
-        module, _, name = spec.partition(":")
-        try:
-            obj = getattr(importlib.import_module(module), name)
-        except ImportError as e:
-            raise UsageError(f"--controller {spec}: cannot import {module!r} ({e})") from None
-        except AttributeError:
-            raise UsageError(f"--controller {spec}: module {module!r} has no {name!r}") from None
-        if isinstance(obj, type) or (callable(obj) and _takes_no_arguments(obj)):
-            obj = obj()
-        if not callable(obj):
-            raise TypeError(f"{spec} is not callable")
-        return obj
-    from rl_roa.envs.controllers import controller_names, get_controller
-
-    try:
-        return get_controller(env_id, spec)
-    except ValueError:
-        names = ", ".join(n for _, n in controller_names(env_id)) or "none"
-        raise UsageError(
-            f"--controller {spec!r}: not a built-in controller of {env_id} (built-ins: {names}), "
-            "a module:callable or a saved SB3 policy (.zip)"
-        ) from None
-
-
-def _takes_no_arguments(fn) -> bool:
-    import inspect
-
-    try:
-        params = inspect.signature(fn).parameters.values()
-    except (TypeError, ValueError):
-        return False
-    return all(
-        p.default is not p.empty or p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD) for p in params
-    )
 
 
 #: ``rl-roa analyze`` flags that set a :class:`rl_roa.settings.GPMGSettings` field (``--grid``
@@ -132,7 +83,7 @@ def resolve_settings(args: argparse.Namespace, system):
     grid : dict
         ``parse_grid``'s answer for ``--grid`` (``{"subdiv": settings.subdiv}`` without it).
     record : dict
-        For ``result.json``: where the settings came from and the flags that overrode them.
+        For ``report.json``: where the settings came from and the flags that overrode them.
     """
     from rl_roa.settings import recommended_settings, recommended_source
 
@@ -147,7 +98,14 @@ def resolve_settings(args: argparse.Namespace, system):
     for key in ("budget", "truth_cells"):  # "none" / "all" lift the env's value
         if given.get(key) == 0:
             given[key] = None
-    settings = base.replace(**given)
+    settings = base.replace(**given).replace(
+        method=args.method,
+        source=args.source,
+        model_pairs=args.max_pairs,
+        corners=args.corners,
+        outside=args.outside,
+        seed=args.seed,
+    )
     grid_flag = set() if args.grid is None else {"grid"}
     # Recommended values a method or source does not use are recorded as not used.
     if args.method != "gpmg" or args.source == "model":
@@ -216,9 +174,9 @@ def _complete_generic(args: argparse.Namespace, system) -> dict:
 
 def _analyze(args: argparse.Namespace) -> int:
     from rl_roa.analysis import PRUNE_AUTO_CELLS
-    from rl_roa.audit import no_audit_reason
+    from rl_roa.certify import certify
     from rl_roa.envs.closed_loop import closed_loop_map, default_grid
-    from rl_roa.refine import gpmg
+    from rl_roa.report import write_report
 
     check_analyze_args(args)
     system = check_env(args.env)
@@ -233,21 +191,23 @@ def _analyze(args: argparse.Namespace) -> int:
     stop = False if settings.follow_outside else None
     phi = closed_loop_map(system, controller, tau=settings.tau, stop_outside=stop)
     settings = settings.replace(tau=float(phi.tau))
-    goal = getattr(getattr(system, "goal", None), "center", None)
-    halfwidth = getattr(getattr(system, "goal", None), "halfwidth", None)
-    _reject_flags_that_do_not_apply(args, goal)
+    goal = getattr(system, "goal", None)
+    _reject_flags_that_do_not_apply(args, getattr(goal, "center", None))
+    transitions = None
+    if args.source == "model":
+        if args.data is None:
+            raise UsageError("--source model needs --data transitions.npz")
+        transitions = load_transitions(args.data)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    overridden = ", ".join(record["overridden"]) or "none"
-    where = f"{record['recommended']}; overridden: {overridden}"
-    record = {"settings": settings.to_dict(), "settings_from": record}
+    provenance = {"env": args.env, "controller": args.controller, "settings_from": record}
     if found:
-        record["found"] = found
+        provenance["found"] = found
 
     truth = None
     t0 = time.perf_counter()
     if args.ground_truth:
-        from rl_roa.benchmark import truth_subset
+        from rl_roa.apps.benchmark import truth_subset
         from rl_roa.envs.ground_truth import ground_truth_roa
 
         truth = ground_truth_roa(
@@ -261,254 +221,26 @@ def _analyze(args: argparse.Namespace) -> int:
         )
     t_truth = time.perf_counter() - t0
 
-    if args.source == "model":
-        return _analyze_model(args, settings, record, system, grid, phi, truth, t_truth, out)
-    if args.method in ("llqr", "lsos", "lnn"):
-        return _baseline(args, settings, record, phi, grid, truth, out)
-
-    t0 = time.perf_counter()
-    history: list[dict] = []
-    sigma = None
-    extra: dict = {}
-    if args.method == "topmg":
-        from rl_roa import analyze
-        from rl_roa.audit import audit_certificate
-        from rl_roa.goal import goal_attractor
-
-        result = analyze(
-            phi,
-            grid,
-            padding=settings.padding,
-            rule=settings.rule,
-            escape=settings.escape,
-            show_progress=True,
-        )
-        node = goal_attractor(result, goal, halfwidth)
-        propagations = phi.propagations  # the analysis; the audit's are reported apart
-        result, audited = audit_certificate(phi, result, node, settings, seed=args.seed)
-        extra.update(audited)
-    else:
-        exact = truth is not None and truth.cells is None  # history scores need every cell
-        run = gpmg(
-            phi,
-            grid,
-            settings=settings,
-            goal_point=goal,
-            goal_halfwidth=halfwidth,
-            true_fraction=truth.true_fraction if exact else None,
-            seed=args.seed,
-            fit_kwargs={"anchor": goal} if settings.targets == "image" else None,
-            show_progress=True,
-        )
-        result, node, history, sigma = run.analysis, run.goal, run.history, run.sigma
-        propagations = run.propagations
-        if history and history[-1].get("rule_fallback"):  # as --method topmg reports it
-            last = history[-1]
-            extra.update(
-                rule_fallback=last["rule_fallback"],
-                recurrent_in_roa_downset=last["recurrent_in_roa_downset"],
-            )
-        if run.audit is not None:
-            extra.update(run.audit.summary(settings.confidence))
-            # What the test of the certificate cost, inside ``propagations``.
-            extra["audit_propagations"] = int(run.propagations - history[-1]["propagations"])
-        else:
-            extra.update(no_audit_reason(settings, node))
-    seconds = time.perf_counter() - t0
-
-    head = {"env": args.env, "controller": args.controller, "method": args.method, "tau": phi.tau}
-    if settings.follow_outside:
-        head["follow_outside"] = True
-    if args.method == "gpmg" and settings.targets != "displacement":
-        head["targets"] = settings.targets
-    return _report(
-        result,
-        node,
-        truth,
-        out,
-        head,
-        {"propagations": int(propagations), **extra, "settings": where},
-        seconds,
-        t_truth,
-        sigma=sigma,
-        history=history,
-        extra=record,
-        names=getattr(system, "state_names", None),
-        goal=(goal, halfwidth),
-    )
-
-
-def load_transitions(path) -> dict:
-    """Recorded transitions from an ``.npz``: ``states``, ``actions``, ``next_states``.
-
-    Optional: ``dones`` (or ``terminated`` / ``truncated``, combined), ``dt`` (a scalar or
-    one value per row, which must all agree), and ``terminated``, ``rewards`` and
-    ``observations`` (kept as they are, for an env without declared dynamics), as written by
-    ``np.savez(path, **TransitionRecorder.get_transitions())``.
-    """
-    with np.load(path, allow_pickle=False) as z:
-        missing = [k for k in ("states", "actions", "next_states") if k not in z]
-        if missing:
-            raise ValueError(f"{path} lacks {missing}; it holds {sorted(z.files)}")
-        data = {k: np.asarray(z[k]) for k in ("states", "actions", "next_states")}
-        if "dones" in z:
-            data["dones"] = np.asarray(z["dones"], dtype=bool)
-        elif "terminated" in z or "truncated" in z:
-            n = len(data["states"])
-            data["dones"] = np.zeros(n, dtype=bool)
-            for k in ("terminated", "truncated"):
-                if k in z:
-                    data["dones"] |= np.asarray(z[k], dtype=bool).reshape(-1)
-        for k in ("terminated", "rewards", "observations"):  # what complete_system reads
-            if k in z:
-                data[k] = np.asarray(z[k])
-        if "dt" in z:
-            dt = np.unique(np.asarray(z["dt"], dtype=np.float64).reshape(-1))
-            if dt.size != 1:
-                raise ValueError(f"{path}: the transitions have several dt values {dt[:5]}")
-            data["dt"] = float(dt[0])
-    return data
-
-
-def _analyze_model(args, settings, record, system, grid, phi, truth, t_truth, out: Path) -> int:
-    """``--source model``: the RoA through a GP of the recorded open-loop dynamics.
-
-    The certificate is audited on the true closed loop ``phi`` like any other; those
-    propagations are reported apart (``audit_propagations``), the model's own stay 0.
-    """
-    from rl_roa import analyze
-    from rl_roa.audit import audit_certificate
-    from rl_roa.goal import goal_attractor
-    from rl_roa.gp.dynamics import DynamicsModel, system_outside
-
-    if args.data is None:
-        raise UsageError("--source model needs --data transitions.npz")
-    data = load_transitions(args.data)
-    dt = data.get("dt", float(system.dt))
-    tau = settings.tau
-    t0 = time.perf_counter()
-    low = getattr(system, "action_space", None)
-    bounds = None if low is None else (low.low, low.high)
-    model = DynamicsModel.fit(
-        data["states"],
-        data["actions"],
-        data["next_states"],
+    cert = certify(
+        phi,
         grid,
-        dt,
-        dones=data.get("dones"),
-        max_pairs=args.max_pairs,
-        action_bounds=bounds,
-        seed=args.seed,
+        goal,
+        settings,
+        truth=truth,
+        transitions=transitions,
+        progress=True,
+        provenance=provenance,
     )
-    mmap = model.closed_loop_map(
-        phi.controller,
-        tau,
-        confidence=settings.confidence,
-        corners=args.corners,
-        outside=args.outside or system_outside(system, grid),
-        seed=args.seed,
-    )
-    result = analyze(mmap, grid, rule=settings.rule, escape=settings.escape, show_progress=True)
-    goal = getattr(getattr(system, "goal", None), "center", None)
-    halfwidth = getattr(getattr(system, "goal", None), "halfwidth", None)
-    node = goal_attractor(result, goal, halfwidth)
-    result, audited = audit_certificate(phi, result, node, settings, seed=args.seed)
-    seconds = time.perf_counter() - t0
-    head = {
-        "env": args.env,
-        "controller": args.controller,
-        "method": "gpmg",
-        "source": "model",
-        "tau": tau,
-    }
-    middle = {
-        "propagations": 0,
-        "recorded_transitions": int(model.info["n_input"]),
-        "model_pairs": int(model.info["n_fit"]),
-        "model_rmse": model.info["holdout_rmse"],
-        "extrapolating_share": mmap.diagnostics["extrapolating_share"],
-        "samples": mmap.n_samples,
-        **audited,
-    }
-    info = {"model": model.info, "map": mmap.diagnostics}
-    outputs = {
-        "extra": {"model": info, **record},
-        "names": getattr(system, "state_names", None),
-        "goal": (goal, halfwidth),
-    }
-    return _report(result, node, truth, out, head, middle, seconds, t_truth, **outputs)
-
-
-def _report(
-    result,
-    node,
-    truth,
-    out: Path,
-    head: dict,
-    middle: dict,
-    seconds: float,
-    t_truth: float,
-    *,
-    sigma=None,
-    history=(),
-    extra: dict | None = None,
-    names=None,
-    goal=(None, None),
-) -> int:
-    """Summary table, report (figures, ``index.html``), ``analysis.json``, ``result.json``.
-
-    ``goal`` is the goal point and box half-widths the goal attractor ``node`` was chosen by
-    (:func:`rl_roa.goal.goal_reason` explains the choice in the summary). With a ground
-    truth and no goal attractor, ``roa_ratio`` is 0 and ``no_goal_attractor`` says why.
-    """
-    from rl_roa.goal import goal_reason
-    from rl_roa.report import write_report
-
-    grid = result.grid
-    summary = {
-        **head,
-        "grid": list(grid.shape),
-        "cells": grid.n_cells,
-        "morse_nodes": result.n_morse,
-        "attractors": len(result.attractors),
-        "goal_node": node,
-        "goal_reason": goal_reason(result, goal[0], goal[1], names=names),
-        "coverage": 0.0 if node is None else result.coverage(node),
-        "recurrent_in_roa": 0.0 if node is None else result.recurrent_share(node),
-        **middle,
-        "seconds": round(seconds, 3),
-        "seconds_ground_truth": round(t_truth, 3),
-        "stages": {k: round(v, 4) for k, v in result.seconds.items()},
-    }
-    if node is None:
-        summary["no_goal_attractor"] = summary["goal_reason"]
-    if truth is not None:
-        summary.update(_truth_setting(truth))
-        summary.update(_scores(result, node, truth))
-    strict = result.under_strict()
-    if node is not None and strict is not None and strict is not result:  # DESIGN §1.6: both
-        summary["coverage_strict"] = strict.coverage(node)
-        if truth is not None:
-            scores = _scores(strict, node, truth)
-            summary.update({f"{k}_strict": v for k, v in scores.items()})
-    history = list(history)
+    cert.metrics["seconds_ground_truth"] = round(t_truth, 3)
     write_report(
         out,
-        result,
-        history=history,
-        sigma=sigma,
-        extra=summary,
-        title=f"rl-roa analyze: {head.get('env')} / {head.get('controller')}",
-        names=names,
-        goal_node=node,
-        goal_reason=summary["goal_reason"],
+        cert,
+        title=f"rl-roa analyze: {args.env} / {args.controller}",
+        names=getattr(system, "state_names", None),
+        true_fraction=None if truth is None else truth.true_fraction,
         history_name="coverage.png",
-        labels=False,  # analysis.json holds them
     )
-    result.to_json(out / "analysis.json")
-    payload = {"summary": summary, "history": history, **(extra or {})}
-    (out / "result.json").write_text(json.dumps(payload, default=str, indent=1))
-    _print_summary(summary, out)
+    _print_summary(cert, out)
     return 0
 
 
@@ -516,88 +248,37 @@ def _report(
 RECURRENT_NOTE = 0.01
 
 
-def _print_summary(summary: dict, out: Path) -> None:
-    reason = summary.get("goal_reason")
+def _print_summary(cert, out: Path) -> None:
+    """The head (env, controller, method, ...), the metrics and where the report went."""
+    record = cert.provenance
+    head = {k: record[k] for k in ("env", "controller", "method", "source", "tau")}
+    metrics = cert.metrics
+    reason = metrics.get("goal_reason")
     if reason:  # the sentence that says what the coverage below means
         print(f"goal: {reason}")
-    width = max(len(k) for k in summary)
-    for k, v in summary.items():
-        if k == "goal_reason":
-            continue
+    overridden = ", ".join(record["settings_from"]["overridden"]) or "none"
+    shown = {
+        **head,
+        **{k: v for k, v in metrics.items() if k != "goal_reason"},
+        "settings": f"{record['settings_from']['recommended']}; overridden: {overridden}",
+    }
+    width = max(len(k) for k in shown)
+    for k, v in shown.items():
         if isinstance(v, float):
             v = f"{v:.4f}"
         print(f"{k:<{width}}  {v}")
-    held = summary.get("recurrent_in_roa") or 0.0
+    held = metrics.get("recurrent_in_roa") or 0.0
     if held > RECURRENT_NOTE:
         print(
             f"note: {held:.1%} of X in this RoA lies in recurrent, non-attracting Morse sets "
             "(rule downset assumes they have measure zero); --rule strict certifies without them"
         )
-    print(f"wrote {out}/result.json, figures and the report {out}/index.html")
-
-
-def _scores(result, node, truth) -> dict:
-    """``roa_ratio`` and ``false_positive`` of RoA(node); both 0 without a goal attractor.
-
-    On a ground truth of a cell subset, the subset estimates (``GroundTruth.scores``).
-    """
-    if node is None:  # nothing certified: none of the true RoA is found, nothing is false
-        return {"roa_ratio": 0.0, "false_positive": 0.0}
-    scores = truth.scores(result.labels == node)
-    if truth.cells is not None:
-        scores["truth_cells"] = len(truth.cells)
-    return scores
-
-
-def _truth_setting(truth) -> dict:
-    """What the scores are measured against: the truth's horizon and its rule at X's edge."""
-    return {
-        "truth_horizon": truth.params["horizon"],
-        "truth_exits_fail": truth.params["exits_fail"],
-    }
-
-
-def _baseline(args, settings, record, phi, grid, truth, out: Path) -> int:
-    """``--method llqr|lsos|lnn``: a Lyapunov baseline, scored and audited like GPMG and TopMG.
-
-    The audit draws states from the certified sublevel set, which must reach the goal box
-    (its cells) on the true closed loop.
-    """
-    from rl_roa.audit import audit_region
-    from rl_roa.baselines import estimate_roa
-
-    estimate = estimate_roa(args.method, phi, grid)
-    summary = {
-        "env": args.env,
-        "controller": args.controller,
-        "method": args.method,
-        "grid": list(grid.shape),
-        "cells": grid.n_cells,
-        "level": estimate.level,
-        "coverage": float(estimate.inside.mean()),
-        "propagations": int(estimate.propagations),
-        "seconds": round(estimate.seconds, 3),
-    }
-    goal = phi.system.goal
-    summary.update(
-        audit_region(
-            phi, grid, estimate.inside, goal.center, goal.halfwidth, settings, seed=args.seed
-        )
-    )
-    if truth is not None:
-        inside = estimate.inside
-        summary.update(_truth_setting(truth), **truth.scores(inside))
-    estimate.plot(out / "roa.png", true_fraction=None if truth is None else truth.true_fraction)
-    estimate.to_json(out / "analysis.json")
-    payload = {"summary": summary, **record}
-    (out / "result.json").write_text(json.dumps(payload, default=str, indent=1))
-    _print_summary(summary, out)
-    return 0
+    print(f"wrote {out}/report.json, figures and the report {out}/index.html")
 
 
 def _benchmark(args: argparse.Namespace) -> int:
     if args.suite == "paper":
-        from rl_roa.benchmark import run_paper_suite
+        from rl_roa.apps.benchmark import run_paper_suite
 
         rows = args.rows.split(",") if args.rows else None
         methods = args.methods.split(",") if args.methods else None
@@ -613,7 +294,7 @@ def _benchmark(args: argparse.Namespace) -> int:
         print((Path(args.out) / "paper_tables.md").read_text())
         print(f"wrote {args.out}/paper_tables.md and results.json")
         return 0
-    root = Path(__file__).resolve().parents[1] / "benchmarks"
+    root = Path(__file__).resolve().parents[2] / "benchmarks"
     script = root / "bench_perf.py"
     if not script.is_file():
         print(f"the perf suite needs the repository's benchmarks/ ({script})", file=sys.stderr)
@@ -669,7 +350,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Morse graph and RoA of a controller on a benchmark env. Every setting "
         "without a flag takes the env's recommended value (its RECOMMENDED; the generic "
         "settings for an env without one), the values the paper rows of `rl-roa benchmark` "
-        "run; result.json records the settings used and the flags that overrode them.",
+        "run; report.json records the settings used and the flags that overrode them.",
     )
     a.add_argument("--env", default="rl_roa/Pendulum-v0", help="env id (default: %(default)s)")
     a.add_argument(
@@ -843,7 +524,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``rl-roa`` console script.
 
-    A user's mistake (:data:`rl_roa.usage.USER_ERRORS`) prints one line to stderr, what was
+    A user's mistake (:data:`rl_roa.apps.usage.USER_ERRORS`) prints one line to stderr, what was
     wrong and what would be accepted, and returns 2 (argparse's status for usage errors);
     ``--debug`` raises it with its traceback instead. Anything else is a bug and raises.
     """
