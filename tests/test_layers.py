@@ -65,14 +65,6 @@ RULES = (
 #: Imports that fail in the runtime check.
 BLOCKED = (*SB3, *(prefix for prefix, _ in LAYERS))
 
-#: What the code breaks today; other branches of issue 22 remove it (cli, benchmark and demo
-#: move to rl_roa.apps; the GP package and the GPMG phases break the cycles).
-KNOWN = (
-    "rl_roa.benchmark, rl_roa.cli, rl_roa.demo and rl_roa.usage import rl_roa.envs / "
-    "rl_roa.callbacks; cycles rl_roa.adaptive <-> rl_roa.analysis, rl_roa.benchmark <-> "
-    "rl_roa.cli, rl_roa.surrogate <-> rl_roa.svgp"
-)
-
 
 class Import(NamedTuple):
     """One imported module: who imports it, where, and whether only for type checkers."""
@@ -230,7 +222,6 @@ def engine_modules(root: Path = ROOT) -> list[str]:
 # ---------------------------------------------------------------------- the rules
 
 
-@pytest.mark.xfail(strict=True, reason=f"fixed by the other branches of issue 22: {KNOWN}")
 def test_import_rules_hold():
     broken = violations()
     assert not broken, "\n".join(broken)
