@@ -259,7 +259,7 @@ PLANTED = {
         "callbacks/recorder.py",
         "def _planted():\n    from rl_roa.apps import cli\n",
         2,
-        "rl_roa.callbacks.recorder imports rl_roa.apps — callbacks must not import rl_roa.apps",
+        "rl_roa.callbacks.recorder imports rl_roa.apps.cli — callbacks must not import rl_roa.apps",
     ),
     "a cycle through a function-level import": (
         "rl_roa/grid.py",
