@@ -27,7 +27,7 @@ def load_controller(spec: str, env_id: str):
     ``load`` for SAC/TD3/PPO/… and queried deterministically on the env's observations.
     """
     if spec.endswith(".zip"):
-        from rl_roa.callbacks import policy_controller
+        from rl_roa.callbacks.policy import policy_controller
 
         return policy_controller(spec, env_id)
     if ":" in spec:
