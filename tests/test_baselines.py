@@ -21,6 +21,7 @@ from rl_roa.baselines import (
 )
 from rl_roa.baselines._common import as_closed_loop, verify_level
 from rl_roa.baselines.llqr import quadratic_box_level
+from rl_roa.baselines.lnn import certified_level, lipschitz_margin
 from rl_roa.baselines.lsos import exponents, monomials, sos_lyapunov
 
 # ---------------------------------------------------------------------- a stable linear system
@@ -119,6 +120,36 @@ def test_verify_level_is_first_violation():
     assert cl.propagations == info["checked"] < len(pts)
 
 
+def test_lipschitz_margin_is_half_the_steeper_secant():
+    """Per axis: half the larger jump of dv to a neighbour; a failed neighbour makes it inf."""
+    lattice = Grid([0, 0], [4, 2], (4, 2), periodic=[False, False])
+    x = lattice.cell_centers()
+    dv = -10.0 + 3.0 * x[:, 0] - 2.0 * x[:, 1]  # slopes 3 and -2, spacing 1
+    np.testing.assert_allclose(lipschitz_margin(lattice, dv), (3 + 2) / 2)
+    dv[0] = np.inf  # the image of sample 0 left X
+    margin = lipschitz_margin(lattice, dv)
+    neighbours = [1, 2]  # (0, 1) and (1, 0) in C order of the (4, 2) lattice
+    assert np.all(np.isinf(margin[[0, *neighbours]]))
+    assert np.all(np.isfinite(np.delete(margin, [0, *neighbours])))
+    # periodic: the first and the last sample along axis 0 are neighbours
+    ring = Grid([0, 0], [4, 1], (4, 1), periodic=[True, False])
+    jumps = np.array([0.0, 1.0, 2.0, 3.0])
+    np.testing.assert_allclose(lipschitz_margin(ring, -10 + jumps), [1.5, 0.5, 0.5, 1.5])
+
+
+def test_certified_level_stops_below_first_violation():
+    v = np.array([0.0, 1.0, 2.0, 3.0, 4.0])
+    dv = np.array([0.0, -0.5, -0.5, 0.1, -1.0])
+    margin = np.array([0.0, 0.1, 0.6, 0.0, 0.0])
+    exempt = np.zeros(5, bool)
+    assert certified_level(v, dv, margin, exempt, np.inf) == 1.0  # sample 2 fails its margin
+    exempt[2] = True
+    assert certified_level(v, dv, margin, exempt, np.inf) == 2.0  # then sample 3 (dv > 0)
+    exempt[3] = True
+    assert certified_level(v, dv, margin, exempt, np.inf) == np.inf
+    assert certified_level(v, dv, margin, exempt, 3.5) == 3.5
+
+
 # ---------------------------------------------------------------------- failures
 
 
@@ -214,7 +245,7 @@ FAST = {
         "pretrain_steps": 100,
     },
 }
-FAST_ACRO = FAST | {"lsos": {"n_bisect": 1}, "lnn": FAST["lnn"] | {"rollout": 2}}
+FAST_ACRO = FAST | {"lsos": {"n_bisect": 1}, "lnn": FAST["lnn"] | {"horizon": 2}}
 
 
 @pytest.fixture(scope="module")
@@ -244,6 +275,38 @@ def test_pendulum_estimates_have_no_false_positives(pendulum, method, tmp_path):
     fig = est.plot(tmp_path / "est.png", true_fraction=truth.true_fraction)
     assert (tmp_path / "est.png").stat().st_size > 0
     fig.clf()
+
+
+def test_pendulum_lnn_level_set_is_certified_with_lipschitz_margins(pendulum):
+    """Every dense sample of {V <= c} outside the initial set decreases V with its margin."""
+    grid, truth = pendulum
+    phi = envs.closed_loop_map(PEND, "lqr", tau=1.0)
+    est = estimate_roa("lnn", phi, grid, **FAST["lnn"])
+    assert est.compare(truth.true_fraction)["false_positive"] == 0.0
+    assert est.compare_samples(truth.inside)["false_positive"] == 0.0
+    # the L-LQR ellipsoid is the initial set, and L-NN certifies more than it
+    assert est.coverage > estimate_roa("llqr", phi, grid).coverage
+    # re-check the certificate independently on the lattice of sub-cell centres
+    fine = Grid(grid.lower, grid.upper, tuple(2 * n for n in grid.shape), grid.periodic)
+    x = fine.cell_centers()
+    y = envs.closed_loop_map(PEND, "lqr", tau=1.0)(x)
+    v, vy = est.value(x), np.full(len(x), np.inf)
+    inside_x = fine.contains(y)
+    vy[inside_x] = est.value(y[inside_x])
+    margin = lipschitz_margin(fine, vy - v)
+    init = est.description["initial_set"]
+    e = grid.wrap_difference(x - np.array(est.description["goal"]))
+    p = np.array(init["P"])
+    exempt = (np.einsum("ni,ij,nj->n", e, p, e) <= init["level"]) | np.all(
+        np.abs(e) <= init["goal_halfwidth"], axis=1
+    )
+    checked = (v <= est.level) & ~exempt & (v > 1e-12 * v.max())
+    assert np.count_nonzero(checked) > 0
+    assert np.all(vy[checked] - v[checked] + margin[checked] < 0)
+    # and the sample just above the level violates it: the level is the largest one
+    above = ~exempt & (v > est.level)
+    first = np.flatnonzero(above)[np.argmin(v[above])]
+    assert not vy[first] - v[first] + margin[first] < 0
 
 
 def test_pendulum_field_decrease_is_also_sound(pendulum):
