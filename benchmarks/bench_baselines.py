@@ -92,7 +92,7 @@ def method_kwargs(variant: str, controller) -> tuple[str, dict]:
         c = controller
         return "llqr", {"q": c.q + c.k.T @ c.r @ c.k}
     if variant == "lnn":
-        return "lnn", {"n_iterations": 20}
+        return "lnn", {}
     return variant, {}
 
 
@@ -260,6 +260,62 @@ def markdown(rows: list[dict], args, seconds: float) -> str:
     return "\n".join(lines)
 
 
+def richards_pendulum_llqr(n: int = 251) -> dict[str, float]:
+    """The paper's L-LQR 0.70, re-derived in the setting of Richards et al.'s pendulum example.
+
+    That setting differs from the Pend (LQR) row in the controller and the truth, not the
+    pendulum: the LQR is designed on the zero-order-hold discretisation (dt = 0.01 s) of the
+    linearisation in normalised units (state / (pi, 2 pi), torque / u_max) with Q = I, R = 1,
+    so K = (1.47, 0.26) N m per (rad, rad/s) against the row's (1.98, 0.98); V is its DARE
+    cost-to-go; the decrease is checked over one 0.01 s step of the saturated nonlinear loop
+    (10 Euler sub-steps) on an n x n lattice of [-pi, pi] x [-2 pi, 2 pi], a ball of radius
+    0.1 (normalised) exempt; the truth is the lattice states that end within 0.1 of the
+    origin after 500 steps, leaving X allowed. Returns the ratios and false positives.
+    """
+    import scipy.linalg
+    import scipy.signal
+
+    g, m, ell, b, step_dt = 9.81, 0.15, 0.5, 0.1, 0.01
+    inertia = m * ell**2
+    u_max = g * m * ell * np.sin(np.deg2rad(60))
+    norm = np.array([np.pi, 2 * np.pi])
+    a = np.array([[0.0, 1.0], [g / ell, -b / inertia]])
+    bb = np.array([[0.0], [1.0 / inertia]])
+    a_n = np.diag(1 / norm) @ a @ np.diag(norm)
+    b_n = np.diag(1 / norm) @ bb * u_max
+    ad, bd, *_ = scipy.signal.cont2discrete((a_n, b_n, np.eye(2), np.zeros((2, 1))), step_dt)
+    p = scipy.linalg.solve_discrete_are(ad, bd, np.eye(2), np.eye(1))
+    k = np.linalg.solve(bd.T @ p @ bd + np.eye(1), bd.T @ p @ ad)
+
+    def step(z: np.ndarray, inner: int = 10) -> np.ndarray:
+        x, u = z * norm, np.clip(-z @ k.T, -1, 1)[:, 0] * u_max
+        for _ in range(inner):
+            acc = g / ell * np.sin(x[:, 0]) + (u - b * x[:, 1]) / inertia
+            x = x + step_dt / inner * np.stack([x[:, 1], acc], axis=1)
+        return x / norm
+
+    axis = np.linspace(-1, 1, n)
+    z = np.stack(np.meshgrid(axis, axis, indexing="ij"), axis=-1).reshape(-1, 2)
+    end = z
+    for _ in range(500):
+        end = step(end)
+    roa = np.linalg.norm(end, axis=1) <= 0.1
+    v = np.einsum("ni,ij,nj->n", z, p, z)
+    exempt = np.linalg.norm(z, axis=1) <= 0.1
+    out = {"K": (u_max * k / norm).ravel().tolist(), "truth_share": float(roa.mean())}
+    for label, n_steps in (("one 0.01 s step", 1), ("1 s (100 steps)", 100)):
+        y = z
+        for _ in range(n_steps):
+            y = step(y)
+        good = (np.einsum("ni,ij,nj->n", y, p, y) < v) | exempt
+        order = np.argsort(v)
+        first = int(np.argmin(good[order])) if not np.all(good) else len(v)
+        safe = v <= v[order[first - 1]]
+        out[label] = float((safe & roa).sum() / roa.sum())
+        out[label + " FP"] = float((safe & ~roa).mean())
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--systems", nargs="+", default=list(SYSTEMS), choices=list(SYSTEMS))
@@ -269,7 +325,15 @@ def main() -> None:
     ap.add_argument("--no-gpmg", dest="gpmg", action="store_false")
     ap.add_argument("--plots", default=None, help="folder for the estimate figures")
     ap.add_argument("--out", default=str(OUT))
+    ap.add_argument(
+        "--richards-llqr",
+        action="store_true",
+        help="only print the paper's L-LQR figure re-derived in Richards et al.'s setting",
+    )
     args = ap.parse_args()
+    if args.richards_llqr:
+        print(richards_pendulum_llqr())
+        return
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     rows = []

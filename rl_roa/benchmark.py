@@ -162,7 +162,7 @@ ROWS: tuple[Row, ...] = (
         "Acro (Hybrid)",
         "rl_roa/Acrobot-v0",
         "hybrid",
-        ("gpmg", "topmg"),
+        ANALYTIC,
         ACRO_HYBRID_PAPER,
         variant="inside",
         quick={**QUICK, "samples": 400},

@@ -202,7 +202,7 @@ def lnn(
     goal_halfwidth=None,
     hidden: Sequence[int] = (32, 32),
     n_iterations: int = 20,
-    steps_per_iteration: int = 20,
+    steps_per_iteration: int = 40,
     batch_size: int = 1000,
     lr: float = 2e-3,
     growth: float = 1.5,
@@ -368,8 +368,11 @@ def lnn(
                     )
             roa_estimate |= v <= c
             in_target = (v <= target) | roa_estimate
-            pos = np.flatnonzero(in_target & roa_estimate)
-            neg = np.flatnonzero(in_target & ~roa_estimate)
+            # Inside: the RoA estimate where the decrease holds with its margin; a state of it
+            # that fails the margin belongs outside, or it caps the certified level.
+            inside = roa_estimate & ((dv + margin < 0) | exempt)
+            pos = np.flatnonzero(in_target & inside)
+            neg = np.flatnonzero(in_target & ~inside)
             margin = np.minimum(margin, 1e300)
             # A fresh optimiser each iteration: Adam's momentum from the previous target set
             # would otherwise keep moving V after the loss has reached zero.
