@@ -362,10 +362,10 @@ def lnn(
             gap = np.flatnonzero((v <= target) & ~roa_estimate)
             with torch.no_grad():
                 for zt, at in zip(traj, alive, strict=True):
-                    vt = net(zt[gap]).numpy()
-                    roa_estimate[gap] |= at[gap] & (vt <= c) | at[gap] & initial_set(
+                    entered = (net(zt[gap]).numpy() <= c) | initial_set(
                         cl.goal + zt[gap].numpy() * scale
                     )
+                    roa_estimate[gap] |= at[gap] & entered
             roa_estimate |= v <= c
             in_target = (v <= target) | roa_estimate
             # Inside: the RoA estimate where the decrease holds with its margin; a state of it
@@ -392,8 +392,8 @@ def lnn(
                     if np.any(dec):
                         bd = torch.as_tensor(np.flatnonzero(dec))
                         vy = net(z1[bp[dec]])
-                        gap = torch.relu(vy - vx[bd] + torch.as_tensor(margin[bp[dec]]))
-                        loss = loss + decrease_weight * (gap / vx[bd].detach()).mean()
+                        excess = torch.relu(vy - vx[bd] + torch.as_tensor(margin[bp[dec]]))
+                        loss = loss + decrease_weight * (excess / vx[bd].detach()).mean()
                 if len(neg):
                     bn = neg[gen.integers(0, len(neg), min(half, len(neg)))]
                     loss = loss + 0.5 * torch.relu(1.0 - net(z[bn]) / target).mean()
