@@ -15,6 +15,7 @@ Writes ``benchmarks/results_perf.md`` and the plots ``perf_morse.png`` (time vs 
 Usage::
 
     .venv/bin/python benchmarks/bench_perf.py [--quick] [--skip-callback]
+    .venv/bin/python benchmarks/bench_perf.py --engines-only --dims 3,4   # engine table only
 """
 
 from __future__ import annotations
@@ -57,28 +58,74 @@ SYSTEMS = {
         linear_map([ROTATION, np.array([[-0.5]])]),
         [-1.03, -1.03, -1.03],
         [0.97, 0.97, 0.97],
-        (12, 15, 18),
+        (12, 14, 16, 18, 20),
         (12, 15),
     ),
     "4-D two spirals": (
         linear_map([ROTATION, 0.7 * ROTATION]),
         [-1.03] * 4,
         [0.97] * 4,
-        # Padded 4-D boxes meet ~230 cells each: 2^18 cells would pass 60 M edges.
-        (12, 14, 16),
+        # Padded 4-D boxes meet ~230 cells each: 240 M edges at 2^20.
+        (12, 14, 16, 18, 20),
         (12, 16),
     ),
 }
 
 
-def bench_engines(quick: bool, repeats: int = 3) -> list[dict]:
+def _hwm_reset() -> None:
+    """Reset the process's peak resident set size (Linux ``clear_refs``; no-op elsewhere)."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+    except OSError:
+        pass
+
+
+def _hwm_gib() -> float:
+    """Peak resident set size since the last reset, GiB (``VmHWM``; NaN when unknown)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 2**20
+    except OSError:
+        pass
+    return float("nan")
+
+
+def _measured(run):
+    """``run()`` with the peak RSS it reached (GiB) added to its timers."""
+    _hwm_reset()
+    result = run()
+    result[1]["rss"] = _hwm_gib()
+    return result
+
+
+def _numpy_path(run):
+    """``run()`` with the compiled kernels switched off (the numpy reference path)."""
+    from rl_roa import kernels
+
+    saved, kernels.ENABLED = kernels.ENABLED, False
+    try:
+        return run()
+    finally:
+        kernels.ENABLED = saved
+
+
+def bench_engines(
+    quick: bool, repeats: int = 3, heavy: int = 18, dims: tuple[int, ...] = (2, 3, 4)
+) -> list[dict]:
     """Our ``analyze`` against cmgdb (2,048 rectangles a batch call) on each system and size.
 
-    Each engine runs ``repeats`` times, alternating, and keeps its fastest run: on a shared
-    2-core machine the minimum is the figure least disturbed by other jobs.
+    Each engine runs ``repeats`` times (once from ``2**heavy`` cells on), alternating, and
+    keeps its fastest run: on a shared 2-core machine the minimum is the figure least
+    disturbed by other jobs. When numba is importable, ours runs twice per repeat, with the
+    compiled kernels (``ours``) and on the numpy reference path (``numpy``).
     """
+    from rl_roa import kernels
+
     rows = []
     for name, (step, lower, upper, full, small) in SYSTEMS.items():
+        if int(name[0]) not in dims:
+            continue
         for subdiv in small if quick else full:
             if step is None:
                 step_, _ = BM.S.pendulum_lqr_map(tau=1.0)
@@ -86,33 +133,57 @@ def bench_engines(quick: bool, repeats: int = 3) -> list[dict]:
             else:
                 step_ = step
                 grid = Grid.from_subdiv(lower, upper, subdiv)
-            best_ours = best_theirs = None  # only the fastest run of each is kept alive
-            for _ in range(repeats):
-                run = BM.run_ours(step_, grid)
-                if best_ours is None or run[1]["total"] < best_ours[1]["total"]:
-                    best_ours = run
-                del run
-                run = BM.run_cmgdb(step_, grid, subdiv, 2048)
-                if best_theirs is None or run[1]["total"] < best_theirs[1]["total"]:
-                    best_theirs = run
-                del run
-            (res, t_ours), (mg, t_cm) = best_ours, best_theirs
+            engines = {"ours": lambda s=step_, g=grid: BM.run_ours(s, g)}
+            if kernels.ENABLED:
+                engines["numpy"] = lambda s=step_, g=grid: _numpy_path(lambda: BM.run_ours(s, g))
+            engines["cmgdb"] = lambda s=step_, g=grid, k=subdiv: BM.run_cmgdb(s, g, k, 2048)
+            best: dict = {}  # only the fastest run of each engine is kept alive
+            rss: dict = {}
+            reps = repeats if subdiv < heavy else 1
+            for _ in range(reps):
+                for key, run_engine in engines.items():
+                    run = _measured(run_engine)
+                    rss[key] = max(rss.get(key, 0.0), run[1]["rss"])
+                    if key not in best or run[1]["total"] < best[key][1]["total"]:
+                        best[key] = run
+                    del run
+            (res, t_ours), (mg, t_cm) = best["ours"], best["cmgdb"]
             same = BM.compare_morse_graphs(grid, res.morse_graph, mg)
+            if "numpy" in best:
+                same_np = BM.compare_morse_graphs(grid, best["numpy"][0].morse_graph, mg)
+                same = same if same_np == "yes" else f"{same}; numpy path: {same_np}"
             row = {
                 "system": name,
                 "cells": grid.n_cells,
                 "subdiv": subdiv,
                 "ours": t_ours["total"],
+                "ours_cpu": t_ours["cpu"],
                 "cmgdb": t_cm["total"],
+                "cmgdb_cpu": t_cm["cpu"],
                 "ratio": t_cm["total"] / t_ours["total"],
+                "ratio_cpu": t_cm["cpu"] / t_ours["cpu"],
+                "rss": rss["ours"],
+                "cmgdb_rss": rss["cmgdb"],
                 "evaluations": res.evaluations,
                 "cmgdb_evaluations": (2**grid.ndim + 1) * grid.n_cells,
+                "edges": res.n_edges,
                 "morse_sets": res.n_morse,
                 "same": same,
-                "repeats": repeats,
+                "repeats": reps,
+                "load": os.getloadavg()[0],
             }
+            if "numpy" in best:
+                t_np = best["numpy"][1]
+                row.update(
+                    numpy=t_np["total"],
+                    numpy_cpu=t_np["cpu"],
+                    numpy_rss=rss["numpy"],
+                    ratio_numpy=t_cm["total"] / t_np["total"],
+                    ratio_numpy_cpu=t_cm["cpu"] / t_np["cpu"],
+                )
             rows.append(row)
             print(row, flush=True)
+            del best
     return rows
 
 
@@ -189,7 +260,10 @@ def _finish(fig, ax, xlabel: str, ylabel: str, path: Path) -> None:
     plt.close(fig)
 
 
-def report(engines, fit, pred, n_pairs, callback, quick: bool, wall: float) -> str:
+def report(
+    engines, fit, pred, n_pairs, callback, quick: bool, wall: float, engines_only: bool = False
+) -> str:
+    has_np = bool(engines) and "numpy" in engines[0]
     lines = [
         "# Perf suite (`rl-roa benchmark --suite perf`" + (" --quick)" if quick else ")"),
         "",
@@ -204,18 +278,46 @@ def report(engines, fit, pred, n_pairs, callback, quick: bool, wall: float) -> s
         "with 2,048 rectangles a batch call (its faster setting here). 3-D: a spiral in "
         "(x1, x2) times a decay in x3; 4-D: two spirals; exact linear maps (`scipy.linalg.expm`)"
         ", X = [−1.03, 0.97]^M so that the equilibrium lies inside a cell. Times: the fastest "
-        f"of {engines[0].get('repeats', 1) if engines else 1} alternating runs of each engine.",
+        f"of {engines[0].get('repeats', 1) if engines else 1} alternating runs of each engine "
+        "(one run from 2^18 cells on).",
         "",
-        "| system | cells | ours (s) | cmgdb (s) | cmgdb / ours | map evaluations, ours / cmgdb "
-        "| Morse sets | identical Morse graph |",
-        "|---|---:|---:|---:|---:|---:|---:|---|",
+        "Columns: wall seconds with CPU seconds in brackets; cmgdb / ours in wall time (in CPU "
+        "time in brackets: less sensitive to the other jobs on the machine); peak RSS = the "
+        "process's `VmHWM`, reset before each run (GiB, Python and the grid's data included); "
+        "load = 1-minute load average after the row. "
+        + (
+            "ours = with the compiled kernels (`rl_roa.kernels`, numba); numpy = the same "
+            "analysis on the numpy reference path, same run."
+            if has_np
+            else "numba not importable: ours is the numpy path."
+        ),
+        "",
+        "| system | cells | edges | ours (s) |"
+        + (" numpy (s) | cmgdb / numpy |" if has_np else "")
+        + " cmgdb (s) | cmgdb / ours | peak RSS (GiB) ours"
+        + (" / numpy" if has_np else "")
+        + " / cmgdb | map evaluations, ours / cmgdb | Morse sets | identical Morse graph | load |",
+        "|---|---:|---:|---:|"
+        + ("---:|---:|" if has_np else "")
+        + "---:|---:|---:|---:|---:|---|---:|",
     ]
     for r in engines:
-        lines.append(
-            f"| {r['system']} | 2^{r['subdiv']} | {r['ours']:.3f} | {r['cmgdb']:.3f} | "
-            f"**{r['ratio']:.2f}×** | {r['evaluations']:,} / {r['cmgdb_evaluations']:,} | "
-            f"{r['morse_sets']} | {r['same']} |"
+        np_cells = (
+            f" {r['numpy']:.3f} ({r['numpy_cpu']:.3f}) | **{r['ratio_numpy']:.2f}×** "
+            f"({r['ratio_numpy_cpu']:.2f}×) |"
+            if has_np
+            else ""
         )
+        np_rss = f" / {r['numpy_rss']:.2f}" if has_np else ""
+        lines.append(
+            f"| {r['system']} | 2^{r['subdiv']} | {r['edges']:,} | {r['ours']:.3f} "
+            f"({r['ours_cpu']:.3f}) |{np_cells} {r['cmgdb']:.3f} ({r['cmgdb_cpu']:.3f}) | "
+            f"**{r['ratio']:.2f}×** ({r['ratio_cpu']:.2f}×) | {r['rss']:.2f}{np_rss} / "
+            f"{r['cmgdb_rss']:.2f} | {r['evaluations']:,} / {r['cmgdb_evaluations']:,} | "
+            f"{r['morse_sets']} | {r['same']} | {r['load']:.1f} |"
+        )
+    if engines_only:
+        return "\n".join(lines) + "\n"
     import bench_gp as BG
 
     # bench_gp's own tables, one heading level down (one renderer for both scripts).
@@ -245,12 +347,24 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small sizes (a few minutes)")
     ap.add_argument("--skip-callback", action="store_true")
+    ap.add_argument("--dims", default="2,3,4", help="engine table: these dimensions only")
+    ap.add_argument(
+        "--engines-only",
+        action="store_true",
+        help="only the engine-vs-cmgdb table, to results_perf_engines.md",
+    )
     ap.add_argument("--repeats", type=int, default=3, help="engine runs per size (fastest kept)")
     ap.add_argument("--out", type=Path, default=HERE)
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    engines = bench_engines(args.quick, args.repeats)
+    dims = tuple(int(d) for d in args.dims.split(","))
+    engines = bench_engines(args.quick, args.repeats, dims=dims)
+    if args.engines_only:
+        text = report(engines, [], [], 0, None, args.quick, time.perf_counter() - t0, True)
+        (args.out / "results_perf_engines.md").write_text(text, encoding="utf-8")
+        print(text)
+        return 0
     fit, pred, n_pairs = bench_gps(args.quick)
     callback = None if args.skip_callback else bench_callback(args.quick)
     plot(engines, fit, args.out)

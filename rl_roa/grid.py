@@ -14,11 +14,16 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
+from rl_roa import kernels
+
 __all__ = ["Grid", "GridTooLargeError", "DEFAULT_MEMORY_LIMIT"]
 
 #: Box faces closer than this to a grid line (in cell widths) touch it: see
 #: :meth:`Grid.box_index_ranges`.
 TOUCH_TOL = 1e-9
+
+#: Boxes per chunk of :meth:`Grid.box_index_ranges` (bounds its temporaries).
+RANGE_CHUNK = 2**18
 
 #: Bytes a grid may need before :meth:`Grid.check_memory` refuses it. ``RL_ROA_MEMORY_LIMIT``
 #: (bytes) overrides it.
@@ -296,11 +301,14 @@ class Grid:
 
     def vertices(self) -> np.ndarray:
         """Coordinates of all distinct grid vertices in C order, shape (n_vertices, M)."""
-        axes = [
-            self.lower[d] + np.arange(k) * self.width[d] for d, k in enumerate(self.vertex_shape)
-        ]
-        mesh = np.meshgrid(*axes, indexing="ij")
-        return np.stack([m.reshape(-1) for m in mesh], axis=1)
+        vshape = self.vertex_shape
+        out = np.empty((self.n_vertices, self.ndim))
+        grid_view = out.reshape(*vshape, self.ndim)
+        for d, k in enumerate(vshape):  # broadcast each axis in place: no meshgrid copies
+            shape = [1] * self.ndim
+            shape[d] = k
+            grid_view[..., d] = (self.lower[d] + np.arange(k) * self.width[d]).reshape(shape)
+        return out
 
     def cell_vertices(self, cells) -> np.ndarray:
         """Flat vertex indices of each cell's ``2**M`` corners, shape (N, 2**M).
@@ -339,6 +347,17 @@ class Grid:
         """
         lo = np.asarray(lo, dtype=np.float64)
         hi = np.asarray(hi, dtype=np.float64)
+        first = np.empty(lo.shape, dtype=np.int64)
+        count = np.empty(lo.shape, dtype=np.int64)
+        escapes = np.empty(len(lo), dtype=bool)
+        # In chunks: a dozen (N, M) temporaries would otherwise be alive at once.
+        for s in range(0, len(lo), RANGE_CHUNK):
+            sl = slice(s, s + RANGE_CHUNK)
+            first[sl], count[sl], escapes[sl] = self._index_ranges(lo[sl], hi[sl])
+        return first, count, escapes
+
+    def _index_ranges(self, lo: np.ndarray, hi: np.ndarray):
+        """:meth:`box_index_ranges` of one chunk of boxes."""
         finite = np.all(np.isfinite(lo) & np.isfinite(hi), axis=1)
         lo = np.where(finite[:, None], lo, self.lower)
         hi = np.where(finite[:, None], hi, self.lower)
@@ -416,6 +435,11 @@ class Grid:
             )
         if total == 0:
             return indptr, np.zeros(0, dtype=dtype), escapes, too_wide
+        if kernels.available(total):
+            cells = kernels.box_cover(
+                self.shape, self.strides, self.periodic, first, count, indptr, dtype
+            )
+            return indptr, cells, escapes, too_wide
         # Boxes with the same count per dimension share one offset pattern. Sorted by
         # pattern, each group is one contiguous (boxes, c_0, ..., c_{M-1}) block, filled by
         # broadcasting M small per-dimension index vectors (wrapped before they are
@@ -428,6 +452,7 @@ class Grid:
         sorted_ptr = np.zeros_like(indptr)
         np.cumsum(per_box[order], out=sorted_ptr[1:])
         sorted_cells = np.empty(total, dtype=dtype)
+        strides = self.strides
         for s, e in zip(starts, ends, strict=True):
             c = count[order[s]]
             n_pat = int(np.prod(c))
@@ -444,7 +469,7 @@ class Grid:
                         col -= n[d] * (col >= n[d])
                     shape = [b1 - b0] + [1] * self.ndim
                     shape[d + 1] = int(c[d])
-                    part = (col * self.strides[d]).astype(dtype).reshape(shape)
+                    part = (col * strides[d]).astype(dtype).reshape(shape)
                     if d == 0:
                         block[...] = part
                     else:
@@ -466,7 +491,7 @@ class Grid:
         """Smallest of int32 / int64 that holds every flat cell index (and -1)."""
         return np.int32 if self.n_cells < 2**31 - 1 else np.int64
 
-    def box_counts(self, mask, first, count) -> np.ndarray:
+    def box_counts(self, mask, first, count, boxes=None) -> np.ndarray:
         """Per box, how many cells of ``mask`` it meets, by an M-dimensional prefix sum.
 
         ``first``/``count`` are those of :meth:`box_index_ranges` (lifted along periodic
@@ -478,12 +503,13 @@ class Grid:
         ----------
         mask : ndarray of bool, shape (n_cells,)
         first, count : ndarray of int, shape (N, M)
+        boxes : ndarray of int, shape (B,), optional
+            Only these rows of ``first``/``count`` (gathered a chunk at a time).
 
         Returns
         -------
-        ndarray of int64, shape (N,)
+        ndarray of int64, shape (N,) or (B,)
         """
-        n = np.asarray(self.shape, dtype=np.int64)
         arr = np.asarray(mask, dtype=bool).reshape(self.shape)
         reps = tuple(2 if p else 1 for p in self.periodic)
         if any(r > 1 for r in reps):
@@ -492,8 +518,21 @@ class Grid:
         pre = np.zeros(tuple(k + 1 for k in arr.shape), dtype=dtype)
         inner = pre[(slice(1, None),) * self.ndim]
         inner[...] = arr
+        del arr
         for d in range(self.ndim):
             np.cumsum(inner, axis=d, out=inner)
+        n_boxes = len(first) if boxes is None else len(boxes)
+        total = np.empty(n_boxes, dtype=np.int64)
+        # In chunks of boxes: the corner indices are (N, M) temporaries.
+        for s in range(0, n_boxes, RANGE_CHUNK):
+            sl = slice(s, s + RANGE_CHUNK)
+            rows = sl if boxes is None else boxes[sl]
+            total[sl] = self._prefix_query(pre, first[rows], count[rows])
+        return total
+
+    def _prefix_query(self, pre: np.ndarray, first, count) -> np.ndarray:
+        """Box sums of the array whose inclusive prefix sum is ``pre`` (see :meth:`box_counts`)."""
+        n = np.asarray(self.shape, dtype=np.int64)
         first = np.asarray(first, dtype=np.int64)
         count = np.asarray(count, dtype=np.int64)
         start = np.where(self.periodic, np.mod(first, n), first)

@@ -272,9 +272,11 @@ class TrueMap:
             hi = np.maximum(hi, cent)
             invalid |= ~np.all(np.isfinite(cent), axis=1)
         pad = self.padding * grid.width
+        lo -= pad  # in place: the boxes are this call's own, and the largest arrays here
+        hi += pad
         return BoxImages(
-            (lo - pad)[:, None],
-            (hi + pad)[:, None],
+            lo[:, None],
+            hi[:, None],
             invalid,
             n_eval,
             cent,

@@ -24,6 +24,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, connected_components
 
+from rl_roa import kernels
 from rl_roa.grid import Grid
 from rl_roa.maps import BoxImages
 
@@ -253,7 +254,7 @@ def prune_sink(
             break
         rounds += 1
         boxes = (rows[:, None] * k + offsets).reshape(-1)
-        hits = grid.box_counts(reach, first[boxes], count[boxes]).reshape(-1, k).sum(axis=1)
+        hits = grid.box_counts(reach, first, count, boxes).reshape(-1, k).sum(axis=1)
         new = rows[hits > 0]
         reach[row_cells[new]] = True
         left[new] = False
@@ -435,7 +436,9 @@ def _reach_by_search(
     pred = adjacency.T.tocsr()
     esc = np.flatnonzero(escaping).astype(pred.indices.dtype)
     indptr = np.r_[pred.indptr, pred.indptr[-1] + len(esc)]
-    pred = _csgraph(np.r_[pred.indices, esc], indptr, n + 1)
+    # Appending the sink's row copies every edge: only when the sink has predecessors.
+    indices = np.concatenate([pred.indices, esc]) if len(esc) else pred.indices
+    pred = _csgraph(indices, indptr, n + 1)
     one_cell = np.empty(n_comp, dtype=np.int64)
     one_cell[comp] = np.arange(n)
     # Bits per cell while searching (one store per visit); one cell then stands for its
@@ -521,7 +524,9 @@ def morse_decomposition(graph: CellGraph, grid: Grid) -> MorseDecomposition:
     np.bitwise_or.at(seeds, (morse_comp, bits // 64), np.uint64(1) << (bits % 64).astype(np.uint64))
     sink_word, sink_mask = g // 64, np.uint64(1) << np.uint64(g % 64)
     seeds[np.unique(comp[graph.escaping]), sink_word] |= sink_mask
-    if g + 1 <= MAX_SEARCHES:
+    if kernels.available(adj.nnz):
+        reach = kernels.condensation_reach(adj.indptr, adj.indices, comp, seeds)
+    elif g + 1 <= MAX_SEARCHES:
         reach = _reach_by_search(adj, graph.escaping, comp, n_comp, morse_comp)
     else:
         reach = _reverse_topological_reach(adj, comp, n_comp, seeds)
