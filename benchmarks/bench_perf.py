@@ -111,7 +111,11 @@ def _numpy_path(run):
 
 
 def bench_engines(
-    quick: bool, repeats: int = 3, heavy: int = 18, dims: tuple[int, ...] = (2, 3, 4)
+    quick: bool,
+    repeats: int = 3,
+    heavy: int = 18,
+    dims: tuple[int, ...] = (2, 3, 4),
+    subdivs: tuple[int, ...] | None = None,
 ) -> list[dict]:
     """Our ``analyze`` against cmgdb (2,048 rectangles a batch call) on each system and size.
 
@@ -127,6 +131,8 @@ def bench_engines(
         if int(name[0]) not in dims:
             continue
         for subdiv in small if quick else full:
+            if subdivs is not None and subdiv not in subdivs:
+                continue
             if step is None:
                 step_, _ = BM.S.pendulum_lqr_map(tau=1.0)
                 grid = BM.S.pendulum_grid(subdiv)
@@ -348,6 +354,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="small sizes (a few minutes)")
     ap.add_argument("--skip-callback", action="store_true")
     ap.add_argument("--dims", default="2,3,4", help="engine table: these dimensions only")
+    ap.add_argument("--subdivs", default=None, help="engine table: these sizes only (2^k)")
     ap.add_argument(
         "--engines-only",
         action="store_true",
@@ -359,7 +366,8 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     dims = tuple(int(d) for d in args.dims.split(","))
-    engines = bench_engines(args.quick, args.repeats, dims=dims)
+    subdivs = None if args.subdivs is None else tuple(int(k) for k in args.subdivs.split(","))
+    engines = bench_engines(args.quick, args.repeats, dims=dims, subdivs=subdivs)
     if args.engines_only:
         text = report(engines, [], [], 0, None, args.quick, time.perf_counter() - t0, True)
         (args.out / "results_perf_engines.md").write_text(text, encoding="utf-8")

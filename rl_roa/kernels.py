@@ -23,7 +23,7 @@ import numpy as np
 __all__ = ["MIN_PAIRS", "available", "box_cover", "condensation_reach"]
 
 #: Graphs with fewer box-cell pairs stay on the numpy path.
-MIN_PAIRS = 2**18
+MIN_PAIRS = 2**16
 
 #: Set False to force the numpy path (tests compare the two).
 ENABLED = importlib.util.find_spec("numba") is not None

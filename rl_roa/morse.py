@@ -25,7 +25,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, connected_components
 
 from rl_roa import kernels
-from rl_roa.grid import Grid
+from rl_roa.grid import RANGE_CHUNK, Grid
 from rl_roa.maps import BoxImages
 
 __all__ = [
@@ -91,11 +91,15 @@ def _sink_rows(grid: Grid, images: BoxImages, escape: str, max_image_cells, firs
     if cap is not None:
         too_wide = np.prod(count, axis=1) > cap
     if images.padding is not None:
-        # Escaping is decided on the unpadded boxes (see BoxImages.padding).
+        # Escaping is decided on the unpadded boxes (see BoxImages.padding), in chunks: the
+        # comparisons are (N, M) temporaries.
         pad = np.asarray(images.padding)
-        out = ~grid.periodic & ((lo + pad < grid.lower) | (hi - pad > grid.upper))
-        finite = np.all(np.isfinite(lo) & np.isfinite(hi), axis=1)
-        escapes = np.any(out, axis=1) | ~finite
+        escapes = np.empty(len(lo), dtype=bool)
+        for s in range(0, len(lo), RANGE_CHUNK):
+            sl = slice(s, s + RANGE_CHUNK)
+            out = ~grid.periodic & ((lo[sl] + pad < grid.lower) | (hi[sl] - pad > grid.upper))
+            finite = np.all(np.isfinite(lo[sl]) & np.isfinite(hi[sl]), axis=1)
+            escapes[sl] = np.any(out, axis=1) | ~finite
     escapes = escapes | too_wide
     wide = too_wide.reshape(n, k).any(axis=1)
     to_sink = images.invalid | wide
