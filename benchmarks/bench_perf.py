@@ -126,6 +126,7 @@ def bench_engines(
     """
     from rl_roa import kernels
 
+    kernels.compile_kernels()  # numba's import and compilation stay out of the timings
     rows = []
     for name, (step, lower, upper, full, small) in SYSTEMS.items():
         if int(name[0]) not in dims:

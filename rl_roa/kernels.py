@@ -20,7 +20,7 @@ from functools import cache
 
 import numpy as np
 
-__all__ = ["MIN_PAIRS", "available", "box_cover", "condensation_reach"]
+__all__ = ["MIN_PAIRS", "available", "box_cover", "compile_kernels", "condensation_reach"]
 
 #: Graphs with fewer box-cell pairs stay on the numpy path.
 MIN_PAIRS = 2**16
@@ -32,6 +32,19 @@ ENABLED = importlib.util.find_spec("numba") is not None
 def available(pairs: int) -> bool:
     """Whether the compiled kernels run for a graph of this many box-cell pairs."""
     return ENABLED and pairs >= MIN_PAIRS
+
+
+def compile_kernels() -> bool:
+    """Import numba and compile (or load from its cache) the kernels now; False without numba.
+
+    For timings that must not include the first call's compilation (benchmarks).
+    """
+    if not ENABLED:
+        return False
+    cover, reach = _compiled()
+    cover(*_tiny_cover_args())
+    reach(*_tiny_reach_args())
+    return True
 
 
 @cache
@@ -116,6 +129,27 @@ def _compiled():
                         reach[parent, w] |= reach[c, w]
 
     return cover, reach
+
+
+def _tiny_cover_args():
+    """One box of one cell, int32 cells (the usual grid index type)."""
+    one = np.ones((1, 1), dtype=np.int64)
+    return (
+        one - 1,
+        one,
+        np.array([0, 1]),
+        np.array([1]),
+        np.array([1]),
+        np.array([False]),
+        np.empty(1, dtype=np.int32),
+    )
+
+
+def _tiny_reach_args():
+    """One cell without edges, int32 edge indices (scipy's CSR index type)."""
+    zero = np.zeros(1, dtype=np.int64)
+    indptr, comp_ptr = np.zeros(2, dtype=np.int64), np.array([0, 1])
+    return indptr, np.zeros(0, dtype=np.int32), zero, comp_ptr, zero, np.zeros((1, 1), np.uint64)
 
 
 def box_cover(grid_shape, strides, periodic, first, count, indptr, dtype=np.int64) -> np.ndarray:

@@ -63,3 +63,7 @@ def test_condensation_reach_matches_kahn(monkeypatch):
     assert ref.n_morse > 64
     assert np.array_equal(ref.decomposition.reach, got.decomposition.reach)
     assert np.array_equal(ref.labels, got.labels)
+
+
+def test_compile_kernels():
+    assert kernels.compile_kernels()
