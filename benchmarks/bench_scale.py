@@ -7,6 +7,7 @@ the RoA of the goal against a simulated ground truth on a random subset of cells
     .venv/bin/python benchmarks/bench_scale.py --method topmg --subdiv 20
     .venv/bin/python benchmarks/bench_scale.py --method gpmg --subdiv 20 --samples 1000
     .venv/bin/python benchmarks/bench_scale.py --method topmg --subdiv 24 --no-centers
+    .venv/bin/python benchmarks/bench_scale.py --subdiv 24 --no-centers --expanding-map  # memory
     .venv/bin/python benchmarks/bench_scale.py --subdiv 20 --subdivide 12 --against-uniform
 
 One torch thread (``torch.set_num_threads(1)``), which also turns on the torch
@@ -29,6 +30,18 @@ import torch
 def peak_rss_gib() -> float:
     """Peak resident set size of this process so far, GiB (Linux: ru_maxrss in KiB)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+def expanding_map(grid):
+    """A map that pushes every state away from the centre of X by 1.7× (plus a shear)."""
+    centre = (grid.lower + grid.upper) / 2
+
+    def step(x: np.ndarray) -> np.ndarray:
+        y = centre + 1.7 * (x - centre)
+        y[:, 1] += 0.3 * np.sin(x[:, 0])
+        return y
+
+    return step
 
 
 def main(argv=None) -> dict:
@@ -60,6 +73,13 @@ def main(argv=None) -> dict:
         default="auto",
         help="with --subdivide: sink pruning per level (auto: when the leaf graph is large)",
     )
+    p.add_argument(
+        "--expanding-map",
+        action="store_true",
+        help="TopMG on a cheap expanding map instead of the closed loop: every cell reaches "
+        "the sink, as the acrobot's do, so the pipeline's memory is measured without the "
+        "dynamics' minutes",
+    )
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
 
@@ -87,7 +107,8 @@ def main(argv=None) -> dict:
     }
     seconds: dict[str, float] = {}
     if args.method == "topmg":
-        box_map = TrueMap(phi, padding=args.padding, centers=not args.no_centers)
+        step = expanding_map(grid) if args.expanding_map else phi
+        box_map = TrueMap(step, padding=args.padding, centers=not args.no_centers)
     else:
         t = time.perf_counter()
         pairs = rollout_pairs(phi, sample_states(grid, args.samples, seed=0), grid)
