@@ -113,7 +113,7 @@ def _numpy_path(run):
 def bench_engines(
     quick: bool,
     repeats: int = 3,
-    heavy: int = 18,
+    heavy: int = 20,
     dims: tuple[int, ...] = (2, 3, 4),
     subdivs: tuple[int, ...] | None = None,
 ) -> list[dict]:
@@ -272,12 +272,19 @@ def report(
 ) -> str:
     has_np = bool(engines) and "numpy" in engines[0]
     lines = [
-        "# Perf suite (`rl-roa benchmark --suite perf`" + (" --quick)" if quick else ")"),
+        "# Engine vs cmgdb (`benchmarks/bench_perf.py --engines-only`)"
+        if engines_only
+        else "# Perf suite (`rl-roa benchmark --suite perf`" + (" --quick)" if quick else ")"),
         "",
         f"`benchmarks/bench_perf.py`, {time.strftime('%Y-%m-%d %H:%M')}, 2 cores (load average "
         f"at the end {os.getloadavg()[0]:.1f}), one torch thread; whole run {wall:.0f} s. Every "
-        "ratio is measured in the same run. Plots: [perf_morse.png](perf_morse.png) (time vs "
-        "cells), [perf_gp.png](perf_gp.png) (time vs pairs).",
+        "ratio is measured in the same run."
+        + (
+            ""
+            if engines_only
+            else " Plots: [perf_morse.png](perf_morse.png) (time vs cells), "
+            "[perf_gp.png](perf_gp.png) (time vs pairs)."
+        ),
         "",
         "## Engine vs cmgdb: Morse graph + RoA on the same box map and grid",
         "",
@@ -286,7 +293,7 @@ def report(
         "(x1, x2) times a decay in x3; 4-D: two spirals; exact linear maps (`scipy.linalg.expm`)"
         ", X = [−1.03, 0.97]^M so that the equilibrium lies inside a cell. Times: the fastest "
         f"of {engines[0].get('repeats', 1) if engines else 1} alternating runs of each engine "
-        "(one run from 2^18 cells on).",
+        "(one run from 2^20 cells on).",
         "",
         "Columns: wall seconds with CPU seconds in brackets; cmgdb / ours in wall time (in CPU "
         "time in brackets: less sensitive to the other jobs on the machine); peak RSS = the "
