@@ -8,10 +8,12 @@ Steps (DESIGN §1.5):
 1. :func:`cell_graph` — CSR adjacency on cells, and the cells that map to the *sink*
    ("escapes X"). The sink has no successors, so it is kept as a mask beside the matrix.
 2. :func:`morse_decomposition` — strongly connected components; the recurrent ones (more
-   than one cell, or a self-loop) are the Morse sets. One pass over the condensation in
-   reverse topological order (Kahn's algorithm, one vectorised step per level, walking the
-   transposed cell graph so no condensed matrix is ever built) gives, for every component,
-   the bitset of Morse sets (and the sink) it can reach.
+   than one cell, or a self-loop) are the Morse sets. For every component, the bitset of
+   Morse sets (and the sink) it can reach: one breadth-first search per Morse set on the
+   transposed graph, or, beyond :data:`MAX_SEARCHES` sets, Kahn's algorithm by levels over
+   the condensation (numpy, walking the transposed cell graph so no condensed matrix is
+   ever built); with numba, one depth-first pass over the condensation
+   (:func:`rl_roa.kernels.condensation_reach`) on large graphs.
 3. The Morse graph is the transitive reduction of reachability among Morse sets.
 """
 
