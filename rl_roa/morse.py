@@ -8,10 +8,12 @@ Steps (DESIGN §1.5):
 1. :func:`cell_graph` — CSR adjacency on cells, and the cells that map to the *sink*
    ("escapes X"). The sink has no successors, so it is kept as a mask beside the matrix.
 2. :func:`morse_decomposition` — strongly connected components; the recurrent ones (more
-   than one cell, or a self-loop) are the Morse sets. One pass over the condensation in
-   reverse topological order (Kahn's algorithm, one vectorised step per level, walking the
-   transposed cell graph so no condensed matrix is ever built) gives, for every component,
-   the bitset of Morse sets (and the sink) it can reach.
+   than one cell, or a self-loop) are the Morse sets. For every component, the bitset of
+   Morse sets (and the sink) it can reach: one breadth-first search per Morse set on the
+   transposed graph, or, beyond :data:`MAX_SEARCHES` sets, Kahn's algorithm by levels over
+   the condensation (numpy, walking the transposed cell graph so no condensed matrix is
+   ever built); with numba, one depth-first pass over the condensation
+   (:func:`rl_roa.kernels.condensation_reach`) on large graphs.
 3. The Morse graph is the transitive reduction of reachability among Morse sets.
 """
 
@@ -24,7 +26,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, connected_components
 
-from rl_roa.grid import Grid
+from rl_roa import kernels
+from rl_roa.grid import RANGE_CHUNK, Grid
 from rl_roa.maps import BoxImages
 
 __all__ = [
@@ -90,11 +93,15 @@ def _sink_rows(grid: Grid, images: BoxImages, escape: str, max_image_cells, firs
     if cap is not None:
         too_wide = np.prod(count, axis=1) > cap
     if images.padding is not None:
-        # Escaping is decided on the unpadded boxes (see BoxImages.padding).
+        # Escaping is decided on the unpadded boxes (see BoxImages.padding), in chunks: the
+        # comparisons are (N, M) temporaries.
         pad = np.asarray(images.padding)
-        out = ~grid.periodic & ((lo + pad < grid.lower) | (hi - pad > grid.upper))
-        finite = np.all(np.isfinite(lo) & np.isfinite(hi), axis=1)
-        escapes = np.any(out, axis=1) | ~finite
+        escapes = np.empty(len(lo), dtype=bool)
+        for s in range(0, len(lo), RANGE_CHUNK):
+            sl = slice(s, s + RANGE_CHUNK)
+            out = ~grid.periodic & ((lo[sl] + pad < grid.lower) | (hi[sl] - pad > grid.upper))
+            finite = np.all(np.isfinite(lo[sl]) & np.isfinite(hi[sl]), axis=1)
+            escapes[sl] = np.any(out, axis=1) | ~finite
     escapes = escapes | too_wide
     wide = too_wide.reshape(n, k).any(axis=1)
     to_sink = images.invalid | wide
@@ -253,7 +260,7 @@ def prune_sink(
             break
         rounds += 1
         boxes = (rows[:, None] * k + offsets).reshape(-1)
-        hits = grid.box_counts(reach, first[boxes], count[boxes]).reshape(-1, k).sum(axis=1)
+        hits = grid.box_counts(reach, first, count, boxes).reshape(-1, k).sum(axis=1)
         new = rows[hits > 0]
         reach[row_cells[new]] = True
         left[new] = False
@@ -435,7 +442,9 @@ def _reach_by_search(
     pred = adjacency.T.tocsr()
     esc = np.flatnonzero(escaping).astype(pred.indices.dtype)
     indptr = np.r_[pred.indptr, pred.indptr[-1] + len(esc)]
-    pred = _csgraph(np.r_[pred.indices, esc], indptr, n + 1)
+    # Appending the sink's row copies every edge: only when the sink has predecessors.
+    indices = np.concatenate([pred.indices, esc]) if len(esc) else pred.indices
+    pred = _csgraph(indices, indptr, n + 1)
     one_cell = np.empty(n_comp, dtype=np.int64)
     one_cell[comp] = np.arange(n)
     # Bits per cell while searching (one store per visit); one cell then stands for its
@@ -521,7 +530,9 @@ def morse_decomposition(graph: CellGraph, grid: Grid) -> MorseDecomposition:
     np.bitwise_or.at(seeds, (morse_comp, bits // 64), np.uint64(1) << (bits % 64).astype(np.uint64))
     sink_word, sink_mask = g // 64, np.uint64(1) << np.uint64(g % 64)
     seeds[np.unique(comp[graph.escaping]), sink_word] |= sink_mask
-    if g + 1 <= MAX_SEARCHES:
+    if kernels.available(adj.nnz):
+        reach = kernels.condensation_reach(adj.indptr, adj.indices, comp, seeds)
+    elif g + 1 <= MAX_SEARCHES:
         reach = _reach_by_search(adj, graph.escaping, comp, n_comp, morse_comp)
     else:
         reach = _reverse_topological_reach(adj, comp, n_comp, seeds)
