@@ -504,12 +504,20 @@ def build_parser() -> argparse.ArgumentParser:
     a.set_defaults(func=_analyze)
 
     b = sub.add_parser("benchmark", help="benchmark suites")
-    b.add_argument("--suite", choices=("paper", "perf"), default="paper")
-    b.add_argument("--quick", action="store_true", help="small grids and budgets")
-    b.add_argument("--rows", default=None, help="comma-separated row keys, e.g. pend-lqr")
-    b.add_argument("--methods", default=None, help="comma-separated: gpmg,topmg,llqr,lsos,lnn")
-    b.add_argument("--seeds", type=int, default=1, help="seeds per stochastic method")
-    b.add_argument("--out", default="out/benchmark")
+    b.add_argument("--suite", choices=("paper", "perf"), default="paper", help="default: paper")
+    b.add_argument(
+        "--quick", action="store_true", help="small grids and budgets (default: the full rows)"
+    )
+    b.add_argument(
+        "--rows", default=None, help="comma-separated row keys, e.g. pend-lqr (default: all)"
+    )
+    b.add_argument(
+        "--methods",
+        default=None,
+        help="comma-separated: gpmg,topmg,llqr,lsos,lnn (default: each row's own)",
+    )
+    b.add_argument("--seeds", type=int, default=1, help="seeds per stochastic method (default: 1)")
+    b.add_argument("--out", default="out/benchmark", help="default: out/benchmark")
     b.add_argument(
         "--ray-address",
         default=None,
