@@ -681,12 +681,12 @@ SURVIVAL_SECONDS = 5.0
 
 
 def _steps_to_failure(term: np.ndarray, ends: np.ndarray) -> np.ndarray:
-    """Steps from each row to its episode's failure termination (inf: none follows)."""
+    """Steps the episode went on from each row's state until its failure (inf: none follows)."""
     n = len(ends)
     idx = np.where(ends, np.arange(n), n)
     nxt = np.minimum.accumulate(idx[::-1])[::-1]  # the first episode end at or after each row
     fails = np.append(term, False)[nxt]
-    return np.where(fails, nxt - np.arange(n), np.inf)
+    return np.where(fails, nxt - np.arange(n) + 1, np.inf)
 
 
 def visited_states(
@@ -698,8 +698,13 @@ def visited_states(
     are failures (``failures``), only states from which the episode went on for at least
     ``survive`` seconds before one: a state the behaviour policy (exploration included)
     failed from soon after says where episodes end, not where a policy can keep the system;
-    a box spanning them is mostly a fall, which a few hundred probes cannot map. Halved until
-    at least a tenth of the states qualify.
+    a box spanning them is mostly a fall, which a few hundred probes cannot map.
+
+    Raises
+    ------
+    ValueError
+        When fewer than a tenth of the states qualify: the box is not known yet (a policy
+        early in training; the callback skips the evaluation and tries again at the next).
     """
     x = np.asarray(tr["states"], dtype=np.float64)
     nxt = np.asarray(tr["next_states"], dtype=np.float64)
@@ -714,15 +719,15 @@ def visited_states(
     dt = float(np.median(dt[np.isfinite(dt)])) if np.isfinite(dt).any() else np.nan
     if not failures or not term.any() or not np.isfinite(dt) or dt <= 0:
         return np.concatenate([x, nxt[~term]]), "states an episode went on from"
-    left = _steps_to_failure(term, term | trunc)
-    seconds = float(survive)
-    while seconds >= dt:
-        keep = left * dt >= seconds
-        if keep.sum() >= max(4, n // 10):
-            rule = f"states an episode went on from for at least {seconds:g} s before a failure"
-            return np.concatenate([x[keep], nxt[keep & ~term]]), rule
-        seconds /= 2
-    return np.concatenate([x, nxt[~term]]), "states an episode went on from"
+    keep = _steps_to_failure(term, term | trunc) * dt >= survive
+    if keep.sum() < max(4, n // 10):
+        raise ValueError(
+            f"the state box is not known yet: {int(keep.sum())} of {n} recorded states were "
+            f"followed by {survive:g} s of their episode before a failure termination (a "
+            "tenth are needed; the policy still fails early)"
+        )
+    rule = f"states an episode went on from for at least {survive:g} s before a failure"
+    return np.concatenate([x[keep], nxt[keep & ~term]]), rule
 
 
 def complete_system(system: SimulatorSystem, transitions: dict | None) -> dict[str, Any]:
@@ -747,6 +752,10 @@ def complete_system(system: SimulatorSystem, transitions: dict | None) -> dict[s
     if tr is not None and len(tr["states"]) >= 4:
         states, nxt = tr["states"], tr["next_states"]
         box = system.state_space
+        if len(tr.get("rewards", ())) == len(states):
+            system.terminal = termination_rule(tr["terminated"], tr["rewards"])
+        if box is None:  # first, as it may find the box unknown yet: nothing changed then
+            visited, found["box_rule"] = visited_states(tr, failures=system.terminal == "sink")
         plo = phi = None
         if not system.periodic.any() and getattr(system.raw, "periodic", None) is None:
             periodic, plo, phi = detect_periodic(states, nxt)
@@ -755,10 +764,7 @@ def complete_system(system: SimulatorSystem, transitions: dict | None) -> dict[s
                 found["periodic_detected"] = periodic.tolist()
         elif box is not None:
             plo, phi = box.low, box.high
-        if len(tr.get("rewards", ())) == len(states):
-            system.terminal = termination_rule(tr["terminated"], tr["rewards"])
         if box is None:
-            visited, found["box_rule"] = visited_states(tr, failures=system.terminal == "sink")
             system.with_box(*infer_box(visited, system.periodic, plo, phi))
             system.box_source = "recorded"
         obs = tr.get("observations")

@@ -14,6 +14,7 @@ from rl_roa.system import (
     auto_tau,
     infer_box,
     termination_rule,
+    visited_states,
 )
 
 
@@ -74,3 +75,37 @@ def test_auto_tau_is_the_first_period_that_moves_two_cells():
     x = np.full((5, 1), 0.1)
     tau, moved = auto_tau(lambda s: s + 0.007, grid, x, 0.5)  # 0.7 cells a period
     assert tau == pytest.approx(1.5) and moved == pytest.approx(2.1)
+
+
+def _episodes(lengths, fail, dt=0.1):
+    """Recorded rows of episodes of the given lengths; state = (episode, step)."""
+    rows = [(e, k) for e, n in enumerate(lengths) for k in range(n)]
+    x = np.array(rows, dtype=np.float64)
+    last = np.r_[np.diff(x[:, 0]) != 0, True]
+    return {
+        "states": x,
+        "next_states": x + [0.0, 1.0],
+        "terminated": last & np.repeat(fail, lengths),
+        "truncated": last & ~np.repeat(fail, lengths),
+        "dt": np.full(len(x), dt),
+    }
+
+
+def test_visited_states_keep_those_an_episode_went_on_from_long_enough():
+    # dt 0.1: 5 s are 50 steps. A failing episode of 80 steps keeps its first 30 states; an
+    # episode that was truncated (no failure) keeps all of its states.
+    tr = _episodes([80, 40, 60], np.array([True, True, False]))
+    x, rule = visited_states(tr)
+    assert "5 s before a failure" in rule
+    from_first = x[x[:, 0] == 0]
+    assert from_first[:, 1].min() == 0 and from_first[:, 1].max() == 31  # steps 0-30, + next
+    assert not np.any(x[:, 0] == 1)  # 40 steps then a fall: never 5 s ahead
+    assert np.sum(x[:, 0] == 2) == 2 * 60  # the truncated episode: every state and its next
+    # Success terminations (failures=False): every state an episode went on from.
+    assert len(visited_states(tr, failures=False)[0]) == 180 + 180 - 2
+
+
+def test_visited_states_say_the_box_is_not_known_while_the_policy_fails_early():
+    tr = _episodes([20] * 10, np.ones(10, bool))  # every episode falls after 2 s
+    with pytest.raises(ValueError, match="not known yet"):
+        visited_states(tr)
