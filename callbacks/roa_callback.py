@@ -671,10 +671,7 @@ class RoACallback(BaseCallback):
         failures = len(rewards) != len(states) or (
             termination_rule(tr["terminated"], rewards) == "sink"
         )
-        try:
-            visited, self.found["box_rule"] = visited_states(tr, failures=failures)
-        except ValueError as exc:  # a policy that still fails early
-            raise _NotReady(str(exc)) from None
+        visited, self.found["box_rule"] = visited_states(tr, failures=failures)
         lo, hi = infer_box(visited, periodic, plo, phi_)
         obs_model = None
         obs = tr.get("observations")

@@ -698,13 +698,9 @@ def visited_states(
     are failures (``failures``), only states from which the episode went on for at least
     ``survive`` seconds before one: a state the behaviour policy (exploration included)
     failed from soon after says where episodes end, not where a policy can keep the system;
-    a box spanning them is mostly a fall, which a few hundred probes cannot map.
-
-    Raises
-    ------
-    ValueError
-        When fewer than a tenth of the states qualify: the box is not known yet (a policy
-        early in training; the callback skips the evaluation and tries again at the next).
+    a box spanning them is mostly a fall, which a few hundred probes cannot map. Halved until
+    at least a tenth of the states qualify (a policy early in training fails soon from
+    everywhere), down to one step; then every state an episode went on from.
     """
     x = np.asarray(tr["states"], dtype=np.float64)
     nxt = np.asarray(tr["next_states"], dtype=np.float64)
@@ -719,15 +715,15 @@ def visited_states(
     dt = float(np.median(dt[np.isfinite(dt)])) if np.isfinite(dt).any() else np.nan
     if not failures or not term.any() or not np.isfinite(dt) or dt <= 0:
         return np.concatenate([x, nxt[~term]]), "states an episode went on from"
-    keep = _steps_to_failure(term, term | trunc) * dt >= survive
-    if keep.sum() < max(4, n // 10):
-        raise ValueError(
-            f"the state box is not known yet: {int(keep.sum())} of {n} recorded states were "
-            f"followed by {survive:g} s of their episode before a failure termination (a "
-            "tenth are needed; the policy still fails early)"
-        )
-    rule = f"states an episode went on from for at least {survive:g} s before a failure"
-    return np.concatenate([x[keep], nxt[keep & ~term]]), rule
+    left = _steps_to_failure(term, term | trunc)
+    seconds = float(survive)
+    while seconds >= dt:
+        keep = left * dt >= seconds
+        if keep.sum() >= max(4, n // 10):
+            rule = f"states an episode went on from for at least {seconds:g} s before a failure"
+            return np.concatenate([x[keep], nxt[keep & ~term]]), rule
+        seconds /= 2
+    return np.concatenate([x, nxt[~term]]), "states an episode went on from"
 
 
 def complete_system(system: SimulatorSystem, transitions: dict | None) -> dict[str, Any]:

@@ -105,7 +105,10 @@ def test_visited_states_keep_those_an_episode_went_on_from_long_enough():
     assert len(visited_states(tr, failures=False)[0]) == 180 + 180 - 2
 
 
-def test_visited_states_say_the_box_is_not_known_while_the_policy_fails_early():
+def test_visited_states_halve_the_survival_while_the_policy_fails_early():
     tr = _episodes([20] * 10, np.ones(10, bool))  # every episode falls after 2 s
-    with pytest.raises(ValueError, match="not known yet"):
-        visited_states(tr)
+    x, rule = visited_states(tr)
+    assert "at least 1.25 s" in rule  # 5 s, 2.5 s: too few states; 1.25 s: 8 of 20 each
+    assert x[:, 1].max() == 8  # steps 0-7 and their next states
+    tr = _episodes([1] * 10, np.ones(10, bool))  # falls at once: every state an episode left
+    assert visited_states(tr)[1] == "states an episode went on from"
