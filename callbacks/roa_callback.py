@@ -50,6 +50,7 @@ from rl_roa.result import AnalysisResult
 from rl_roa.rng import global_rng_kept
 from rl_roa.settings import GPMGSettings
 from rl_roa.system import (
+    SURVIVAL_SECONDS,
     BoxGoal,
     DataSystem,
     ObservationModel,
@@ -544,6 +545,7 @@ class RoACallback(BaseCallback):
         self.env = env
         self.grid = grid
         self.tau = config.tau
+        self._given = (grid, config.tau)  # restored when a provisional box is found again
         self.goal, self._goal_halfwidth, self._goal_predicate = _parse_goal(goal)
         self.ground_truth = ground_truth
         self.background = bool(background)
@@ -583,6 +585,7 @@ class RoACallback(BaseCallback):
         self._tau_found = False
         self._point_goal = False
         self._goal_inferred = False
+        self._goal_box_set = False
         self.found: dict[str, Any] = {}
         self.skipped = 0
         self.best_coverage = -np.inf
@@ -718,6 +721,7 @@ class RoACallback(BaseCallback):
             if hw is None:
                 hw = _point_reach(self.grid)
             self.system.goal = BoxGoal.around(self.goal, self.grid, hw)
+            self._goal_box_set = True
         if self.goal is not None and self.goal.shape != (self.grid.ndim,):
             raise ValueError(f"goal must have {self.grid.ndim} entries, got {self.goal.tolist()}")
         if self.tau is None and hasattr(self.system, "DEFAULT_TAU"):
@@ -1289,6 +1293,8 @@ class RoACallback(BaseCallback):
         bool
             ``False`` when ``callback_on_new_best`` asks to stop training.
         """
+        if self._ready and self._box_provisional():
+            self._ready = False  # found again from what the policy has done since
         if not self._ready and not self._try_setup():
             return True
         snap = self._snapshot(detach=self.background)
@@ -1300,6 +1306,34 @@ class RoACallback(BaseCallback):
             if self._queued is not None:
                 self.superseded += 1
             self._queued = snap
+        return True
+
+    def _box_provisional(self) -> bool:
+        """Whether a box found from a short survival can now be found from the full one.
+
+        The full survival is :data:`rl_roa.system.SURVIVAL_SECONDS`; True undoes the setup.
+        Early in training every episode ends soon, so the first box may hold mostly falls;
+        once the policy keeps the system up, the box is found again (a new grid).
+        """
+        rule = self.found.get("box_rule", "")
+        full = f"at least {SURVIVAL_SECONDS:g} s"
+        system = self.system
+        if not isinstance(system, SimulatorSystem) or "at least" not in rule or full in rule:
+            return False
+        if system.periodic.any():  # its bounds came with the first box: keep it
+            return False
+        if self._in_flight is not None or self._queued is not None:
+            return False  # not while a background analysis uses this grid
+        tr = self._recorded_transitions()[0]
+        if tr is None:
+            return False
+        if full not in visited_states(tr, failures=system.terminal == "sink")[1]:
+            return False
+        system.state_space = None
+        if self._goal_box_set:
+            system.goal, self._goal_box_set = None, False
+        self.grid, self.tau = self._given
+        self.found = {"first_box": {k: self.found.get(k) for k in ("low", "high", "box_rule")}}
         return True
 
     def _try_setup(self) -> bool:
