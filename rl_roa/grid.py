@@ -25,9 +25,26 @@ TOUCH_TOL = 1e-9
 #: Boxes per chunk of :meth:`Grid.box_index_ranges` (bounds its temporaries).
 RANGE_CHUNK = 2**18
 
+
+def _memory_limit_from_env(default: int = 8 * 2**30) -> int:
+    """``RL_ROA_MEMORY_LIMIT`` in bytes (``17e9`` and ``17000000000`` alike), else ``default``."""
+    text = os.environ.get("RL_ROA_MEMORY_LIMIT")
+    if text is None or not text.strip():
+        return default
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(
+            f"RL_ROA_MEMORY_LIMIT must be a number of bytes, e.g. 17e9, got {text!r}"
+        ) from None
+    if not value > 0 or value == float("inf"):
+        raise ValueError(f"RL_ROA_MEMORY_LIMIT must be a positive number of bytes, got {text!r}")
+    return int(value)
+
+
 #: Bytes a grid may need before :meth:`Grid.check_memory` refuses it. ``RL_ROA_MEMORY_LIMIT``
 #: (bytes) overrides it.
-DEFAULT_MEMORY_LIMIT = int(os.environ.get("RL_ROA_MEMORY_LIMIT", 8 * 2**30))
+DEFAULT_MEMORY_LIMIT = _memory_limit_from_env()
 
 
 class GridTooLargeError(MemoryError, ValueError):

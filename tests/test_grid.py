@@ -217,3 +217,22 @@ def test_many_boxes_at_once_equal_one_box_at_a_time(grid, data):
         ptr_i, cells_i, esc_i, _ = grid.boxes_to_cells(lo[i : i + 1], hi[i : i + 1])
         assert cells[indptr[i] : indptr[i + 1]].tolist() == cells_i.tolist()
         assert escapes[i] == esc_i[0]
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"), [("17e9", 17_000_000_000), ("1073741824", 2**30), ("", 8 * 2**30)]
+)
+def test_memory_limit_reads_bytes_in_any_number_format(monkeypatch, text, expected):
+    from rl_roa.grid import _memory_limit_from_env
+
+    monkeypatch.setenv("RL_ROA_MEMORY_LIMIT", text)
+    assert _memory_limit_from_env() == expected
+
+
+@pytest.mark.parametrize("text", ["lots", "-1", "inf", "nan"])
+def test_memory_limit_that_is_not_a_byte_count_is_named(monkeypatch, text):
+    from rl_roa.grid import _memory_limit_from_env
+
+    monkeypatch.setenv("RL_ROA_MEMORY_LIMIT", text)
+    with pytest.raises(ValueError, match="RL_ROA_MEMORY_LIMIT"):
+        _memory_limit_from_env()
