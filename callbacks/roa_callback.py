@@ -58,6 +58,7 @@ from rl_roa.system import (
     UnknownStateError,
     auto_tau,
     auto_tau_from_transitions,
+    box_rule,
     complete_system,
     detect_periodic,
     infer_box,
@@ -674,7 +675,8 @@ class RoACallback(BaseCallback):
         failures = len(rewards) != len(states) or (
             termination_rule(tr["terminated"], rewards) == "sink"
         )
-        visited, self.found["box_rule"] = visited_states(tr, failures=failures)
+        visited, survival = visited_states(tr, failures=failures)
+        self.found.update(box_rule=box_rule(survival), box_survival=survival)
         lo, hi = infer_box(visited, periodic, plo, phi_)
         obs_model = None
         obs = tr.get("observations")
@@ -1293,8 +1295,8 @@ class RoACallback(BaseCallback):
         bool
             ``False`` when ``callback_on_new_best`` asks to stop training.
         """
-        if self._ready and self._box_provisional():
-            self._ready = False  # found again from what the policy has done since
+        if self._ready and self._box_can_be_found_again():
+            self._undo_setup()  # found again from what the policy has done since
         if not self._ready and not self._try_setup():
             return True
         snap = self._snapshot(detach=self.background)
@@ -1308,33 +1310,35 @@ class RoACallback(BaseCallback):
             self._queued = snap
         return True
 
-    def _box_provisional(self) -> bool:
+    def _box_can_be_found_again(self) -> bool:
         """Whether a box found from a short survival can now be found from the full one.
 
-        The full survival is :data:`rl_roa.system.SURVIVAL_SECONDS`; True undoes the setup.
-        Early in training every episode ends soon, so the first box may hold mostly falls;
-        once the policy keeps the system up, the box is found again (a new grid).
+        The full survival is :data:`rl_roa.system.SURVIVAL_SECONDS`. Early in training every
+        episode ends soon, so the first box may hold mostly falls; once the policy keeps the
+        system up, the box is found again (a new grid).
         """
-        rule = self.found.get("box_rule", "")
-        full = f"at least {SURVIVAL_SECONDS:g} s"
+        survival = self.found.get("box_survival")
         system = self.system
-        if not isinstance(system, SimulatorSystem) or "at least" not in rule or full in rule:
+        if not isinstance(system, SimulatorSystem) or survival is None:
             return False
-        if system.periodic.any():  # its bounds came with the first box: keep it
-            return False
+        if survival >= SURVIVAL_SECONDS or system.periodic.any():
+            return False  # periodic bounds came with the first box: keep it
         if self._in_flight is not None or self._queued is not None:
             return False  # not while a background analysis uses this grid
         tr = self._recorded_transitions()[0]
-        if tr is None:
-            return False
-        if full not in visited_states(tr, failures=system.terminal == "sink")[1]:
-            return False
-        system.state_space = None
+        return tr is not None and (
+            visited_states(tr, failures=system.terminal == "sink")[1] == SURVIVAL_SECONDS
+        )
+
+    def _undo_setup(self) -> None:
+        """Forget the box and what was set up on it; the first box stays in :attr:`found`."""
+        self.system.state_space = None
         if self._goal_box_set:
-            system.goal, self._goal_box_set = None, False
+            self.system.goal, self._goal_box_set = None, False
         self.grid, self.tau = self._given
-        self.found = {"first_box": {k: self.found.get(k) for k in ("low", "high", "box_rule")}}
-        return True
+        first = ("low", "high", "box_rule", "box_survival")
+        self.found = {"first_box": {k: self.found.get(k) for k in first}}
+        self._ready = False
 
     def _try_setup(self) -> bool:
         """Set the analysis up from the recorded transitions; False (logged) when not yet."""

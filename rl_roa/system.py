@@ -53,6 +53,7 @@ __all__ = [
     "state_grid",
     "termination_rule",
     "SURVIVAL_SECONDS",
+    "box_rule",
     "visited_states",
     "wrap_states",
 ]
@@ -689,10 +690,17 @@ def _steps_to_failure(term: np.ndarray, ends: np.ndarray) -> np.ndarray:
     return np.where(fails, nxt - np.arange(n) + 1, np.inf)
 
 
+def box_rule(survival: float | None) -> str:
+    """The rule :func:`visited_states` chose its states by, in words (for reports)."""
+    if survival is None:
+        return "states an episode went on from"
+    return f"states an episode went on from for at least {survival:g} s before a failure"
+
+
 def visited_states(
     tr: dict, *, failures: bool = True, survive: float = SURVIVAL_SECONDS
-) -> tuple[np.ndarray, str]:
-    """The recorded states the box is inferred from, and the rule that chose them.
+) -> tuple[np.ndarray, float | None]:
+    """The recorded states the box is inferred from, and the survival that chose them.
 
     States an episode went on from (a terminal step's next state is not). When terminations
     are failures (``failures``), only states from which the episode went on for at least
@@ -700,7 +708,8 @@ def visited_states(
     failed from soon after says where episodes end, not where a policy can keep the system;
     a box spanning them is mostly a fall, which a few hundred probes cannot map. Halved until
     at least a tenth of the states qualify (a policy early in training fails soon from
-    everywhere), down to one step; then every state an episode went on from.
+    everywhere), down to one step; then every state an episode went on from (survival
+    None; :func:`box_rule` says it in words).
     """
     x = np.asarray(tr["states"], dtype=np.float64)
     nxt = np.asarray(tr["next_states"], dtype=np.float64)
@@ -714,16 +723,15 @@ def visited_states(
     dt = np.asarray(tr.get("dt", ()), dtype=np.float64)
     dt = float(np.median(dt[np.isfinite(dt)])) if np.isfinite(dt).any() else np.nan
     if not failures or not term.any() or not np.isfinite(dt) or dt <= 0:
-        return np.concatenate([x, nxt[~term]]), "states an episode went on from"
+        return np.concatenate([x, nxt[~term]]), None
     left = _steps_to_failure(term, term | trunc)
     seconds = float(survive)
     while seconds >= dt:
         keep = left * dt >= seconds
         if keep.sum() >= max(4, n // 10):
-            rule = f"states an episode went on from for at least {seconds:g} s before a failure"
-            return np.concatenate([x[keep], nxt[keep & ~term]]), rule
+            return np.concatenate([x[keep], nxt[keep & ~term]]), seconds
         seconds /= 2
-    return np.concatenate([x, nxt[~term]]), "states an episode went on from"
+    return np.concatenate([x, nxt[~term]]), None
 
 
 def complete_system(system: SimulatorSystem, transitions: dict | None) -> dict[str, Any]:
@@ -751,7 +759,8 @@ def complete_system(system: SimulatorSystem, transitions: dict | None) -> dict[s
         if len(tr.get("rewards", ())) == len(states):
             system.terminal = termination_rule(tr["terminated"], tr["rewards"])
         if box is None:  # first, as it may find the box unknown yet: nothing changed then
-            visited, found["box_rule"] = visited_states(tr, failures=system.terminal == "sink")
+            visited, survival = visited_states(tr, failures=system.terminal == "sink")
+            found.update(box_rule=box_rule(survival), box_survival=survival)
         plo = phi = None
         if not system.periodic.any() and getattr(system.raw, "periodic", None) is None:
             periodic, plo, phi = detect_periodic(states, nxt)

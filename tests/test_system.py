@@ -12,6 +12,7 @@ from rl_roa.maps import nearest_is_escaped
 from rl_roa.system import (
     ObservationModel,
     auto_tau,
+    box_rule,
     infer_box,
     termination_rule,
     visited_states,
@@ -95,8 +96,8 @@ def test_visited_states_keep_those_an_episode_went_on_from_long_enough():
     # dt 0.1: 5 s are 50 steps. A failing episode of 80 steps keeps its first 30 states; an
     # episode that was truncated (no failure) keeps all of its states.
     tr = _episodes([80, 40, 60], np.array([True, True, False]))
-    x, rule = visited_states(tr)
-    assert "5 s before a failure" in rule
+    x, survival = visited_states(tr)
+    assert survival == 5.0
     from_first = x[x[:, 0] == 0]
     assert from_first[:, 1].min() == 0 and from_first[:, 1].max() == 31  # steps 0-30, + next
     assert not np.any(x[:, 0] == 1)  # 40 steps then a fall: never 5 s ahead
@@ -107,8 +108,10 @@ def test_visited_states_keep_those_an_episode_went_on_from_long_enough():
 
 def test_visited_states_halve_the_survival_while_the_policy_fails_early():
     tr = _episodes([20] * 10, np.ones(10, bool))  # every episode falls after 2 s
-    x, rule = visited_states(tr)
-    assert "at least 1.25 s" in rule  # 5 s, 2.5 s: too few states; 1.25 s: 8 of 20 each
+    x, survival = visited_states(tr)
+    assert survival == 1.25  # 5 s, 2.5 s: too few states; 1.25 s: 8 of 20 each
     assert x[:, 1].max() == 8  # steps 0-7 and their next states
     tr = _episodes([1] * 10, np.ones(10, bool))  # falls at once: every state an episode left
-    assert visited_states(tr)[1] == "states an episode went on from"
+    assert visited_states(tr)[1] is None
+    assert box_rule(None) == "states an episode went on from"
+    assert box_rule(1.25) == "states an episode went on from for at least 1.25 s before a failure"
